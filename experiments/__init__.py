@@ -1,0 +1,2 @@
+"""Experiments: the paper's reproduction, studies and benchmarks. Settings live
+at the top of each module; the logic lives in :mod:`ftdo_jax`."""

@@ -1,0 +1,29 @@
+"""The controller interface.
+
+A controller is a pair of pure functions, like an optax transformation:
+
+    init(gains, q0, dq0) -> cstate
+    law(t, q, dq, cstate, gains, model, reference, eps)
+        -> (tau, dcstate, omega_hat)
+
+``cstate`` is the controller's own continuous state (an observer's Γ, an
+adaptive law's weights; ``()`` when it has none); ``dcstate`` is its time
+derivative, integrated with the plant. ``omega_hat`` is the controller's
+estimate of the lumped uncertainty ω (zeros when it has none). ``model`` is the
+arm the controller believes in (the plant itself unless a study adds model
+error).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+
+class Controller(NamedTuple):
+    """A controller: its name, its gains type and its two pure functions."""
+
+    name: str
+    gains_type: type
+    init: Callable[..., Any]
+    law: Callable[..., tuple]
+    description: str = ""

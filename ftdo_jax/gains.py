@@ -1,0 +1,122 @@
+"""Controller and observer gains, kept apart from the arm and the state."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from ftdo_jax._pytree import pytree_dataclass
+from ftdo_jax.errors import ConfigError
+
+
+@pytree_dataclass(static=("m", "n"))
+class Gains:
+    """Gains of B-FTTC (eqs. 15, 21, 38) and the FTDO (eq. 31), paper defaults.
+
+    Leaves (differentiable; a scalar or one value per joint, broadcast):
+      k0, k1: linear gains of the kinematic and torque laws (> 0).
+      alpha, beta: fractional-power gains α, β (> 0).
+      kappa1 … kappa4: diagonal observer gains κ1 … κ4, per joint (> 0).
+      alpha1: observer exponent α1 ∈ (0, 1).
+      beta1: observer exponent β1 > 1.
+
+    Static (hashed, not traced):
+      m, n: positive odd integers with m < n; the exponent m/n.
+    """
+
+    k0: float = 0.5
+    k1: float = 15.0
+    alpha: float = 20.0
+    beta: float = 5.0
+    kappa1: tuple = (35.0, 35.0)
+    kappa2: tuple = (4.0, 4.0)
+    kappa3: tuple = (5.0, 5.0)
+    kappa4: tuple = (100.0, 1000.0)
+    alpha1: float = 0.6
+    beta1: float = 2.0
+    m: int = 9
+    n: int = 13
+
+    @property
+    def mn(self) -> float:
+        """The exponent m/n."""
+        return self.m / self.n
+
+
+POSITIVE = ("k0", "k1", "alpha", "beta", "kappa1", "kappa2", "kappa3", "kappa4")
+
+
+def _concrete(v):
+    try:
+        return np.asarray(v, dtype=float)
+    except Exception:  # a tracer: nothing to check
+        return None
+
+
+def validate_gains(gains: Gains, n_joints: int | None = None) -> Gains:
+    """Check the constraints the proofs need; raise ConfigError naming the field.
+
+    Values that are traced (inside jit/vmap/grad) are not checked.
+    """
+    for name in ("m", "n"):
+        v = getattr(gains, name)
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0 or v % 2 == 0:
+            raise ConfigError(f"gains.{name}", v, "must be a positive odd integer")
+    if gains.m >= gains.n:
+        raise ConfigError("gains.m", gains.m, f"must be smaller than gains.n = {gains.n}")
+    for name in POSITIVE:
+        a = _concrete(getattr(gains, name))
+        if a is None:
+            continue
+        if not np.all(np.isfinite(a)) or np.any(a <= 0):
+            raise ConfigError(f"gains.{name}", getattr(gains, name), "must be > 0")
+        if n_joints is not None and a.ndim > 0 and a.shape != (n_joints,):
+            raise ConfigError(
+                f"gains.{name}", getattr(gains, name),
+                f"must be a scalar or have one value per joint ({n_joints})",
+            )
+    a1 = _concrete(gains.alpha1)
+    if a1 is not None and not (np.all(a1 > 0) and np.all(a1 < 1)):
+        raise ConfigError("gains.alpha1", gains.alpha1, "must lie in (0, 1)")
+    b1 = _concrete(gains.beta1)
+    if b1 is not None and not np.all(b1 > 1):
+        raise ConfigError("gains.beta1", gains.beta1, "must be > 1")
+    return gains
+
+
+def gains_from_dict(d: dict, base=None, prefix: str = "gains"):
+    """Build gains of the type of ``base`` (default ``Gains()``) from a mapping.
+
+    Unknown keys raise ConfigError naming the key and the allowed ones.
+    """
+    base = Gains() if base is None else base
+    fields = {f.name: f for f in dataclasses.fields(base)}
+    kw = {}
+    for k, v in d.items():
+        if k not in fields:
+            raise ConfigError(f"{prefix}.{k}", v, f"unknown key; allowed: {', '.join(fields)}")
+        if k in ("m", "n"):
+            if isinstance(v, float) and v.is_integer():
+                v = int(v)
+        elif isinstance(v, list):
+            v = tuple(float(x) for x in v)
+        elif isinstance(v, (int, float)) and not isinstance(v, bool):
+            v = float(v)
+        else:
+            raise ConfigError(f"{prefix}.{k}", v, "must be a number or a list of numbers")
+        kw[k] = v
+    return dataclasses.replace(base, **kw)
+
+
+def gains_to_dict(gains) -> dict:
+    """A JSON-able dict of the gains (inverse of ``gains_from_dict``)."""
+    out = {}
+    for f in dataclasses.fields(gains):
+        v = getattr(gains, f.name)
+        if f.name in ("m", "n"):
+            out[f.name] = int(v)
+            continue
+        a = np.asarray(v, dtype=float)
+        out[f.name] = a.tolist() if a.ndim else float(a)
+    return out

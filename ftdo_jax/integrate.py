@@ -1,0 +1,89 @@
+"""Fixed-step RK4 and a ``lax.scan`` rollout.
+
+Vector fields follow diffrax: ``f(t, y, args) -> (dy, aux)`` where ``y`` is any
+pytree and ``aux`` a pytree of outputs at (t, y) (torques, estimates) that the
+rollout records; RK4 returns the aux of its first stage, which is evaluated at
+(t_k, y_k) anyway, so recording costs no extra evaluation.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+
+def _axpy(a, x, y):
+    return jax.tree_util.tree_map(lambda xi, yi: yi + a * xi, x, y)
+
+
+def rk4_step(f, t, y, dt, args):
+    """One classical Runge–Kutta step. Returns ``(y_next, aux_at_t)``."""
+    k1, aux = f(t, y, args)
+    k2, _ = f(t + dt / 2, _axpy(dt / 2, k1, y), args)
+    k3, _ = f(t + dt / 2, _axpy(dt / 2, k2, y), args)
+    k4, _ = f(t + dt, _axpy(dt, k3, y), args)
+    y_next = jax.tree_util.tree_map(
+        lambda y0, a, b, c, d: y0 + dt / 6 * (a + 2 * b + 2 * c + d), y, k1, k2, k3, k4
+    )
+    return y_next, aux
+
+
+def _finite(tree):
+    leaves = jax.tree_util.tree_leaves(tree)
+    ok = jnp.array(True)
+    for leaf in leaves:
+        ok = ok & jnp.all(jnp.isfinite(leaf))
+    return ok
+
+
+def rollout(f, y0, args, *, dt: float, n_steps: int, save_every: int = 1, bounded=None, t0=0.0):
+    """Integrate ``f`` with RK4 for ``n_steps`` steps inside ``lax.scan``.
+
+    A step whose result is non-finite, or fails ``bounded(y)``, marks the
+    rollout diverged; from then on the state is frozen at its last good value,
+    so no NaN spreads, and the time of divergence is kept.
+
+    Args:
+      f: vector field ``f(t, y, args) -> (dy, aux)``.
+      y0: initial state pytree.
+      args: pytree passed to ``f``.
+      dt: step (static).
+      n_steps: number of steps (static); must be a multiple of ``save_every``.
+      save_every: keep every k-th sample (bounds memory).
+      bounded: optional ``y -> bool`` (False = diverged).
+      t0: initial time.
+
+    Returns:
+      ``(ys, auxs, y_final, diverged, t_diverged)``: ``ys`` and ``auxs`` are
+      time-leading with ``n_steps // save_every`` samples at t0, t0 + k dt, …
+      (the final state is not among them); ``t_diverged`` is +inf if never.
+    """
+    dtype = jax.tree_util.tree_leaves(y0)[0].dtype
+    n_blocks = n_steps // save_every
+
+    def step(carry, k):
+        y, div, t_div = carry
+        t = t0 + k.astype(dtype) * dt
+        y_new, aux = rk4_step(f, t, y, dt, args)
+        ok = _finite(y_new)
+        if bounded is not None:
+            ok = ok & bounded(y_new)
+        newly = (~ok) & (~div)
+        t_div = jnp.where(newly, t + dt, t_div)
+        div = div | (~ok)
+        y_next = jax.tree_util.tree_map(lambda a, b: jnp.where(div, a, b), y, y_new)
+        return (y_next, div, t_div), (y, aux)
+
+    def block(carry, b):
+        ks = b * save_every + jnp.arange(save_every)
+        carry, (ys, auxs) = lax.scan(step, carry, ks)
+        first = jax.tree_util.tree_map(lambda x: x[0], (ys, auxs))
+        return carry, first
+
+    carry0 = (y0, jnp.array(False), jnp.array(jnp.inf, dtype=dtype))
+    if save_every == 1:
+        (y_fin, div, t_div), (ys, auxs) = lax.scan(step, carry0, jnp.arange(n_steps))
+    else:
+        (y_fin, div, t_div), (ys, auxs) = lax.scan(block, carry0, jnp.arange(n_blocks))
+    return ys, auxs, y_fin, div, t_div

@@ -1,0 +1,55 @@
+"""Desired trajectories q_d(t) and their derivatives by autodiff.
+
+A reference is any function ``t -> q_d`` of shape (n,). Pytree references
+(``SinusoidReference``) can be batched over their parameters; plain Python
+functions are accepted and wrapped by ``as_reference``.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from ftdo_jax._pytree import pytree_dataclass
+
+
+@pytree_dataclass
+class SinusoidReference:
+    """q_d(t) = offset + amplitude · sin(frequency · t + phase), per joint.
+
+    The default is NOTES.md's q_d(t) = [sin t, cos t] rad (not stated in the
+    paper).
+    """
+
+    amplitude: tuple = (1.0, 1.0)
+    frequency: tuple = (1.0, 1.0)
+    phase: tuple = (0.0, jnp.pi / 2)
+    offset: tuple = (0.0, 0.0)
+
+    def __call__(self, t):
+        a, w, p, o = (jnp.asarray(x) for x in (self.amplitude, self.frequency, self.phase, self.offset))
+        return o + a * jnp.sin(w * t + p)
+
+
+def as_reference(ref):
+    """A pytree callable for ``ref`` (None → the default reference)."""
+    if ref is None:
+        return SinusoidReference()
+    if not callable(ref):
+        from ftdo_jax.errors import ConfigError
+
+        raise ConfigError("reference", ref, "must be a callable t -> q_d(t)")
+    if jax.tree_util.tree_leaves(ref) or isinstance(ref, jax.tree_util.Partial):
+        return ref
+    return jax.tree_util.Partial(ref)
+
+
+def reference_derivatives(ref, t):
+    """(q_d, q̇_d, q̈_d) at time t, derivatives by forward-mode autodiff."""
+    t = jnp.asarray(t)
+
+    def qd_and_vel(s):
+        return jax.jvp(ref, (s,), (jnp.ones_like(s),))
+
+    (qd, vd), (_, ad) = jax.jvp(qd_and_vel, (t,), (jnp.ones_like(t),))
+    return qd, vd, ad

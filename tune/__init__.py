@@ -1,0 +1,1 @@
+"""Gradient-based gain tuning through the simulator (see the tuner issue)."""
