@@ -14,8 +14,11 @@ slope match sig^p at |x| = eps:
     a = (2 - p) eps^(p-1),   b = (p - 1) eps^(p-2).
 
 ``eps = 0`` is the exact paper form.  Its value and every derivative JAX takes
-are finite everywhere: at exactly x = 0 the derivative is taken as 0 (its limit
-is infinite for p < 1), so use ``eps > 0`` when gradients matter.
+are finite everywhere: for |x| below √(tiny) of the dtype (1.5e-154 in
+float64, 1.1e-19 in float32), where the first and second derivatives would
+overflow, the value and derivatives are taken as 0 (the value there is below
+|x|^p, negligible; the true slope is infinite for p < 1). Use ``eps > 0`` when
+gradients matter.
 
 ``eps`` is a static Python float (it selects the formula); ``p`` may be traced,
 so exponents such as α1 and β1 can be differentiated.
@@ -26,6 +29,7 @@ from __future__ import annotations
 from typing import Sequence
 
 import jax.numpy as jnp
+import numpy as np
 
 #: Default regularisation radius. NOTES.md measured gradients matching finite
 #: differences to better than 1e-6 relative for eps in [1e-5, 1e-3].
@@ -56,7 +60,8 @@ def sig_powers(x, ps: Sequence, eps: float = DEFAULT_EPS) -> tuple:
     ax = jnp.abs(x)
     s = jnp.sign(x)
     if eps == 0.0:
-        outside = ax > 0
+        floor = float(np.sqrt(np.finfo(ax.dtype).tiny)) if jnp.issubdtype(ax.dtype, jnp.floating) else 0.0
+        outside = ax > floor
         safe = jnp.where(outside, ax, jnp.ones_like(ax))
     else:
         outside = ax >= eps
