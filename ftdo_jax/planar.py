@@ -1,0 +1,321 @@
+"""A planar serial chain of n revolute joints, its dynamics from the Lagrangian.
+
+The paper designs its controller and observer for an n-link arm (section 2.2,
+eq. 8) and tests them on two links. :class:`PlanarArm` describes any number of
+links in a vertical plane by per-link arrays, and its M, C, G and J come from
+the kinetic and potential energy by automatic differentiation:
+
+    T(q, q̇) = Σ_i ½ m_i |ṗ_ci|² + ½ I_i θ̇_i²,   V(q) = g Σ_i m_i y_ci,
+    M(q) = ∂²T/∂q̇²,
+    C_ij(q, q̇) = Σ_k ½ (∂M_ij/∂q_k + ∂M_ik/∂q_j − ∂M_jk/∂q_i) q̇_k   (Christoffel),
+    G(q) = ∇V(q),
+    J(q) = ∂p_tip/∂q, shape (2, n),
+
+where θ_i = q_1 + … + q_i is the absolute angle of link i (measured from the
+horizontal, as in eqs. 42–45), p_ci = p_{i−1} + r_i (cos θ_i, sin θ_i) its centre
+of mass and p_i = p_{i−1} + l_i (cos θ_i, sin θ_i) its far joint (p_0 = 0, the
+tip is p_n). For n = 2 these are eqs. (42)–(45) with erratum 1 of NOTES.md.
+
+The generic functions of :mod:`ftdo_jax.arm` (``mass_matrix``,
+``coriolis_matrix``, ``gravity_vector``, ``jacobian``, ``potential_energy``)
+are registered for ``PlanarArm``, so every controller, observer, study and the
+tuner run on it unchanged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ftdo_jax._pytree import pytree_dataclass
+from ftdo_jax.arm import (
+    TwoLinkArm,
+    coriolis_matrix,
+    gravity_vector,
+    jacobian,
+    mass_matrix,
+    potential_energy,
+)
+from ftdo_jax.errors import ConfigError
+
+#: Per-link fields of a PlanarArm (arrays of length n).
+LINK_FIELDS = ("mass", "length", "com", "inertia")
+
+#: The wrist link added beyond the paper's two links by :func:`default_planar_arm`:
+#: mass [kg], length [m]; its centre of mass is at mid-length and its inertia
+#: follows Table 1's convention I = m (l/2)² (NOTES.md "Gaps").
+WRIST_LINK = (0.30, 0.10)
+
+
+@pytree_dataclass
+class PlanarArm:
+    """Physical parameters of a planar n-link serial arm (a frozen pytree).
+
+    Every field is a differentiable leaf; the number of joints is the length
+    of the per-link arrays (static under ``jit`` and ``vmap``).
+
+    Attributes:
+      mass: (n,) link masses [kg].
+      length: (n,) link lengths, joint i to joint i+1 [m].
+      com: (n,) distance from joint i to the centre of mass of link i [m].
+      inertia: (n,) link inertias about their centres of mass [kg m²].
+      g: gravity [m/s²], acting along −y.
+
+    Example:
+      >>> arm = PlanarArm.from_two_link(TwoLinkArm())
+      >>> arm.n_joints
+      2
+    """
+
+    mass: tuple
+    length: tuple
+    com: tuple
+    inertia: tuple
+    g: float = 9.81
+
+    @property
+    def n_joints(self) -> int:
+        return int(np.shape(self.mass)[-1])
+
+    @classmethod
+    def from_two_link(cls, arm: TwoLinkArm) -> "PlanarArm":
+        """The planar chain with the parameters of a :class:`TwoLinkArm`."""
+        return cls(
+            mass=(arm.m1, arm.m2), length=(arm.l1, arm.l2), com=(arm.r1, arm.r2),
+            inertia=(arm.I1, arm.I2), g=arm.g,
+        )
+
+
+def default_planar_arm(n: int) -> PlanarArm:
+    """The paper's two links (Table 1) followed by n − 2 wrist links.
+
+    n = 1 is the paper's first link alone; n = 2 equals ``TwoLinkArm()``;
+    each link beyond the second is :data:`WRIST_LINK` (0.30 kg, 0.10 m,
+    centre of mass at mid-length, I = m (l/2)²).
+    """
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ConfigError("arm", f"planar:{n}", "the number of joints must be an integer >= 1")
+    two = TwoLinkArm()
+    links = [(two.m1, two.l1, two.r1, two.I1), (two.m2, two.l2, two.r2, two.I2)]
+    m_w, l_w = WRIST_LINK
+    links += [(m_w, l_w, l_w / 2, m_w * (l_w / 2) ** 2)] * max(n - 2, 0)
+    mass, length, com, inertia = (tuple(float(x[k]) for x in links[:n]) for k in range(4))
+    return PlanarArm(mass=mass, length=length, com=com, inertia=inertia, g=two.g)
+
+
+# --------------------------------------------------------------------------- kinematics
+
+
+def link_angles(q):
+    """Absolute link angles θ_i = q_1 + … + q_i, shape (n,)."""
+    return jnp.cumsum(q)
+
+
+def joint_positions(arm: PlanarArm, q):
+    """Positions of the base, every joint and the tip, shape (n+1, 2); row 0 is the base."""
+    th = link_angles(q)
+    steps = jnp.asarray(arm.length)[:, None] * jnp.stack([jnp.cos(th), jnp.sin(th)], axis=-1)
+    base = jnp.zeros((1, 2), dtype=steps.dtype)
+    return jnp.concatenate([base, jnp.cumsum(steps, axis=0)], axis=0)
+
+
+def com_positions(arm: PlanarArm, q):
+    """Centres of mass p_ci = p_{i−1} + r_i (cos θ_i, sin θ_i), shape (n, 2)."""
+    th = link_angles(q)
+    u = jnp.stack([jnp.cos(th), jnp.sin(th)], axis=-1)
+    return joint_positions(arm, q)[:-1] + jnp.asarray(arm.com)[:, None] * u
+
+
+def end_effector(arm: PlanarArm, q):
+    """Tip position p_n, shape (2,)."""
+    return joint_positions(arm, q)[-1]
+
+
+# --------------------------------------------------------------------------- energies
+
+
+def link_kinetic_energy(arm: PlanarArm, q, dq):
+    """T = Σ_i ½ m_i |ṗ_ci|² + ½ I_i θ̇_i², from the links' motion (not from M)."""
+    _, v = jax.jvp(lambda x: com_positions(arm, x), (q,), (dq,))
+    w = link_angles(dq)
+    return 0.5 * jnp.sum(jnp.asarray(arm.mass) * jnp.sum(v**2, axis=-1)) + 0.5 * jnp.sum(
+        jnp.asarray(arm.inertia) * w**2
+    )
+
+
+@potential_energy.register
+def _(arm: PlanarArm, q):
+    """V = g Σ_i m_i y_ci [J] (zero with every link horizontal)."""
+    return arm.g * jnp.sum(jnp.asarray(arm.mass) * com_positions(arm, q)[:, 1])
+
+
+# --------------------------------------------------------------------------- dynamics
+
+
+@mass_matrix.register
+def _(arm: PlanarArm, q):
+    """M(q) = ∂²T/∂q̇², shape (n, n) (T is quadratic in q̇, so at q̇ = 0)."""
+    return jax.hessian(lambda v: link_kinetic_energy(arm, q, v))(jnp.zeros_like(q))
+
+
+@coriolis_matrix.register
+def _(arm: PlanarArm, q, dq):
+    """C(q, q̇) from the Christoffel symbols of M, shape (n, n).
+
+    With D[i, j, k] = ∂M_ij/∂q_k,
+    C_ij = ½ Σ_k (D[i, j, k] + D[i, k, j] − D[j, k, i]) q̇_k, which makes
+    Ṁ − 2C skew-symmetric.
+    """
+    D = jax.jacfwd(lambda x: mass_matrix(arm, x))(q)
+    return 0.5 * (
+        D @ dq + jnp.einsum("ikj,k->ij", D, dq) - jnp.einsum("jki,k->ij", D, dq)
+    )
+
+
+@gravity_vector.register
+def _(arm: PlanarArm, q):
+    """G(q) = ∇V(q), shape (n,)."""
+    return jax.grad(lambda x: potential_energy(arm, x))(q)
+
+
+@jacobian.register
+def _(arm: PlanarArm, q):
+    """J(q) = ∂p_tip/∂q of the planar tip position, shape (2, n)."""
+    return jax.jacfwd(lambda x: end_effector(arm, x))(q)
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _values(v):
+    try:
+        return np.asarray(v, dtype=float)
+    except Exception:  # traced: nothing to check
+        return None
+
+
+def _show(v):
+    a = _values(v)
+    return a.tolist() if a is not None else v
+
+
+def validate_planar_arm(arm: PlanarArm) -> PlanarArm:
+    """Raise ConfigError for wrong lengths or non-physical values (concrete values only).
+
+    Every per-link array must have the same length n >= 1; masses, lengths,
+    centres of mass and inertias must be finite and > 0 (as for
+    :class:`TwoLinkArm`); g finite and >= 0.
+    """
+    mass = _values(arm.mass)
+    if mass is not None and (mass.ndim != 1 or mass.shape[0] < 1):
+        raise ConfigError("arm.mass", _show(arm.mass), "must be a list of one value per link (n >= 1)")
+    n = None if mass is None else mass.shape[0]
+    for name in LINK_FIELDS:
+        a = _values(getattr(arm, name))
+        if a is None:
+            continue
+        if n is not None and a.shape != (n,):
+            raise ConfigError(f"arm.{name}", _show(getattr(arm, name)),
+                              f"must have {n} values, one per link (as arm.mass)")
+        if not np.all(np.isfinite(a)) or np.any(a <= 0):
+            raise ConfigError(f"arm.{name}", _show(getattr(arm, name)),
+                              "every value must be a finite number > 0")
+    g = _values(arm.g)
+    if g is not None and (g.ndim != 0 or not np.isfinite(g) or g < 0):
+        raise ConfigError("arm.g", _show(arm.g), "must be a finite number >= 0")
+    return arm
+
+
+# --------------------------------------------------------------------------- config
+
+
+_SPEC = re.compile(r"^planar(?::(\d+))?$")
+
+
+def _link_array(key, v, n):
+    if isinstance(v, bool):
+        raise ConfigError(f"arm.{key}", v, "must be a number or a list of numbers")
+    if isinstance(v, (int, float)):
+        if n is None:
+            raise ConfigError(f"arm.{key}", v, "must be a list of one value per link "
+                              "(a single number needs the count, e.g. --arm planar:3)")
+        return (float(v),) * n
+    if not isinstance(v, (list, tuple)) or not all(
+        isinstance(x, (int, float)) and not isinstance(x, bool) for x in v
+    ):
+        raise ConfigError(f"arm.{key}", v, "must be a number or a list of numbers")
+    return tuple(float(x) for x in v)
+
+
+def planar_arm_from_table(spec: str = "planar", table: dict | None = None) -> PlanarArm:
+    """A :class:`PlanarArm` from a spec (``planar`` or ``planar:N``) and an ``[arm]`` table.
+
+    The table (TOML ``[arm]`` with ``kind = "planar"``) may give ``mass`` and
+    ``length`` (lists, one value per link), ``com`` (default length / 2),
+    ``inertia`` (default mass · com², Table 1's convention) and ``g``
+    (default 9.81). A single number stands for every link when N is given.
+    Without link arrays, ``planar:N`` is :func:`default_planar_arm` (N).
+    Wrong lengths, unknown keys and non-physical values raise ConfigError.
+    """
+    m = _SPEC.match(str(spec).strip())
+    if m is None:
+        raise ConfigError("arm", spec, "planar arms are 'planar' (links from the table) or "
+                          "'planar:N' with N >= 1 joints")
+    n = int(m.group(1)) if m.group(1) is not None else None
+    if n is not None and n < 1:
+        raise ConfigError("arm", spec, "the number of joints must be >= 1")
+    table = dict(table or {})
+    allowed = (*LINK_FIELDS, "g")
+    for k, v in table.items():
+        if k not in allowed:
+            raise ConfigError(f"arm.{k}", v, f"unknown key for a planar arm; allowed: "
+                              f"kind, {', '.join(allowed)}")
+    g = table.get("g", 9.81)
+    if isinstance(g, bool) or not isinstance(g, (int, float)):
+        raise ConfigError("arm.g", g, "must be a finite number >= 0")
+    links = {k: table[k] for k in LINK_FIELDS if k in table}
+    if not links:
+        if n is None:
+            raise ConfigError("arm", spec, "a planar arm needs arm.mass and arm.length "
+                              "(or a count, e.g. planar:3)")
+        arm = dataclasses.replace(default_planar_arm(n), g=float(g))
+        return validate_planar_arm(arm)
+    for k in ("mass", "length"):
+        if k not in links:
+            raise ConfigError(f"arm.{k}", None, "missing: a planar arm given by its links "
+                              "needs arm.mass and arm.length")
+    arrays = {k: _link_array(k, v, n) for k, v in links.items()}
+    if n is None:
+        n = len(arrays["mass"])
+    for k, a in arrays.items():
+        if len(a) != n:
+            raise ConfigError(f"arm.{k}", list(a), f"must have {n} values, one per link"
+                              + (f" ({spec})" if m.group(1) else " (as arm.mass)"))
+    length = np.asarray(arrays["length"])
+    com = arrays.get("com", tuple(float(x) for x in length / 2))
+    inertia = arrays.get(
+        "inertia", tuple(float(x) for x in np.asarray(arrays["mass"]) * np.asarray(com) ** 2)
+    )
+    arm = PlanarArm(mass=arrays["mass"], length=arrays["length"], com=com, inertia=inertia,
+                    g=float(g))
+    return validate_planar_arm(arm)
+
+
+def _register_kind():
+    from ftdo_jax.config import register_arm_kind
+
+    register_arm_kind("planar", planar_arm_from_table)
+
+
+_register_kind()
+
+
+__all__ = [
+    "LINK_FIELDS", "PlanarArm", "WRIST_LINK", "com_positions", "default_planar_arm",
+    "end_effector", "joint_positions", "link_angles", "link_kinetic_energy",
+    "planar_arm_from_table", "validate_planar_arm",
+]
