@@ -29,6 +29,7 @@ from ftdo_jax.errors import ConfigError, DivergedError
 from ftdo_jax.gains import Gains, gains_from_dict, gains_to_dict, validate_gains
 from ftdo_jax.integrate import rk4_step, rollout
 from ftdo_jax.metrics import Metrics, convergence_time, trajectory_metrics
+from ftdo_jax.planar import PlanarArm
 from ftdo_jax.powers import DEFAULT_EPS, sig, sig_powers
 from ftdo_jax.reference import SinusoidReference, reference_derivatives
 from ftdo_jax.simulate import Trajectory, max_stable_dt, simulate
@@ -38,7 +39,7 @@ __version__ = "0.1.0"
 __all__ = [
     "Bounds", "CONTROLLERS", "ConfigError", "ConstantForce", "Controller", "DEFAULT_EPS",
     "DivergedError", "Gains", "LoopArgs", "LoopOutputs", "LoopState", "Metrics",
-    "MultiSineForce", "NoForce", "PDGains", "SinusoidForce", "SinusoidReference", "Trajectory",
+    "MultiSineForce", "NoForce", "PDGains", "PlanarArm", "SinusoidForce", "SinusoidReference", "Trajectory",
     "TwoLinkArm", "convergence_time", "coriolis_matrix", "fixed_time_bounds", "forward_dynamics",
     "gains_from_dict", "gains_to_dict", "get_controller", "gravity_vector", "jacobian",
     "kinetic_energy", "lumped_uncertainty", "make_vector_field", "mass_matrix", "max_stable_dt",

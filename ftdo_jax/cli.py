@@ -102,6 +102,11 @@ def resolve_loop(args, *, t_final_default: float = 5.0) -> LoopSettings:
         gains = load_gains_file(args.gains, base)
     if hasattr(arm, "n_joints") and arm.n_joints != 2 and hasattr(gains, "for_joints"):
         gains = gains.for_joints(arm.n_joints)
+    reference = reference_from_table(cfg.get("reference")) if "reference" in cfg else None
+    if hasattr(arm, "n_joints") and arm.n_joints != 2:
+        from ftdo_jax.reference import SinusoidReference
+
+        reference = (reference or SinusoidReference()).for_joints(arm.n_joints)
     t_final = pick("t_final", t_final_default)
     dt = pick("dt", 1e-3)
     eps = pick("eps", DEFAULT_EPS)
@@ -111,7 +116,7 @@ def resolve_loop(args, *, t_final_default: float = 5.0) -> LoopSettings:
     return LoopSettings(
         controller=controller.name, arm=arm, gains=gains, t_final=float(t_final),
         dt=float(dt), eps=float(eps),
-        reference=reference_from_table(cfg.get("reference")) if "reference" in cfg else None,
+        reference=reference,
         disturbance=disturbance_from_table(cfg.get("disturbance")) if "disturbance" in cfg else None,
         sim=sim,
     )

@@ -43,6 +43,36 @@ class Gains:
         """The exponent m/n."""
         return self.m / self.n
 
+    def for_joints(self, n_joints: int) -> "Gains":
+        """These gains on an arm of ``n_joints`` joints (see :func:`per_joint`).
+
+        Scalars apply to every joint unchanged; a per-joint gain of length L
+        gives joint j (0-based) its entry min(j, L − 1): the paper's two-link
+        κ4 = (100, 1000) becomes (100, 1000, 1000) on three joints, every
+        joint beyond the second taking the distal joint's value.
+        """
+        kw = {f.name: per_joint(getattr(self, f.name), n_joints)
+              for f in dataclasses.fields(self) if f.name not in ("m", "n")}
+        return dataclasses.replace(self, **kw)
+
+
+def per_joint(value, n_joints: int):
+    """A gain for ``n_joints`` joints: scalars unchanged (they broadcast),
+    a vector of length L extended or cut so joint j takes entry min(j, L − 1).
+
+    Tuples stay tuples of floats; arrays (possibly traced) stay arrays.
+    """
+    if isinstance(n_joints, bool) or not isinstance(n_joints, (int, np.integer)) or n_joints < 1:
+        raise ConfigError("n_joints", n_joints, "must be an integer >= 1")
+    if np.ndim(value) == 0:
+        return value
+    if np.ndim(value) != 1 or np.shape(value)[0] < 1:
+        raise ConfigError("gains", value, "a gain must be a scalar or one value per joint")
+    idx = np.minimum(np.arange(n_joints), np.shape(value)[0] - 1)
+    if isinstance(value, (tuple, list)):
+        return tuple(float(value[i]) for i in idx)
+    return value[idx]
+
 
 POSITIVE = ("k0", "k1", "alpha", "beta", "kappa1", "kappa2", "kappa3", "kappa4")
 

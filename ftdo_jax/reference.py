@@ -30,6 +30,21 @@ class SinusoidReference:
         a, w, p, o = (jnp.asarray(x) for x in (self.amplitude, self.frequency, self.phase, self.offset))
         return o + a * jnp.sin(w * t + p)
 
+    def for_joints(self, n_joints: int) -> "SinusoidReference":
+        """This reference on ``n_joints`` joints, by the rule of the gains
+        (:func:`ftdo_jax.gains.per_joint`): joint j takes entry min(j, L − 1)
+        of each field of length L, so the default becomes
+        [sin t, cos t, cos t, …] (every joint beyond the second follows q_d2).
+        """
+        import dataclasses
+
+        from ftdo_jax.gains import per_joint
+
+        return dataclasses.replace(self, **{
+            f: per_joint(getattr(self, f), n_joints)
+            for f in ("amplitude", "frequency", "phase", "offset")
+        })
+
 
 def as_reference(ref):
     """A pytree callable for ``ref`` (None → the default reference)."""
