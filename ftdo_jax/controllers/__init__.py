@@ -15,6 +15,11 @@ def register_controller(controller: Controller) -> Controller:
     return controller
 
 
+from ftdo_jax.controllers.nstsmc import NSTSMC, NSTSMCGains  # noqa: E402
+
+register_controller(NSTSMC)
+
+
 def get_controller(name: str) -> Controller:
     """The controller called ``name``; ConfigError for an unknown one."""
     if isinstance(name, Controller):
