@@ -14,6 +14,7 @@ import importlib.util
 import json
 import os
 import sys
+import warnings
 
 #: Modules that add subcommands, loaded when present.
 PLUGINS = (
@@ -170,11 +171,13 @@ def _run_simulate(args) -> int:
             raise ConfigError(name, v, f"must have one value per joint ({n})")
     save_every = args.save_every if args.save_every is not None else s.sim.get("save_every", 1)
     dtype = np.float64 if args.dtype == "float64" else np.float32
-    traj = simulate(
-        s.arm, s.gains, np.asarray(q0, dtype), np.asarray(dq0, dtype), t_final=s.t_final,
-        dt=s.dt, controller=s.controller, eps=s.eps, reference=s.reference,
-        disturbance=s.disturbance, save_every=save_every,
-    )
+    with warnings.catch_warnings():  # divergence is reported below
+        warnings.simplefilter("ignore", RuntimeWarning)
+        traj = simulate(
+            s.arm, s.gains, np.asarray(q0, dtype), np.asarray(dq0, dtype), t_final=s.t_final,
+            dt=s.dt, controller=s.controller, eps=s.eps, reference=s.reference,
+            disturbance=s.disturbance, save_every=save_every,
+        )
     bounds = fixed_time_bounds(s.gains) if isinstance(s.gains, Gains) else None
     t_obs = float(bounds.T4) if bounds is not None else 0.0
     m = {k: float(v) for k, v in trajectory_metrics(traj, tol=args.tol, t_obs=t_obs)._asdict().items()}
@@ -219,6 +222,9 @@ def _print_report(r: dict) -> None:
               f"-> converged {verdict} T5")
     if "plot" in r:
         print(f"  plot: {r['plot']}")
+    if r.get("diverged"):
+        print(f"  DIVERGED at t = {r['t_diverged']:.4g} s (state frozen from then on; "
+              "metrics cover the frozen trajectory)")
 
 
 # --------------------------------------------------------------------------- bounds
