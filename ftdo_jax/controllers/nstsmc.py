@@ -36,9 +36,8 @@ Where each line comes from:
     With ρ = 0.5 (l = 0.75) the baseline does not bring |e| under 1e-3 rad
     within 40 s on the paper's case, so it would be no competitor at the
     convergence tolerance used here; with ρ = 0.1 it converges as fast but
-    its chattering index is more than
-    ten times larger. ``ftdo reproduce`` runs all
-    three and reports them.
+    its chattering index is more than ten times larger. ``ftdo reproduce``
+    runs all three and reports them.
   * The network: Gaussian nodes Z_i(x) = exp(−‖x − c_i‖² / w²) on a 4 × 4 grid
     of centres c_i over [−1.5, 1.5]² rad × rad/s (the reference q_d = [sin t,
     cos t] moves on the unit circle of (q_j, q̇_j)), width w = 1, Ŵ(0) = 0.
