@@ -1,0 +1,93 @@
+"""``ftdo reproduce`` on a short horizon: outputs, and the paper's claims that
+the short horizon already decides."""
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import paper
+from ftdo_jax import Gains, TwoLinkArm, simulate
+from ftdo_jax.cli import main
+
+T_SHORT = 8.0  # s: past min T5 = 1.745 s and more than one period of q_d
+RUN_KEYS = ("convergence_time", "rmse", "iae", "peak_torque", "chattering", "observer_rms")
+
+
+@pytest.fixture(scope="module")
+def reproduced(tmp_path_factory):
+    out = tmp_path_factory.mktemp("paper")
+    rc = main(["reproduce", "--out", str(out), "--t-final", str(T_SHORT)])
+    return rc, out, json.loads((out / "metrics.json").read_text())
+
+
+def test_writes_every_figure_and_the_metrics(reproduced):
+    rc, out, report = reproduced
+    assert rc == 0
+    for name in paper.FIGURES.values():
+        data = (out / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000, name
+    assert (out / "metrics.md").read_text().startswith("# Reproduction")
+    assert set(report["bounds"]) == {"T1", "T2", "T3", "T4", "T5"}
+    assert report["paper"] == {"bfttc_ftdo_convergence_s": 0.43, "nstsmc_convergence_s": 2.5,
+                               "speedup_percent": 82.8, "min_T5_s": 1.74}
+    assert set(report["ours"]) == set(report["paper"])
+    names = [f"{c}_q0={q[0]:g}" for c in ("bfttc_ftdo", "bfttc") for q in paper.CASE1_Q0]
+    for name in [*names, "nstsmc_q0=0.2"]:
+        run = report["runs"][name]
+        for k in RUN_KEYS:
+            assert k in run, (name, k)
+        assert not run["diverged"]
+    assert report["settings"]["t_final"] == T_SHORT and report["settings"]["tol"] == 1e-3
+    ours = report["ours"]
+    assert ours["min_T5_s"] == pytest.approx(1.745, abs=1e-3)
+    assert ours["speedup_percent"] == pytest.approx(
+        100 * (1 - ours["bfttc_ftdo_convergence_s"] / ours["nstsmc_convergence_s"]))
+
+
+def test_bfttc_ftdo_faster_than_nstsmc_and_within_min_T5(reproduced):
+    _, _, report = reproduced
+    t5 = report["bounds"]["T5"]
+    t_nstsmc = report["runs"]["nstsmc_q0=0.2"]["convergence_time"]
+    assert t_nstsmc is not None and 0 < t_nstsmc < T_SHORT  # it converges (null = never)
+    for q0 in paper.CASE1_Q0:
+        t_ours = report["runs"][f"bfttc_ftdo_q0={q0[0]:g}"]["convergence_time"]
+        assert t_ours is not None and 0 < t_ours < t5, q0
+        assert t_ours < t_nstsmc, q0
+
+
+def test_observer_improves_steady_tracking(reproduced):
+    """The paper's point: without the FTDO, B-FTTC tracks worse under f(t).
+
+    Metric: RMSE of e1 over t >= min T5 (after every transient); the whole-run
+    RMSE is dominated by the initial error, which the observer cannot change.
+    The IAE, which weighs the steady state over the whole run, must agree.
+    """
+    _, _, report = reproduced
+    for q0 in paper.CASE1_Q0:
+        with_obs = report["runs"][f"bfttc_ftdo_q0={q0[0]:g}"]
+        without = report["runs"][f"bfttc_q0={q0[0]:g}"]
+        assert without["rmse_after_T5"] > 100 * with_obs["rmse_after_T5"], q0
+        assert without["iae"] > with_obs["iae"], q0
+        # the observer's estimate is what makes the difference
+        assert with_obs["observer_rms"] < 0.01 * without["observer_rms"], q0
+
+
+def test_vmapped_batch_equals_separate_runs():
+    """One vmapped compilation gives the same rollouts as separate simulate calls."""
+    arm, q0s = TwoLinkArm(), jnp.asarray(paper.CASE1_Q0[:2])
+    kw = dict(arm=arm, t_final=0.1, dt=1e-3, eps=0.0, save_every=1)
+    batch = paper.batched_rollouts("bfttc_ftdo", lambda p: Gains(), q0s, lambda p: p, **kw)
+    for i, q0 in enumerate(q0s):
+        one = simulate(arm, Gains(), q0, t_final=0.1, controller="bfttc_ftdo", eps=0.0)
+        got = paper.member(batch, i)
+        np.testing.assert_allclose(got.q, one.q, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(got.tau, one.tau, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("argv", [["--t-final", "-1"], ["--tol", "0"], ["--dt", "0"]])
+def test_bad_input_exits_2(argv, tmp_path, capsys):
+    assert main(["reproduce", "--out", str(tmp_path), "--no-plots", *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ftdo: error:") and err.count("\n") == 1
