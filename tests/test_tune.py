@@ -1,0 +1,265 @@
+"""Tests of the gain tuner (tune/): objective, gradients, checkpointing, loop, baselines.
+
+The expensive part is XLA compilation (tens of seconds for the gradient of a
+rollout on this machine), so the fast tests share one compiled update step and
+one compiled evaluation: the same static settings (CFG, OPT, PARAM) and the
+same batch shapes everywhere.
+"""
+
+import dataclasses
+import math
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ftdo_jax import DEFAULT_EPS, Gains, trajectory_metrics
+from ftdo_jax.scenarios import ScenarioConfig, draw_scenarios, simulate_scenario
+from ftdo_jax.simulate import fastest_rate
+from tune.objective import ObjectiveConfig, divisor_near_sqrt, is_feasible, loop_rates
+from tune.optimise import (
+    HeldOut,
+    NonFiniteGradient,
+    OptimiserConfig,
+    evaluate_theta,
+    make_optimiser,
+    run_gradient,
+    update_step,
+)
+from tune.params import decode, encode, flatten, make_parametrisation
+
+SCFG = ScenarioConfig(q0_low=(0.0, 0.0), q0_high=(0.4, 0.4), dq0_low=(-0.1, -0.1),
+                      dq0_high=(0.1, 0.1))
+CFG = ObjectiveConfig(t_final=5.0)  # checkpointed (chunk 50 of 5000 steps)
+OPT = OptimiserConfig(steps=6, learning_rate=0.1, warmup_steps=0)
+PARAM = make_parametrisation(False)
+BASE = Gains()
+
+
+@pytest.fixture(scope="module")
+def train():
+    return draw_scenarios(jax.random.PRNGKey(10), 2, SCFG)
+
+
+@pytest.fixture(scope="module")
+def held():
+    return draw_scenarios(jax.random.PRNGKey(11), 2, SCFG)
+
+
+def _base():
+    from ftdo_jax._pytree import as_arrays
+
+    return as_arrays(BASE)
+
+
+def _grads(theta, scenarios, cfg=CFG):
+    opt_state = make_optimiser(OPT).init(theta)
+    _, _, b, grads, _ = update_step(theta, opt_state, scenarios, _base(), None, None,
+                                    param=PARAM, cfg=cfg, opt_cfg=OPT)
+    return b, grads
+
+
+def _value(theta, scenarios):
+    return float(evaluate_theta(theta, scenarios, _base(), None, None, param=PARAM,
+                                cfg=CFG).objective)
+
+
+# --------------------------------------------------------------------------- parametrisation
+
+
+def test_decode_inverts_encode_and_always_gives_valid_gains():
+    from ftdo_jax.gains import validate_gains
+
+    param = make_parametrisation(True)
+    theta = encode(BASE, param)
+    g = decode(theta, BASE, param)
+    for name in param.names:
+        np.testing.assert_allclose(np.asarray(getattr(g, name)),
+                                   np.asarray(getattr(BASE, name), float), rtol=1e-12)
+    x, layout = flatten(theta)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        gi = decode(layout(jnp.asarray(x + rng.normal(0, 3, x.size))), BASE, param)
+        validate_gains(gi, 2)  # raises on a violated constraint
+        assert 0.1 < float(gi.alpha1) < 0.95 and 1.05 < float(gi.beta1) < 3.0
+
+
+def test_loop_rates_max_is_fastest_rate():
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        g = dataclasses.replace(
+            BASE, k0=float(rng.uniform(0.1, 30)), k1=float(rng.uniform(1, 40)),
+            alpha=float(rng.uniform(1, 50)), kappa4=tuple(rng.uniform(10, 2000, 2)),
+            kappa2=tuple(rng.uniform(1, 10, 2)), alpha1=float(rng.uniform(0.2, 0.9)),
+            beta1=float(rng.uniform(1.2, 2.5)))
+        for eps in (1e-4, 1e-3):
+            assert float(jnp.max(loop_rates(g, eps))) == pytest.approx(fastest_rate(g, eps),
+                                                                       rel=1e-12)
+
+
+def test_divisor_near_sqrt():
+    assert divisor_near_sqrt(5000) == 50
+    assert divisor_near_sqrt(40000) == 200
+    assert divisor_near_sqrt(13) == 1
+
+
+def test_exact_powers_refused():
+    from ftdo_jax.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="eps"):
+        ObjectiveConfig(eps=0.0)
+    with pytest.raises(ConfigError, match="checkpoint_chunk"):
+        ObjectiveConfig(t_final=1.0, checkpoint_chunk=7)
+
+
+# --------------------------------------------------------------------------- objective
+
+
+def test_online_terms_equal_trajectory_metrics(train):
+    """The scan-carry integrals reproduce trajectory_metrics on a stored trajectory."""
+    b = evaluate_theta(encode(BASE, PARAM), train, _base(), None, None, param=PARAM, cfg=CFG)
+    ms = []
+    for i in range(2):
+        one = jax.tree_util.tree_map(lambda x: x[i], train)
+        tr = simulate_scenario(one, BASE, t_final=CFG.t_final, dt=CFG.dt, eps=CFG.eps)
+        ms.append(trajectory_metrics(tr))
+        tau2 = CFG.dt * float(np.sum(np.asarray(tr.tau[:-1]) ** 2))
+        ms[-1] = ms[-1]._replace(rmse=tau2)  # carry ∫τ² along in a spare slot
+    ise = np.mean([float(m.ise) for m in ms])
+    tau2 = np.mean([m.rmse for m in ms])
+    chat = np.mean([float(m.chattering) for m in ms])
+    peak = max(float(m.peak_torque) for m in ms)
+    np.testing.assert_allclose([float(b.ise), float(b.tau2), float(b.chattering), float(b.peak)],
+                               [ise, tau2, chat, peak], rtol=1e-9)
+    cost = ise + CFG.lambda_tau * tau2 + CFG.lambda_chattering * chat
+    assert float(b.cost) == pytest.approx(cost, rel=1e-9)
+
+
+def test_gradient_matches_central_differences(train):
+    """Reverse mode through 5 s of checkpointed RK4 vs central differences, float64."""
+    theta = encode(BASE, PARAM)
+    _, grads = _grads(theta, train)
+    x, layout = flatten(theta)
+    g_ad = np.asarray(flatten(grads)[0])
+    h = 1e-5
+    g_fd = np.empty_like(g_ad)
+    for i in range(x.size):
+        e = jnp.zeros_like(x).at[i].set(h)
+        g_fd[i] = (_value(layout(x + e), train) - _value(layout(x - e), train)) / (2 * h)
+    scale = np.max(np.abs(g_ad))
+    big = np.abs(g_ad) > 1e-3 * scale
+    rel = np.abs(g_fd - g_ad) / np.abs(g_ad)
+    assert np.all(rel[big] < 1e-4), dict(zip(np.array(layout.labels())[big], rel[big]))
+    assert np.all(np.abs(g_fd - g_ad) < 1e-4 * scale)
+
+
+# --------------------------------------------------------------------------- the loop
+
+
+def test_tuner_beats_the_paper_on_held_out_within_constraints(train, held):
+    theta0 = encode(BASE, PARAM)
+    ho = HeldOut(held, BASE, PARAM, CFG)
+    paper = ho(theta0)
+    res = run_gradient(theta0, BASE, PARAM, CFG, OPT, lambda i: train, heldout=ho, eval_every=2)
+    assert res.theta is not None
+    assert res.rollouts == OPT.steps * 2
+    tuned = ho(res.theta)
+    assert float(tuned.cost) < float(paper.cost)
+    assert float(tuned.T5) <= CFG.T_target
+    assert float(res.train.peak) <= CFG.tau_max and float(tuned.peak) <= CFG.tau_max
+    assert float(tuned.rate_dt) <= CFG.stability_margin
+    assert is_feasible(tuned, CFG)
+    assert len(res.history) == OPT.steps
+    assert all(math.isfinite(h["grad_norm"]) for h in res.history)
+
+
+def test_non_finite_gradient_stops_the_run(train):
+    """A NaN in the scenarios at step 2 stops the run there, gains untouched by NaN."""
+    poisoned = train.replace(q0=train.q0.at[1, 0].set(jnp.nan))
+    batches = lambda i: poisoned if i == 2 else train  # noqa: E731
+    with pytest.raises(NonFiniteGradient, match=r"non-finite gradient at step 2 in parameter "
+                                                r"'(alpha|beta|k0|k1|kappa\d(\[\d\])?)'") as exc:
+        run_gradient(encode(BASE, PARAM), BASE, PARAM, CFG, OPT, batches)
+    hist = exc.value.history
+    assert len(hist) == 3
+    for h in hist:
+        for v in h["gains"].values():
+            assert np.all(np.isfinite(v))
+
+
+# --------------------------------------------------------------------------- checkpointing
+
+
+@pytest.mark.slow
+def test_checkpointing_same_gradient_less_memory(train):
+    """jax.checkpoint on √N-step chunks: the same gradient, far less temp memory.
+
+    Measured with XLA's compiled memory analysis (temp buffers) of the gradient
+    of one 40 s rollout (40 000 RK4 steps, float64).
+    """
+    theta = encode(BASE, PARAM)
+    plain_cfg = dataclasses.replace(CFG, checkpoint_chunk=0)
+    _, g_ck = _grads(theta, train)
+    _, g_pl = _grads(theta, train, plain_cfg)
+    a, b = np.asarray(flatten(g_ck)[0]), np.asarray(flatten(g_pl)[0])
+    np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-14 * np.max(np.abs(b)))
+
+    one = jax.tree_util.tree_map(lambda x: x[:1], train)
+    temp = {}
+    for chunk in ("auto", 0):
+        cfg = ObjectiveConfig(t_final=40.0, checkpoint_chunk=chunk)
+        f = jax.jit(jax.grad(lambda th, s, cfg=cfg: evaluate_theta(
+            th, s, _base(), None, None, param=PARAM, cfg=cfg).objective))
+        ma = f.lower(theta, one).compile().memory_analysis()
+        temp[chunk] = ma.temp_size_in_bytes
+    print(f"40 s gradient temp memory: plain {temp[0] / 2**20:.1f} MiB, "
+          f"checkpointed (chunks of 200) {temp['auto'] / 2**20:.2f} MiB")
+    assert temp["auto"] < 0.1 * temp[0]
+
+
+# --------------------------------------------------------------------------- baselines
+
+
+@pytest.mark.slow
+def test_baselines_respect_budget_and_never_lose_to_their_start(train, held):
+    from tune.baselines import run_cma, run_random
+
+    theta0 = encode(BASE, PARAM)
+    start = _value(theta0, train)
+    r = run_random(theta0, BASE, PARAM, CFG, lambda i: train, budget=8, batch_size=2,
+                   round_size=2, spread=0.5)
+    assert r.rollouts == 8 and r.theta is not None
+    assert float(r.train.objective) <= start  # θ0 is its first candidate
+    c = run_cma(theta0, BASE, PARAM, CFG, lambda i: train, budget=9, batch_size=2, popsize=2,
+                sigma0=0.1)
+    assert c.rollouts == 8 and len(c.history) == 2  # a third generation would exceed 9
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def test_default_toml_matches_defaults():
+    from tune.cli import DEFAULTS
+
+    path = Path(__file__).resolve().parents[1] / "tune" / "default.toml"
+    assert tomllib.loads(path.read_text()) == DEFAULTS
+    ObjectiveConfig.from_dict(DEFAULTS["objective"])
+    ScenarioConfig.from_dict(DEFAULTS["scenarios"])
+
+
+def test_cli_bad_input_is_one_line_exit_2(tmp_path):
+    for extra in (["--baseline", "nelder"], ["--steps", "0"]):
+        p = subprocess.run([sys.executable, "-m", "ftdo_jax", "tune", "--out", str(tmp_path),
+                            *extra], capture_output=True, text=True, timeout=120)
+        assert p.returncode == 2, p.stderr
+        assert p.stderr.count("\n") == 1 and "ftdo: error:" in p.stderr
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[objective]\nlambda_t = 1.0\n")
+    p = subprocess.run([sys.executable, "-m", "ftdo_jax", "tune", "--config", str(bad),
+                        "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "objective.lambda_t" in p.stderr

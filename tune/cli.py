@@ -1,0 +1,351 @@
+"""``ftdo tune``: tune the gains by gradient descent through the simulator, and
+compare with CMA-ES and random search at an equal budget of rollouts.
+
+Outputs in ``--out DIR``: ``gains.json`` (the gradient tuner's gains; load it
+with ``--gains``), ``gains_<tuner>.json`` for every tuner, ``history.json``,
+``result.json`` and ``tuning.png`` (held-out cost against rollouts used).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+from ftdo_jax.errors import ConfigError
+
+#: The default configuration (``tune/default.toml`` is the same, as a file to copy).
+DEFAULTS: dict = {
+    "tune": {
+        "steps": 50,
+        "train_size": 8,
+        "heldout_size": 32,
+        "fresh_batches": False,
+        "seed": 0,
+        "baselines": ["cma", "random"],
+        "tune_exponents": False,
+        "alpha1_range": [0.1, 0.95],
+        "beta1_range": [1.05, 3.0],
+        "learning_rate": 0.05,
+        "schedule": "cosine",
+        "warmup_steps": 5,
+        "final_lr_fraction": 0.1,
+        "clip_norm": 1.0,
+        "eval_every_rollouts": 40,
+        "cma_sigma0": 0.3,
+        "cma_popsize": 10,
+        "random_spread": 1.0,
+        "random_round": 10,
+    },
+    "objective": {
+        "t_final": 5.0,
+        "dt": 1e-3,
+        "eps": 1e-4,
+        "lambda_tau": 1e-4,
+        "lambda_chattering": 1e-4,
+        "T_target": 2.0,
+        "tau_max": 200.0,
+        "stability_margin": 0.9,
+        "penalty_weight": 1.0,
+        "penalty_sharpness": 100.0,
+        "peak_temperature": 0.25,
+        "checkpoint_chunk": "auto",
+        "controller": "bfttc_ftdo",
+    },
+    "scenarios": {
+        "families": ["sinusoid", "model_error", "initial_state"],
+        "model_error_percent": 20.0,
+        "q0_low": [0.0, 0.0],
+        "q0_high": [0.4, 0.4],
+        "dq0_low": [-0.1, -0.1],
+        "dq0_high": [0.1, 0.1],
+    },
+}
+
+BASELINES = ("cma", "random")
+
+
+def _register_sections():
+    from ftdo_jax.config import register_section
+
+    register_section("tune", tuple(DEFAULTS["tune"]) + ("budget",))
+    register_section("objective", tuple(DEFAULTS["objective"]))
+
+
+def load_config(path=None) -> dict:
+    """DEFAULTS, updated table by table from ``path`` (validated by ``load_toml``)."""
+    from ftdo_jax.config import load_toml
+
+    _register_sections()
+    cfg = copy.deepcopy(DEFAULTS)
+    if path:
+        data = load_toml(path)
+        for table, values in data.items():
+            cfg.setdefault(table, {}).update(values)
+    return cfg
+
+
+def _int(v, name, lo=1):
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+        raise ConfigError(name, v, f"must be an integer >= {lo}")
+    return v
+
+
+def _num(v, name):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+        raise ConfigError(name, v, "must be a finite number > 0")
+    return float(v)
+
+
+def parse_baselines(v) -> tuple:
+    """``"cma,random"`` or a list -> a tuple of known names ("" or "none": no baseline)."""
+    if isinstance(v, str):
+        v = [] if v.strip().lower() in ("", "none") else [x.strip() for x in v.split(",")]
+    if not isinstance(v, (list, tuple)):
+        raise ConfigError("tune.baselines", v, f"must be a list; allowed: {', '.join(BASELINES)}")
+    for b in v:
+        if b not in BASELINES:
+            raise ConfigError("baseline", b, f"unknown; allowed: {', '.join(BASELINES)}")
+    return tuple(dict.fromkeys(v))
+
+
+def register(sub, common) -> None:
+    p = sub.add_parser(
+        "tune", parents=[common],
+        help="tune the gains through the simulator (Adam), against CMA-ES and random search",
+        description="Tune k0, k1, alpha, beta, kappa1..4 (optionally alpha1, beta1) by gradient "
+                    "descent through batched closed-loop rollouts, under T5 <= T_target and "
+                    "peak |tau| <= tau_max; compare with CMA-ES and random search at an equal "
+                    "budget of rollouts, scored on held-out scenarios.")
+    p.add_argument("--config", metavar="FILE.toml", help="settings ([tune], [objective], "
+                   "[scenarios], [gains] = starting gains, [arm] = nominal arm); "
+                   "default: tune/default.toml")
+    p.add_argument("--steps", type=int, help="gradient steps (default 50; or --budget / batch)")
+    p.add_argument("--budget", type=int, metavar="ROLLOUTS",
+                   help="training rollouts per tuner (default steps x train_size)")
+    p.add_argument("--baseline", metavar="LIST", help="comma list of baselines: cma,random "
+                   "(default both; 'none' for none)")
+    p.add_argument("--seed", type=int, help="seed of the scenarios and the baselines")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.set_defaults(func=run)
+
+
+def _settings(args) -> dict:
+    cfg = load_config(args.config)
+    t = cfg["tune"]
+    if args.seed is not None:
+        t["seed"] = args.seed
+    if args.baseline is not None:
+        t["baselines"] = args.baseline
+    b = _int(t["train_size"], "tune.train_size")
+    budget = args.budget if args.budget is not None else t.get("budget")
+    if budget is not None:
+        budget = _int(budget, "budget", lo=b)
+    if args.steps is not None:
+        steps = _int(args.steps, "steps")
+    elif budget is not None:
+        steps = budget // b  # the gradient tuner spends the budget too
+    else:
+        steps = _int(t["steps"], "tune.steps")
+    if budget is None:
+        budget = steps * b
+    t.update(steps=steps, budget=budget, baselines=parse_baselines(t["baselines"]))
+    return cfg
+
+
+def _tqdm(enabled, **kw):
+    from tqdm import tqdm
+
+    return tqdm(disable=not enabled, file=sys.stderr, dynamic_ncols=True, **kw)
+
+
+def run(args) -> int:
+    import jax
+    import numpy as np
+
+    from ftdo_jax.config import arm_from_spec
+    from ftdo_jax.gains import Gains, gains_from_dict, gains_to_dict, validate_gains
+    from ftdo_jax.scenarios import ScenarioConfig, draw_scenarios
+    from ftdo_jax.simulate import max_stable_dt
+    from tune.baselines import run_cma, run_random
+    from tune.objective import ObjectiveConfig, is_feasible
+    from tune.optimise import (
+        HeldOut,
+        NonFiniteGradient,
+        OptimiserConfig,
+        breakdown_to_dict,
+        run_gradient,
+    )
+    from tune.params import decode, encode, make_parametrisation
+
+    cfg = _settings(args)
+    t = cfg["tune"]
+    obj_cfg = ObjectiveConfig.from_dict(cfg["objective"])
+    scen_cfg = ScenarioConfig.from_dict(cfg["scenarios"])
+    opt_cfg = OptimiserConfig(
+        steps=t["steps"], learning_rate=_num(t["learning_rate"], "tune.learning_rate"),
+        schedule=t["schedule"], warmup_steps=t["warmup_steps"],
+        final_lr_fraction=t["final_lr_fraction"], clip_norm=t["clip_norm"])
+    param = make_parametrisation(bool(t["tune_exponents"]), t["alpha1_range"], t["beta1_range"])
+    nominal = arm_from_spec("two_link", cfg.get("arm"))
+    base = validate_gains(gains_from_dict(cfg["gains"]) if "gains" in cfg else Gains(),
+                          nominal.n_joints)
+    theta0 = encode(base, param)
+    B, H = _int(t["train_size"], "tune.train_size"), _int(t["heldout_size"], "tune.heldout_size")
+    budget, seed = t["budget"], _int(t["seed"], "tune.seed", lo=0)
+    fresh = bool(t["fresh_batches"])
+    eval_every = _int(t["eval_every_rollouts"], "tune.eval_every_rollouts")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    dtype = np.float64 if args.dtype == "float64" else np.float32
+
+    key = jax.random.PRNGKey(seed)
+    train_key, held_key = jax.random.fold_in(key, 0), jax.random.fold_in(key, 1)
+    fixed_train = draw_scenarios(train_key, B, scen_cfg, nominal, dtype=dtype)
+    heldout_set = draw_scenarios(held_key, H, scen_cfg, nominal, dtype=dtype)
+
+    def batch_fn(i):
+        if not fresh or i == 0:
+            return fixed_train
+        return draw_scenarios(train_key, B, scen_cfg, nominal, start=i * B, dtype=dtype)
+
+    common = dict(model=nominal, reference=None)
+    heldout = HeldOut(heldout_set, base, param, obj_cfg, **common)
+    show = not args.no_progress
+    t_total = time.perf_counter()
+
+    def describe(name, theta, rollouts, wall, train_b):
+        if theta is None:
+            return {"tuner": name, "feasible": False, "rollouts": rollouts, "wall_s": wall,
+                    "note": "no feasible candidate found"}
+        gains = decode(theta, base, param)
+        held_b = heldout(theta, (name, "final"))
+        return {
+            "tuner": name, "rollouts": rollouts, "wall_s": wall,
+            "train": breakdown_to_dict(train_b), "heldout": breakdown_to_dict(held_b),
+            "feasible_train": is_feasible(train_b, obj_cfg),
+            "feasible_heldout": is_feasible(held_b, obj_cfg),
+            "max_stable_dt": max_stable_dt(gains, obj_cfg.eps),
+            "gains": gains_to_dict(gains),
+        }
+
+    # the paper's (starting) gains
+    from tune.optimise import evaluate_theta
+
+    paper_train = evaluate_theta(theta0, fixed_train, heldout._args[0], nominal, None,
+                                 param=param, cfg=obj_cfg)
+    results = {"paper": describe("paper", theta0, 0, 0.0, paper_train)}
+    curves = {}
+    histories = {}
+
+    # gradient tuner
+    bar = _tqdm(show, total=opt_cfg.steps, desc="gradient")
+
+    def grad_progress(step, value, gnorm):
+        bar.set_postfix(cost=f"{value:.5g}", grad=f"{gnorm:.3g}")
+        bar.update(1)
+
+    t0 = time.perf_counter()
+    try:
+        res = run_gradient(theta0, base, param, obj_cfg, opt_cfg, batch_fn, heldout=heldout,
+                           eval_every=max(1, eval_every // B), progress=grad_progress,
+                           batch_size=B, **common)
+    except NonFiniteGradient as exc:
+        bar.close()
+        _write_json(out / "history.json", {"gradient": exc.history})
+        print(f"ftdo: {exc}", file=sys.stderr)
+        return 1
+    bar.close()
+    histories["gradient"] = res.history
+    curves["gradient"] = [(0, results["paper"]["heldout"]["cost"])] + res.curve
+    results["gradient"] = describe("gradient", res.theta, res.rollouts, res.wall_s, res.train)
+
+    for name in t["baselines"]:
+        bar = _tqdm(show, total=budget, desc=name)
+
+        def base_progress(i, value, rollouts, bar=bar):
+            bar.set_postfix(best=f"{value:.5g}")
+            bar.update(rollouts - bar.n)
+
+        kw = dict(heldout=heldout, progress=base_progress, seed=seed, **common)
+        if name == "cma":
+            r = run_cma(theta0, base, param, obj_cfg, batch_fn, budget, B,
+                        sigma0=_num(t["cma_sigma0"], "tune.cma_sigma0"),
+                        popsize=_int(t["cma_popsize"], "tune.cma_popsize", lo=2), **kw)
+        else:
+            r = run_random(theta0, base, param, obj_cfg, batch_fn, budget, B,
+                           spread=_num(t["random_spread"], "tune.random_spread"),
+                           round_size=_int(t["random_round"], "tune.random_round"), **kw)
+        bar.close()
+        histories[name] = r.history
+        curves[name] = [(0, results["paper"]["heldout"]["cost"])] + r.curve
+        results[name] = describe(name, r.theta, r.rollouts, r.wall_s, r.train)
+
+    for name, r in results.items():
+        if name != "paper" and "gains" in r:
+            _write_json(out / f"gains_{name}.json", {"tuner": name, "gains": r["gains"]})
+    if "gains" in results["gradient"]:
+        _write_json(out / "gains.json", {"tuner": "gradient", "gains": results["gradient"]["gains"]})
+    settings = {"tune": {k: (list(v) if isinstance(v, tuple) else v) for k, v in t.items()},
+                "objective": dict(cfg["objective"]), "scenarios": scen_cfg.to_dict(),
+                "dtype": args.dtype, "devices": [str(d) for d in jax.devices()]}
+    _write_json(out / "history.json", histories)
+    _write_json(out / "result.json", {"settings": settings, "results": results,
+                                      "curves": curves,
+                                      "wall_total_s": time.perf_counter() - t_total})
+    plot_curves(curves, out / "tuning.png", results)
+    _print_table(results)
+    print(f"wrote {out}/gains.json, result.json, history.json, tuning.png "
+          f"({time.perf_counter() - t_total:.0f} s)")
+    return 0
+
+
+def _write_json(path, obj) -> None:
+    Path(path).write_text(json.dumps(obj, indent=2, default=float) + "\n")
+
+
+def _print_table(results: dict) -> None:
+    print(f"{'tuner':<10}{'train cost':>12}{'held-out':>12}{'peak tau':>10}{'T5':>8}"
+          f"{'rollouts':>10}{'wall s':>9}")
+    for name, r in results.items():
+        if "heldout" not in r:
+            print(f"{name:<10} {r.get('note', '')}")
+            continue
+        print(f"{name:<10}{r['train']['cost']:>12.5g}{r['heldout']['cost']:>12.5g}"
+              f"{r['heldout']['peak']:>10.4g}{r['heldout']['T5']:>8.4g}"
+              f"{r['rollouts']:>10d}{r['wall_s']:>9.1f}")
+
+
+def plot_curves(curves: dict, path, results: dict | None = None) -> str:
+    """Held-out cost of each tuner's incumbent against training rollouts used."""
+    from ftdo_jax.plotting import _plt
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for name, pts in curves.items():
+        if not pts:
+            continue
+        x, y = zip(*pts)
+        ax.step(x, y, where="post", marker="o", ms=3, label=name)
+    if results and "heldout" in results.get("paper", {}):
+        ax.axhline(results["paper"]["heldout"]["cost"], color="k", ls="--", lw=1,
+                   label="paper's gains")
+    ax.set_xlabel("training rollouts used")
+    ax.set_ylabel("held-out cost (mean per scenario)")
+    ax.set_title("gain tuning at equal rollout budget")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return str(path)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    from ftdo_jax.cli import main
+
+    sys.exit(main(["tune", *sys.argv[1:]]))

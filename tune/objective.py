@@ -1,0 +1,334 @@
+"""The tuning objective: a batch of closed-loop rollouts reduced online.
+
+For gains g and a batch of scenarios s_1 … s_B (initial state, true plant,
+force; :mod:`ftdo_jax.scenarios`), the cost is
+
+    J(g) = (1/B) Σ_b [ ∫‖e1‖² dt + λ_τ ∫‖τ‖² dt + λ_c · chattering ]_b
+
+with the integrals and the chattering exactly as :func:`ftdo_jax.trajectory_metrics`
+defines them (rectangle rule over samples 0 … N−1; chattering Σ_k Σ_j
+|τ_{k+1} − τ_k| / t_final over samples 0 … N). The training objective adds
+smooth penalties for the user's constraints,
+
+    P(g) = μ · [ h(T5(g)/T_target − 1) + (1/B) Σ_b h(τ̂_peak,b/τ_max − 1)
+                 + h(ρ(g)·dt / (c·2.785) − 1) ],    h(x) = softplus(κ x)/κ,
+
+where T5 is the closed-form bound (eq. 37 + eq. 29, differentiable),
+τ̂_peak = T·logsumexp(|τ|/T) ≥ max |τ| is a smooth peak torque, and ρ(g) the
+fastest linear rate of the loop (:func:`ftdo_jax.simulate.fastest_rate`), so
+that ρ·dt ≤ c·2.785 keeps RK4 inside its real stability interval with margin
+c < 1.
+
+Every quantity is accumulated in the ``lax.scan`` carry: memory is O(B), not
+O(B·N). For reverse-mode gradients the scan runs in chunks of K steps, each
+wrapped in ``jax.checkpoint``, so the residuals kept are one carry per chunk
+plus one chunk's worth of steps: O(N/K + K), ~ √N for K ~ √N.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from ftdo_jax._pytree import as_arrays
+from ftdo_jax.arm import TwoLinkArm
+from ftdo_jax.bounds import fixed_time_bounds
+from ftdo_jax.closed_loop import LoopArgs, LoopState, make_vector_field
+from ftdo_jax.controllers import get_controller
+from ftdo_jax.errors import ConfigError
+from ftdo_jax.integrate import rk4_step
+from ftdo_jax.powers import DEFAULT_EPS
+from ftdo_jax.reference import SinusoidReference
+from ftdo_jax.scenarios import wrap_for_scenario
+from ftdo_jax.simulate import RK4_REAL_STABILITY
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectiveConfig:
+    """Static settings of the objective (hashable, so jitted functions key on it).
+
+    Attributes:
+      t_final: horizon of every rollout [s].
+      dt: RK4 step [s].
+      eps: signed-power regularisation; must be > 0 for sound gradients
+        (NOTES.md, "The singularity of α̇_v").
+      lambda_tau: weight λ_τ of ∫‖τ‖² dt [1/(N² m² s) · rad² s].
+      lambda_chattering: weight λ_c of the chattering [rad² s / (N m/s)].
+      T_target: the constraint T5(g) ≤ T_target [s].
+      tau_max: the constraint max_t,j |τ_j| ≤ τ_max on every scenario [N m].
+      stability_margin: c, the constraint ρ(g)·dt ≤ c·2.785.
+      penalty_weight: μ.
+      penalty_sharpness: κ of the softplus hinge (relative violation units).
+      peak_temperature: T of the smooth peak [N m].
+      checkpoint_chunk: K steps per ``jax.checkpoint`` chunk; 0 = no
+        checkpointing (plain scan); "auto" = the divisor of N nearest √N.
+      controller: the controller's registered name.
+    """
+
+    t_final: float = 5.0
+    dt: float = 1e-3
+    eps: float = DEFAULT_EPS
+    lambda_tau: float = 1e-4
+    lambda_chattering: float = 1e-4
+    T_target: float = 2.0
+    tau_max: float = 150.0
+    stability_margin: float = 0.9
+    penalty_weight: float = 1.0
+    penalty_sharpness: float = 100.0
+    peak_temperature: float = 0.25
+    checkpoint_chunk: Any = "auto"
+    controller: str = "bfttc_ftdo"
+
+    def __post_init__(self):
+        for name in ("t_final", "dt", "T_target", "tau_max", "penalty_sharpness",
+                     "peak_temperature"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                    or v <= 0:
+                raise ConfigError(f"objective.{name}", v, "must be a finite number > 0")
+        for name in ("lambda_tau", "lambda_chattering", "penalty_weight"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                    or v < 0:
+                raise ConfigError(f"objective.{name}", v, "must be a finite number >= 0")
+        if not (isinstance(self.eps, (int, float)) and self.eps > 0 and math.isfinite(self.eps)):
+            raise ConfigError("objective.eps", self.eps, "must be > 0: gradients through exact "
+                              "signed powers are unsound (NOTES.md); e.g. 1e-4")
+        c = self.stability_margin
+        if isinstance(c, bool) or not isinstance(c, (int, float)) or not 0 < c <= 1:
+            raise ConfigError("objective.stability_margin", c, "must lie in (0, 1]")
+        get_controller(self.controller)
+        n = self.n_steps
+        if n < 1:
+            raise ConfigError("objective.t_final", self.t_final, f"must be >= one step ({self.dt})")
+        k = self.checkpoint_chunk
+        if k != "auto" and (isinstance(k, bool) or not isinstance(k, int) or k < 0 or
+                            (k > 0 and n % k)):
+            raise ConfigError("objective.checkpoint_chunk", k,
+                              f'must be "auto", 0 (off) or a positive divisor of the {n} steps')
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.t_final / self.dt))
+
+    @property
+    def chunk(self) -> int:
+        """Steps per checkpointed chunk (0: none)."""
+        if self.checkpoint_chunk != "auto":
+            return int(self.checkpoint_chunk)
+        return divisor_near_sqrt(self.n_steps)
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "ObjectiveConfig":
+        d = dict(d or {})
+        fields = {f.name for f in dataclasses.fields(cls)}
+        for k, v in d.items():
+            if k not in fields:
+                raise ConfigError(f"objective.{k}", v,
+                                  f"unknown key; allowed: {', '.join(sorted(fields))}")
+        return cls(**d)
+
+
+def divisor_near_sqrt(n: int) -> int:
+    """The divisor of ``n`` closest to √n (ties: the smaller)."""
+    r = math.sqrt(n)
+    divs = [d for d in range(1, n + 1) if n % d == 0]
+    return min(divs, key=lambda d: (abs(d - r), d))
+
+
+class RolloutTerms(NamedTuple):
+    """Running integrals of one rollout (each a scalar; batched: shape (B,)).
+
+    Attributes:
+      ise: ∫‖e1‖² dt [rad² s].
+      tau2: ∫‖τ‖² dt [N² m² s].
+      chattering: Σ|Δτ| / t_final [N m/s].
+      peak: max |τ| [N m].
+      soft_peak: T·logsumexp(|τ|/T) ≥ peak [N m].
+    """
+
+    ise: Any
+    tau2: Any
+    chattering: Any
+    peak: Any
+    soft_peak: Any
+
+
+class _Acc(NamedTuple):
+    ise: Any
+    tau2: Any
+    abs_dtau: Any
+    peak: Any
+    lse: Any
+    tau_prev: Any
+
+
+def _accumulate(acc: _Acc, e1, tau, dt, temp, weight=1.0) -> _Acc:
+    """Add the sample (e1, τ) at one instant; ``weight`` = 1 for samples 0 … N−1
+    (the rectangle rule), 0 for the last sample N (peak and chattering only)."""
+    a = jnp.abs(tau)
+    return _Acc(
+        ise=acc.ise + weight * dt * jnp.sum(e1**2),
+        tau2=acc.tau2 + weight * dt * jnp.sum(tau**2),
+        abs_dtau=acc.abs_dtau + jnp.sum(jnp.abs(tau - acc.tau_prev)),
+        peak=jnp.maximum(acc.peak, jnp.max(a)),
+        lse=jnp.logaddexp(acc.lse, jax.nn.logsumexp(a / temp)),
+        tau_prev=tau,
+    )
+
+
+def _scan_steps(step, carry, n_steps: int, chunk: int):
+    """Run ``step(carry, k) -> (carry, None)`` for k = 0 … n_steps−1, in
+    ``jax.checkpoint``-ed chunks of ``chunk`` steps (0: one plain scan)."""
+    ks = jnp.arange(n_steps)
+    if chunk <= 0 or chunk >= n_steps:
+        carry, _ = lax.scan(step, carry, ks)
+        return carry
+
+    @jax.checkpoint
+    def run_chunk(c, kk):
+        c, _ = lax.scan(step, c, kk)
+        return c, None
+
+    carry, _ = lax.scan(run_chunk, carry, ks.reshape(n_steps // chunk, chunk))
+    return carry
+
+
+def rollout_terms(gains, scenario, cfg: ObjectiveConfig, model=None, reference=None
+                  ) -> RolloutTerms:
+    """The running integrals of one (unbatched) scenario, O(1) memory.
+
+    Args:
+      gains: the controller's gains (traced leaves allowed).
+      scenario: one :class:`ftdo_jax.scenarios.Scenario` (no batch axis).
+      cfg: the objective's settings.
+      model: the controller's nominal arm (default ``TwoLinkArm()``).
+      reference: q_d(t) (default [sin t, cos t]).
+    """
+    dtype = scenario.q0.dtype
+    model = as_arrays(TwoLinkArm() if model is None else model, dtype)
+    reference = as_arrays(SinusoidReference() if reference is None else reference, dtype)
+    ctrl, wgains = wrap_for_scenario(get_controller(cfg.controller), gains, scenario, cfg.dt)
+    f = make_vector_field(ctrl, float(cfg.eps))
+    args = LoopArgs(scenario.plant, model, wgains, reference, scenario.disturbance)
+    y0 = LoopState(scenario.q0, scenario.dq0, ctrl.init(wgains, scenario.q0, scenario.dq0))
+    dt, temp = float(cfg.dt), float(cfg.peak_temperature)
+
+    _, out0 = f(jnp.zeros((), dtype), y0, args)
+    zero = jnp.zeros((), dtype)
+    acc0 = _Acc(zero, zero, zero, zero, jnp.asarray(-jnp.inf, dtype), out0.tau)
+
+    def step(carry, k):
+        y, acc = carry
+        t = k.astype(dtype) * dt
+        y_next, out = rk4_step(f, t, y, dt, args)
+        acc = _accumulate(acc, y.q - out.q_ref, out.tau, dt, temp)
+        return (y_next, acc), None
+
+    y_fin, acc = _scan_steps(step, (y0, acc0), cfg.n_steps, cfg.chunk)
+    t_fin = jnp.asarray(cfg.n_steps * dt, dtype)
+    _, out_fin = f(t_fin, y_fin, args)
+    acc = _accumulate(acc, y_fin.q - out_fin.q_ref, out_fin.tau, dt, temp, weight=0.0)
+    return RolloutTerms(acc.ise, acc.tau2, acc.abs_dtau / t_fin, acc.peak, temp * acc.lse)
+
+
+def batch_terms(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=None
+                ) -> RolloutTerms:
+    """:func:`rollout_terms` vmapped over the leading axis of ``scenarios``."""
+    return jax.vmap(lambda s: rollout_terms(gains, s, cfg, model, reference))(scenarios)
+
+
+def per_scenario_cost(terms: RolloutTerms, cfg: ObjectiveConfig):
+    """∫‖e1‖² + λ_τ ∫‖τ‖² + λ_c · chattering, per scenario."""
+    return terms.ise + cfg.lambda_tau * terms.tau2 + cfg.lambda_chattering * terms.chattering
+
+
+def hinge(x, sharpness):
+    """Smooth hinge softplus(κ x)/κ ≥ max(x, 0)."""
+    return jax.nn.softplus(sharpness * x) / sharpness
+
+
+def loop_rates(gains, eps: float):
+    """The linear rates near zero error whose max is ``fastest_rate`` (differentiable).
+
+    Observer, per joint: κ1 + κ4 + κ2·s(α1) + κ3·s(β1); control loops:
+    k0 (resp. k1) + α·s(2 − m/n) + β·s(m/n); s(p) = (2 − p)·eps^(p − 1) is the
+    regularised signed power's slope at 0. Returns a 1-D array.
+    """
+    mn = gains.m / gains.n
+    slope = lambda p: (2.0 - p) * eps ** (p - 1.0)  # noqa: E731
+    obs = (jnp.asarray(gains.kappa1) + jnp.asarray(gains.kappa4)
+           + jnp.asarray(gains.kappa2) * slope(jnp.max(jnp.asarray(gains.alpha1)))
+           + jnp.asarray(gains.kappa3) * slope(jnp.min(jnp.asarray(gains.beta1))))
+    pw = jnp.max(jnp.asarray(gains.alpha)) * slope(2.0 - mn) + jnp.max(
+        jnp.asarray(gains.beta)) * slope(mn)
+    ctl = jnp.stack([jnp.max(jnp.asarray(gains.k0)), jnp.max(jnp.asarray(gains.k1))]) + pw
+    return jnp.concatenate([jnp.ravel(obs), ctl])
+
+
+class Breakdown(NamedTuple):
+    """Objective and its parts (scalars, means over the batch unless stated).
+
+    Attributes:
+      objective: cost + penalty (what the tuners minimise on training).
+      cost: mean of the per-scenario cost (what the held-out set scores).
+      penalty: the constraint penalty.
+      ise, tau2, chattering: means of the terms.
+      peak: max over the batch of the peak torque [N m].
+      T5: the fixed-time bound [s].
+      rate_dt: ρ(g)·dt / 2.785 (RK4 stable below 1).
+      n_bad: number of scenarios with a non-finite cost.
+    """
+
+    objective: Any
+    cost: Any
+    penalty: Any
+    ise: Any
+    tau2: Any
+    chattering: Any
+    peak: Any
+    T5: Any
+    rate_dt: Any
+    n_bad: Any
+
+
+def constraint_values(gains, cfg: ObjectiveConfig):
+    """(T5, ρ·dt/2.785) of ``gains``."""
+    t5 = jnp.max(jnp.asarray(fixed_time_bounds(gains).T5))
+    rate = jnp.max(loop_rates(gains, float(cfg.eps))) * cfg.dt / RK4_REAL_STABILITY
+    return t5, rate
+
+
+def breakdown(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=None) -> Breakdown:
+    """The objective on a batch of scenarios, with its parts."""
+    terms = batch_terms(gains, scenarios, cfg, model, reference)
+    per = per_scenario_cost(terms, cfg)
+    t5, rate = constraint_values(gains, cfg)
+    k = cfg.penalty_sharpness
+    pen = cfg.penalty_weight * (
+        hinge(t5 / cfg.T_target - 1.0, k)
+        + jnp.mean(hinge(terms.soft_peak / cfg.tau_max - 1.0, k))
+        + hinge(rate / cfg.stability_margin - 1.0, k)
+    )
+    cost = jnp.mean(per)
+    return Breakdown(cost + pen, cost, pen, jnp.mean(terms.ise), jnp.mean(terms.tau2),
+                     jnp.mean(terms.chattering), jnp.max(terms.peak), t5, rate,
+                     jnp.sum(~jnp.isfinite(per)))
+
+
+def objective(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=None):
+    """The training objective J + P, a scalar (differentiable in ``gains``)."""
+    return breakdown(gains, scenarios, cfg, model, reference).objective
+
+
+def is_feasible(b: Breakdown, cfg: ObjectiveConfig) -> bool:
+    """Hard constraints on concrete values: T5 ≤ T_target, every peak ≤ τ_max,
+    RK4 stable with margin, and every rollout finite."""
+    return bool(float(b.T5) <= cfg.T_target and float(b.peak) <= cfg.tau_max
+                and float(b.rate_dt) <= cfg.stability_margin and int(b.n_bad) == 0
+                and math.isfinite(float(b.cost)))
