@@ -158,8 +158,14 @@ def _(arm: PlanarArm, q):
 
 @mass_matrix.register
 def _(arm: PlanarArm, q):
-    """M(q) = ∂²T/∂q̇², shape (n, n) (T is quadratic in q̇, so at q̇ = 0)."""
-    return jax.hessian(lambda v: link_kinetic_energy(arm, q, v))(jnp.zeros_like(q))
+    """M(q) = ∂²T/∂q̇², shape (n, n) (T is quadratic in q̇, so at q̇ = 0).
+
+    The Hessian is taken forward-over-forward (``jacfwd∘jacfwd``): for a
+    quadratic form of a few variables it is as exact as ``jax.hessian`` and
+    compiles to a smaller program.
+    """
+    T = lambda v: link_kinetic_energy(arm, q, v)  # noqa: E731
+    return jax.jacfwd(jax.jacfwd(T))(jnp.zeros_like(q))
 
 
 @coriolis_matrix.register

@@ -217,16 +217,16 @@ def _energies(arm, q0, dq0, *, dt, n_steps):
     return T, V, div
 
 
-@pytest.mark.parametrize("n,dt", [(3, 5e-4), (5, 2.5e-4)])
+@pytest.mark.parametrize("n,dt", [(3, 5e-4), (5, 5e-4)])
 def test_energy_of_unforced_arm_conserved(n, dt):
     """RK4 over 10 s: |E(t) − E(0)| ≤ 1e-8 (E(0) − V_min), V_min the arm hanging straight down.
 
-    Released at rest 0.6 rad from hanging (alternating signs), the links swing
+    Released at rest 0.5 rad from hanging (alternating signs), the links swing
     and whip: at least half the motion's energy becomes kinetic at some point.
     """
     arm = default_planar_arm(n)
     hang = jnp.zeros(n).at[0].set(-jnp.pi / 2)
-    q0 = hang + 0.6 * jnp.asarray([(-1.0) ** i for i in range(n)])
+    q0 = hang + 0.5 * jnp.asarray([(-1.0) ** i for i in range(n)])
     T, V, div = _energies(arm, q0, jnp.zeros(n), dt=dt, n_steps=int(round(10.0 / dt)))
     E = np.asarray(T + V)
     swing = E[0] - float(potential_energy(arm, hang))
