@@ -49,7 +49,7 @@ TAPERED5 = PlanarArm(
     mass=(2.0, 1.5, 1.0, 0.7, 0.5), length=(0.35, 0.3, 0.25, 0.2, 0.15),
     com=(0.15, 0.16, 0.1, 0.12, 0.06),
     inertia=tuple(m * l * l / 12 for m, l in zip((2.0, 1.5, 1.0, 0.7, 0.5),
-                                                 (0.35, 0.3, 0.25, 0.2, 0.15))),
+                                                 (0.35, 0.3, 0.25, 0.2, 0.15), strict=True)),
     g=9.81,
 )
 ARMS = {"wrist3": default_planar_arm(3), "wrist5": default_planar_arm(5), "tapered5": TAPERED5}
