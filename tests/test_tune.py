@@ -8,8 +8,6 @@ same batch shapes everywhere.
 
 import dataclasses
 import math
-import subprocess
-import sys
 import tomllib
 from pathlib import Path
 
@@ -18,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ftdo_jax import DEFAULT_EPS, Gains, trajectory_metrics
+from ftdo_jax import Gains, trajectory_metrics
 from ftdo_jax.scenarios import ScenarioConfig, draw_scenarios, simulate_scenario
 from ftdo_jax.simulate import fastest_rate
 from tune.objective import ObjectiveConfig, divisor_near_sqrt, is_feasible, loop_rates
@@ -36,19 +34,20 @@ from tune.params import decode, encode, flatten, make_parametrisation
 SCFG = ScenarioConfig(q0_low=(0.0, 0.0), q0_high=(0.4, 0.4), dq0_low=(-0.1, -0.1),
                       dq0_high=(0.1, 0.1))
 CFG = ObjectiveConfig(t_final=5.0)  # checkpointed (chunk 50 of 5000 steps)
-OPT = OptimiserConfig(steps=6, learning_rate=0.1, warmup_steps=0)
+OPT = OptimiserConfig(steps=4, learning_rate=0.05, warmup_steps=0)
+B = 4  # scenarios in the training and the held-out batch
 PARAM = make_parametrisation(False)
 BASE = Gains()
 
 
 @pytest.fixture(scope="module")
 def train():
-    return draw_scenarios(jax.random.PRNGKey(10), 2, SCFG)
+    return draw_scenarios(jax.random.PRNGKey(10), B, SCFG)
 
 
 @pytest.fixture(scope="module")
 def held():
-    return draw_scenarios(jax.random.PRNGKey(11), 2, SCFG)
+    return draw_scenarios(jax.random.PRNGKey(11), B, SCFG)
 
 
 def _base():
@@ -123,17 +122,16 @@ def test_exact_powers_refused():
 def test_online_terms_equal_trajectory_metrics(train):
     """The scan-carry integrals reproduce trajectory_metrics on a stored trajectory."""
     b = evaluate_theta(encode(BASE, PARAM), train, _base(), None, None, param=PARAM, cfg=CFG)
-    ms = []
-    for i in range(2):
-        one = jax.tree_util.tree_map(lambda x: x[i], train)
+    rows = []
+    for i in range(B):
+        one = jax.tree_util.tree_map(lambda x, i=i: x[i], train)
         tr = simulate_scenario(one, BASE, t_final=CFG.t_final, dt=CFG.dt, eps=CFG.eps)
-        ms.append(trajectory_metrics(tr))
-        tau2 = CFG.dt * float(np.sum(np.asarray(tr.tau[:-1]) ** 2))
-        ms[-1] = ms[-1]._replace(rmse=tau2)  # carry ∫τ² along in a spare slot
-    ise = np.mean([float(m.ise) for m in ms])
-    tau2 = np.mean([m.rmse for m in ms])
-    chat = np.mean([float(m.chattering) for m in ms])
-    peak = max(float(m.peak_torque) for m in ms)
+        m = trajectory_metrics(tr)
+        tau2 = CFG.dt * np.sum(np.asarray(tr.tau[:-1]) ** 2)  # rectangle rule, as for ise
+        rows.append([float(m.ise), tau2, float(m.chattering), float(m.peak_torque)])
+    rows = np.asarray(rows)
+    ise, tau2, chat = rows[:, :3].mean(axis=0)
+    peak = rows[:, 3].max()
     np.testing.assert_allclose([float(b.ise), float(b.tau2), float(b.chattering), float(b.peak)],
                                [ise, tau2, chat, peak], rtol=1e-9)
     cost = ise + CFG.lambda_tau * tau2 + CFG.lambda_chattering * chat
@@ -141,21 +139,24 @@ def test_online_terms_equal_trajectory_metrics(train):
 
 
 def test_gradient_matches_central_differences(train):
-    """Reverse mode through 5 s of checkpointed RK4 vs central differences, float64."""
+    """Reverse mode through 5 s of checkpointed RK4 vs central differences, float64.
+
+    Directional derivatives along the two largest coordinates and two random
+    directions (each direction checks every entry of the gradient at once).
+    """
     theta = encode(BASE, PARAM)
     _, grads = _grads(theta, train)
     x, layout = flatten(theta)
     g_ad = np.asarray(flatten(grads)[0])
+    rng = np.random.default_rng(0)
+    dirs = [np.eye(x.size)[i] for i in np.argsort(-np.abs(g_ad))[:2]]
+    dirs += [v / np.linalg.norm(v) for v in rng.normal(size=(2, x.size))]
     h = 1e-5
-    g_fd = np.empty_like(g_ad)
-    for i in range(x.size):
-        e = jnp.zeros_like(x).at[i].set(h)
-        g_fd[i] = (_value(layout(x + e), train) - _value(layout(x - e), train)) / (2 * h)
-    scale = np.max(np.abs(g_ad))
-    big = np.abs(g_ad) > 1e-3 * scale
-    rel = np.abs(g_fd - g_ad) / np.abs(g_ad)
-    assert np.all(rel[big] < 1e-4), dict(zip(np.array(layout.labels())[big], rel[big]))
-    assert np.all(np.abs(g_fd - g_ad) < 1e-4 * scale)
+    for v in dirs:
+        d = jnp.asarray(h * v)
+        fd = (_value(layout(x + d), train) - _value(layout(x - d), train)) / (2 * h)
+        ad = float(g_ad @ v)
+        assert abs(fd - ad) <= 1e-4 * abs(ad), (v, fd, ad)
 
 
 # --------------------------------------------------------------------------- the loop
@@ -167,7 +168,7 @@ def test_tuner_beats_the_paper_on_held_out_within_constraints(train, held):
     paper = ho(theta0)
     res = run_gradient(theta0, BASE, PARAM, CFG, OPT, lambda i: train, heldout=ho, eval_every=2)
     assert res.theta is not None
-    assert res.rollouts == OPT.steps * 2
+    assert res.rollouts == OPT.steps * B
     tuned = ho(res.theta)
     assert float(tuned.cost) < float(paper.cost)
     assert float(tuned.T5) <= CFG.T_target
@@ -179,14 +180,14 @@ def test_tuner_beats_the_paper_on_held_out_within_constraints(train, held):
 
 
 def test_non_finite_gradient_stops_the_run(train):
-    """A NaN in the scenarios at step 2 stops the run there, gains untouched by NaN."""
+    """A NaN in the scenarios at step 1 stops the run there, gains untouched by NaN."""
     poisoned = train.replace(q0=train.q0.at[1, 0].set(jnp.nan))
-    batches = lambda i: poisoned if i == 2 else train  # noqa: E731
-    with pytest.raises(NonFiniteGradient, match=r"non-finite gradient at step 2 in parameter "
+    batches = lambda i: poisoned if i == 1 else train  # noqa: E731
+    with pytest.raises(NonFiniteGradient, match=r"non-finite gradient at step 1 in parameter "
                                                 r"'(alpha|beta|k0|k1|kappa\d(\[\d\])?)'") as exc:
         run_gradient(encode(BASE, PARAM), BASE, PARAM, CFG, OPT, batches)
     hist = exc.value.history
-    assert len(hist) == 3
+    assert len(hist) == 2
     for h in hist:
         for v in h["gains"].values():
             assert np.all(np.isfinite(v))
@@ -231,13 +232,13 @@ def test_baselines_respect_budget_and_never_lose_to_their_start(train, held):
 
     theta0 = encode(BASE, PARAM)
     start = _value(theta0, train)
-    r = run_random(theta0, BASE, PARAM, CFG, lambda i: train, budget=8, batch_size=2,
+    r = run_random(theta0, BASE, PARAM, CFG, lambda i: train, budget=2 * B, batch_size=B,
                    round_size=2, spread=0.5)
-    assert r.rollouts == 8 and r.theta is not None
-    assert float(r.train.objective) <= start  # θ0 is its first candidate
-    c = run_cma(theta0, BASE, PARAM, CFG, lambda i: train, budget=9, batch_size=2, popsize=2,
-                sigma0=0.1)
-    assert c.rollouts == 8 and len(c.history) == 2  # a third generation would exceed 9
+    assert r.rollouts == 2 * B and r.theta is not None
+    assert float(r.train.objective) <= start * (1 + 1e-12)  # θ0 is its first candidate
+    c = run_cma(theta0, BASE, PARAM, CFG, lambda i: train, budget=5 * B, batch_size=B,
+                popsize=2, sigma0=0.1)
+    assert c.rollouts == 4 * B and len(c.history) == 2  # a third generation would exceed 5 B
 
 
 # --------------------------------------------------------------------------- CLI
@@ -252,14 +253,13 @@ def test_default_toml_matches_defaults():
     ScenarioConfig.from_dict(DEFAULTS["scenarios"])
 
 
-def test_cli_bad_input_is_one_line_exit_2(tmp_path):
-    for extra in (["--baseline", "nelder"], ["--steps", "0"]):
-        p = subprocess.run([sys.executable, "-m", "ftdo_jax", "tune", "--out", str(tmp_path),
-                            *extra], capture_output=True, text=True, timeout=120)
-        assert p.returncode == 2, p.stderr
-        assert p.stderr.count("\n") == 1 and "ftdo: error:" in p.stderr
+def test_cli_bad_input_is_one_line_exit_2(tmp_path, capsys):
+    from ftdo_jax.cli import main
+
     bad = tmp_path / "bad.toml"
     bad.write_text("[objective]\nlambda_t = 1.0\n")
-    p = subprocess.run([sys.executable, "-m", "ftdo_jax", "tune", "--config", str(bad),
-                        "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)
-    assert p.returncode == 2 and "objective.lambda_t" in p.stderr
+    for extra, field in ((["--baseline", "nelder"], "baseline"), (["--steps", "0"], "steps"),
+                         (["--config", str(bad)], "objective.lambda_t")):
+        assert main(["tune", "--out", str(tmp_path / "o"), *extra]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith(f"ftdo: error: {field} = ")

@@ -20,7 +20,7 @@ from ftdo_jax.errors import ConfigError
 #: The default configuration (``tune/default.toml`` is the same, as a file to copy).
 DEFAULTS: dict = {
     "tune": {
-        "steps": 50,
+        "steps": 40,
         "train_size": 8,
         "heldout_size": 32,
         "fresh_batches": False,
@@ -34,14 +34,14 @@ DEFAULTS: dict = {
         "warmup_steps": 5,
         "final_lr_fraction": 0.1,
         "clip_norm": 1.0,
-        "eval_every_rollouts": 40,
+        "eval_every_rollouts": 80,
         "cma_sigma0": 0.3,
-        "cma_popsize": 10,
+        "cma_popsize": 8,
         "random_spread": 1.0,
         "random_round": 10,
     },
     "objective": {
-        "t_final": 5.0,
+        "t_final": 3.0,
         "dt": 1e-3,
         "eps": 1e-4,
         "lambda_tau": 1e-4,
@@ -123,7 +123,7 @@ def register(sub, common) -> None:
     p.add_argument("--config", metavar="FILE.toml", help="settings ([tune], [objective], "
                    "[scenarios], [gains] = starting gains, [arm] = nominal arm); "
                    "default: tune/default.toml")
-    p.add_argument("--steps", type=int, help="gradient steps (default 50; or --budget / batch)")
+    p.add_argument("--steps", type=int, help="gradient steps (default 40; or --budget / batch)")
     p.add_argument("--budget", type=int, metavar="ROLLOUTS",
                    help="training rollouts per tuner (default steps x train_size)")
     p.add_argument("--baseline", metavar="LIST", help="comma list of baselines: cma,random "
@@ -249,7 +249,6 @@ def run(args) -> int:
         bar.set_postfix(cost=f"{value:.5g}", grad=f"{gnorm:.3g}")
         bar.update(1)
 
-    t0 = time.perf_counter()
     try:
         res = run_gradient(theta0, base, param, obj_cfg, opt_cfg, batch_fn, heldout=heldout,
                            eval_every=max(1, eval_every // B), progress=grad_progress,
@@ -329,7 +328,7 @@ def plot_curves(curves: dict, path, results: dict | None = None) -> str:
     for name, pts in curves.items():
         if not pts:
             continue
-        x, y = zip(*pts)
+        x, y = zip(*pts, strict=True)
         ax.step(x, y, where="post", marker="o", ms=3, label=name)
     if results and "heldout" in results.get("paper", {}):
         ax.axhline(results["paper"]["heldout"]["cost"], color="k", ls="--", lw=1,

@@ -119,7 +119,7 @@ class Layout(NamedTuple):
     def __call__(self, x) -> dict:
         """``theta`` from a 1-D array ``x``."""
         out, i = {}, 0
-        for name, shape in zip(self.names, self.shapes):
+        for name, shape in zip(self.names, self.shapes, strict=True):
             k = int(np.prod(shape))
             out[name] = jnp.reshape(x[i:i + k], shape)
             i += k
@@ -128,7 +128,7 @@ class Layout(NamedTuple):
     def labels(self) -> list[str]:
         """A label per entry of the vector ("kappa4[1]", "k0")."""
         out = []
-        for name, shape in zip(self.names, self.shapes):
+        for name, shape in zip(self.names, self.shapes, strict=True):
             if shape == ():
                 out.append(name)
             else:
