@@ -27,7 +27,7 @@ SAVE_EVERY = 1                      # keep every sample (metrics at 1 ms resolut
 CASE1_Q0 = ((0.2, 0.2), (0.4, 0.4), (0.6, 0.6))   # rad, Case 1
 CASE2_Q0 = (0.2, 0.2)               # rad, eq. (46); must be one of CASE1_Q0
 NSTSMC_RHO_CHECK = (0.1, 0.5)       # other reaching exponents ρ = 2l − 1 tried
-TOLS = (1e-2, 1e-3, 1e-4)           # rad, convergence tolerances reported
+TOLS = (1e-2, 1e-3, 1e-4, 1e-6)     # rad, convergence tolerances reported
 ZOOM = 3.0                          # s, the right-hand panels
 OUT = "results/paper"
 PAPER = {                           # what the text states (section 5)
@@ -91,7 +91,9 @@ def run_metrics(traj, *, t5: float, t4: float, tol: float) -> dict:
     """Metrics of one rollout (ftdo_jax.trajectory_metrics plus a few extras).
 
     ``rmse_after_T5`` is the RMSE of e1 over samples with t ≥ T5, the
-    steady-state accuracy (the transient dominates the whole-run RMSE).
+    steady-state accuracy (the transient dominates the whole-run RMSE);
+    ``omega_rms`` is the RMS of ω over t ≥ T4, the scale of ``observer_rms``;
+    ``max_abs_rbf_weight`` (NSTSMC only) is max |Ŵ| over the run.
     """
     import numpy as np
 
@@ -103,6 +105,10 @@ def run_metrics(traj, *, t5: float, t4: float, tol: float) -> dict:
     late = traj.t >= t5
     m["rmse_after_T5"] = float(np.sqrt(np.mean(e1[late] ** 2))) if late.any() else float("nan")
     m["max_abs_e_after_T5"] = float(np.max(np.abs(e1[late]))) if late.any() else float("nan")
+    obs = traj.t >= t4
+    m["omega_rms"] = float(np.sqrt(np.mean(traj.omega[obs] ** 2))) if obs.any() else float("nan")
+    if np.ndim(traj.ctrl_state) == 3:  # (T, n, nodes): NSTSMC's RBF weights Ŵ
+        m["max_abs_rbf_weight"] = float(np.max(np.abs(traj.ctrl_state)))
     m["convergence_time_by_tol"] = {
         f"{t:g}": float(convergence_time(traj.t, e1, t)) for t in TOLS
     }
@@ -222,6 +228,13 @@ def metrics_markdown(report: dict) -> str:
     for name, m in report["runs"].items():
         by = m["convergence_time_by_tol"]
         out.append(f"| {name} | " + " | ".join(_fmt(by[f'{t:g}'], 's') for t in TOLS) + " |")
+    out += ["", "Scale of the observer error, steady error, NSTSMC weights:", "",
+            "| run | RMS of ω over t >= T4 [rad/s^2] | max abs e1 after T5 [rad] "
+            "| max abs RBF weight |", "|---|---|---|---|"]
+    for name, m in report["runs"].items():
+        w = m.get("max_abs_rbf_weight")
+        out.append(f"| {name} | {_fmt(m['omega_rms'])} | {_fmt(m['max_abs_e_after_T5'])} "
+                   f"| {'' if w is None else _fmt(w)} |")
     return "\n".join(out) + "\n"
 
 
@@ -244,7 +257,7 @@ def write_figures(runs, out: Path, bounds, t_final) -> list[str]:
         jj = j + 1
         track = [Line(case1[0].q_ref[:, j], f"$q_{{d{jj}}}$", {"color": "k", "ls": "--", "lw": 1})]
         err, logerr = [], []
-        for k, (q0, tr) in enumerate(zip(CASE1_Q0, case1)):
+        for k, (q0, tr) in enumerate(zip(CASE1_Q0, case1, strict=True)):
             lab = f"q(0) = [{q0[0]:g} {q0[1]:g}]"
             track.append(Line(tr.q[:, j], f"$q_{jj}$, {lab}", {"color": f"C{k}", "lw": 1.2}))
             err.append(Line(tr.q[:, j] - tr.q_ref[:, j], f"$e_{jj}$, {lab}", {"color": f"C{k}"}))

@@ -15,7 +15,7 @@ def register_controller(controller: Controller) -> Controller:
     return controller
 
 
-from ftdo_jax.controllers.nstsmc import NSTSMC, NSTSMCGains  # noqa: E402
+from ftdo_jax.controllers.nstsmc import NSTSMC, NSTSMCGains  # noqa: E402, F401
 
 register_controller(NSTSMC)
 
