@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from ftdo_jax import TwoLinkArm, get_controller, simulate, trajectory_metrics
+from ftdo_jax._pytree import as_arrays
 from ftdo_jax.controllers.nstsmc import (
     NSTSMCGains,
     equivalent_acceleration,
@@ -18,7 +19,6 @@ from ftdo_jax.controllers.nstsmc import (
     validate_nstsmc_gains,
     weight_rate,
 )
-from ftdo_jax._pytree import as_arrays
 from ftdo_jax.errors import ConfigError
 
 G = NSTSMCGains()
