@@ -84,9 +84,14 @@ def kinetic_energy(arm, q, dq):
     return 0.5 * dq @ mass_matrix(arm, q) @ dq
 
 
-@mass_matrix.register
-def _(arm: TwoLinkArm, q):
-    """Eq. (42)."""
+# Entries of eqs. (42)–(45) as separate arrays. The registered functions below
+# stack them into matrices; the struct-of-arrays rollout (ftdo_jax.fast) reads
+# them directly, since a stacked-then-sliced matrix is materialised by XLA.
+
+
+def two_link_mass_entries(arm: TwoLinkArm, q):
+    """(M11, M12, M22) of eq. (42); M21 = M12. ``q`` may be a (2,) array or a
+    pair of equally shaped arrays (one per joint)."""
     c2 = jnp.cos(q[1])
     m12 = arm.m2 * (arm.r2**2 + arm.l1 * arm.r2 * c2) + arm.I2
     m11 = (
@@ -96,37 +101,59 @@ def _(arm: TwoLinkArm, q):
         + arm.I2
     )
     m22 = arm.m2 * arm.r2**2 + arm.I2 + 0 * c2
-    return jnp.stack([jnp.stack([m11, m12]), jnp.stack([m12, m22])])
+    return m11, m12, m22
 
 
-@coriolis_matrix.register
-def _(arm: TwoLinkArm, q, dq):
-    """Eq. (43)."""
+def two_link_coriolis_entries(arm: TwoLinkArm, q, dq):
+    """(C11, C12, C21, C22) of eq. (43), with h = m2 l1 r2 sin q2."""
     h = arm.m2 * arm.l1 * arm.r2 * jnp.sin(q[1])
-    row1 = jnp.stack([-h * dq[1], -h * (dq[0] + dq[1])])
-    row2 = jnp.stack([h * dq[0], jnp.zeros_like(h)])
-    return jnp.stack([row1, row2])
+    return -h * dq[1], -h * (dq[0] + dq[1]), h * dq[0], jnp.zeros_like(h)
 
 
-@gravity_vector.register
-def _(arm: TwoLinkArm, q):
-    """Eq. (44), corrected (NOTES.md erratum 1): the first term is
+def two_link_gravity_entries(arm: TwoLinkArm, q):
+    """(G1, G2) of eq. (44), corrected (NOTES.md erratum 1): the first term is
     (m1 r1 + m2 l1) g cos q1, not (m1 r2 + m2 l1) g cos q1."""
     c1 = jnp.cos(q[0])
     c12 = jnp.cos(q[0] + q[1])
     g2 = arm.m2 * arm.r2 * arm.g * c12
     g1 = (arm.m1 * arm.r1 + arm.m2 * arm.l1) * arm.g * c1 + g2
-    return jnp.stack([g1, g2])
+    return g1, g2
+
+
+def two_link_jacobian_entries(arm: TwoLinkArm, q):
+    """(J11, J12, J21, J22) of eq. (45): Jacobian of the tip (l1 c1 + l2 c12, l1 s1 + l2 s12)."""
+    s1, c1 = jnp.sin(q[0]), jnp.cos(q[0])
+    s12, c12 = jnp.sin(q[0] + q[1]), jnp.cos(q[0] + q[1])
+    return -(arm.l1 * s1 + arm.l2 * s12), -arm.l2 * s12, arm.l1 * c1 + arm.l2 * c12, arm.l2 * c12
+
+
+def _matrix(a, b, c, d):
+    return jnp.stack([jnp.stack([a, b]), jnp.stack([c, d])])
+
+
+@mass_matrix.register
+def _(arm: TwoLinkArm, q):
+    """Eq. (42)."""
+    m11, m12, m22 = two_link_mass_entries(arm, q)
+    return _matrix(m11, m12, m12, m22)
+
+
+@coriolis_matrix.register
+def _(arm: TwoLinkArm, q, dq):
+    """Eq. (43)."""
+    return _matrix(*two_link_coriolis_entries(arm, q, dq))
+
+
+@gravity_vector.register
+def _(arm: TwoLinkArm, q):
+    """Eq. (44), corrected (NOTES.md erratum 1)."""
+    return jnp.stack(two_link_gravity_entries(arm, q))
 
 
 @jacobian.register
 def _(arm: TwoLinkArm, q):
-    """Eq. (45): Jacobian of the tip (l1 c1 + l2 c12, l1 s1 + l2 s12)."""
-    s1, c1 = jnp.sin(q[0]), jnp.cos(q[0])
-    s12, c12 = jnp.sin(q[0] + q[1]), jnp.cos(q[0] + q[1])
-    row1 = jnp.stack([-(arm.l1 * s1 + arm.l2 * s12), -arm.l2 * s12])
-    row2 = jnp.stack([arm.l1 * c1 + arm.l2 * c12, arm.l2 * c12])
-    return jnp.stack([row1, row2])
+    """Eq. (45)."""
+    return _matrix(*two_link_jacobian_entries(arm, q))
 
 
 @potential_energy.register
@@ -140,10 +167,35 @@ def _(arm: TwoLinkArm, q):
 
 def forward_dynamics(arm, q, dq, tau, f_ext=None):
     """q̈ from eq. (8): M⁻¹ (τ − C q̇ − G − Jᵀ f)."""
-    rhs = tau - coriolis_matrix(arm, q, dq) @ dq - gravity_vector(arm, q)
+    rhs = tau - matvec(coriolis_matrix(arm, q, dq), dq) - gravity_vector(arm, q)
     if f_ext is not None:
-        rhs = rhs - jacobian(arm, q).T @ f_ext
-    return jnp.linalg.solve(mass_matrix(arm, q), rhs)
+        rhs = rhs - matvec(jnp.swapaxes(jacobian(arm, q), 0, 1), f_ext)
+    return solve_small(mass_matrix(arm, q), rhs)
+
+
+def matvec(a, x):
+    """a @ x for a small matrix, unrolled into elementwise products.
+
+    Under ``vmap`` a batched ``@`` of 2×2 matrices is a separate small-dot
+    kernel on the CPU; the unrolled sum fuses with the surrounding arithmetic.
+    """
+    if a.ndim < 2 or a.shape[1] > 8:
+        return a @ x
+    out = a[:, 0] * x[0]
+    for j in range(1, a.shape[1]):
+        out = out + a[:, j] * x[j]
+    return out
+
+
+def solve_small(m, b):
+    """m⁻¹ b: Cramer's rule for 2×2 (a batched LAPACK solve of 2×2 systems is slow
+    under vmap on the CPU), ``jnp.linalg.solve`` otherwise."""
+    if m.shape[:2] == (2, 2):
+        det = m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]
+        x0 = (m[1, 1] * b[0] - m[0, 1] * b[1]) / det
+        x1 = (m[0, 0] * b[1] - m[1, 0] * b[0]) / det
+        return jnp.stack([x0, x1])
+    return jnp.linalg.solve(m, b)
 
 
 def validate_arm(arm) -> None:

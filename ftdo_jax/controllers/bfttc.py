@@ -17,7 +17,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ftdo_jax.arm import coriolis_matrix, gravity_vector, mass_matrix
+from ftdo_jax.arm import coriolis_matrix, gravity_vector, mass_matrix, matvec
 from ftdo_jax.controllers.base import Controller
 from ftdo_jax.gains import Gains
 from ftdo_jax.observer import observer_error, observer_estimate, observer_init, observer_rate
@@ -50,7 +50,8 @@ def backstepping_torque(model, q, dq, e2, dalpha_v, omega_hat, gains, eps):
     """τ of eq. (38) (eq. (21) when ω̂ = 0)."""
     hi, lo = sig_powers(e2, (2.0 - gains.mn, gains.mn), eps)
     acc = -gains.k1 * e2 - gains.alpha * hi - gains.beta * lo + dalpha_v - omega_hat
-    return mass_matrix(model, q) @ acc + coriolis_matrix(model, q, dq) @ dq + gravity_vector(model, q)
+    return (matvec(mass_matrix(model, q), acc) + matvec(coriolis_matrix(model, q, dq), dq)
+            + gravity_vector(model, q))
 
 
 def _bfttc_init(gains, q0, dq0):
