@@ -12,6 +12,7 @@ Run ``ftdo planar-example [--out DIR]``. It writes
 - ``planar_run.png``: tracking, error, torque, ω and ω̂ of one run;
 - ``planar_arm.png``: the arm drawn at a few instants, and the tip's path;
 - ``planar_starts.png``: max_j |e1_j| from several initial states, with T5;
+- ``planar_energy.png``: energy of the unforced arm released from rest (RK4);
 - ``planar_summary.json``: the numbers quoted in docs/sections/planar.md.
 """
 
@@ -37,6 +38,9 @@ SEED = 0
 T_FINAL = 5.0                         # horizon [s]
 SNAPSHOTS = (0.0, 0.1, 0.2, 0.4, 1.0, 2.0, 3.0, 4.0)   # instants drawn in planar_arm.png [s]
 TOL = 1e-3                            # convergence tolerance on max_j |e1_j| [rad]
+ENERGY_SWING = 0.5                    # released at rest, ±0.5 rad from hanging straight down
+ENERGY_T_FINAL, ENERGY_DT = 10.0, 5e-4  # [s]
+N_CHECK_STATES = 20                   # random states of the n = 2 closed-form check
 OUT = os.path.join("docs", "figures", "planar")
 
 
@@ -115,7 +119,83 @@ def run_example(s, *, n_starts: int = N_STARTS, dtype=np.float64) -> dict:
             "reference": ref}
 
 
+def energy_check(arm):
+    """Release ``arm`` at rest ENERGY_SWING rad from hanging; energy over ENERGY_T_FINAL s.
+
+    Returns (t, T, V, V_hang, summary): the drift is measured relative to
+    the energy of the motion, E(0) − V(hanging straight down).
+    """
+    import jax.numpy as jnp
+
+    from ftdo_jax.arm import potential_energy
+    from ftdo_jax.planar import unforced_energy
+
+    n = arm.n_joints
+    hang = jnp.zeros(n).at[0].set(-jnp.pi / 2)
+    q0 = hang + ENERGY_SWING * jnp.asarray([(-1.0) ** i for i in range(n)])
+    t, _, T, V, div = unforced_energy(arm, q0, t_final=ENERGY_T_FINAL, dt=ENERGY_DT,
+                                      save_every=20)
+    T, V = np.asarray(T), np.asarray(V)
+    v_hang = float(potential_energy(arm, hang))
+    E = T + V
+    swing = E[0] - v_hang
+    summary = {"q0": np.asarray(q0).tolist(), "t_final": ENERGY_T_FINAL, "dt": ENERGY_DT,
+               "swing_energy": float(swing), "max_kinetic": float(T.max()),
+               "max_relative_drift": float(np.max(np.abs(E - E[0])) / swing),
+               "diverged": bool(div)}
+    return np.asarray(t), T, V, v_hang, summary
+
+
+def two_link_check(n_states: int = N_CHECK_STATES, seed: int = SEED) -> dict:
+    """max |·| of PlanarArm(2) − TwoLinkArm for M, C, G, J at random states (eqs. 42–45)."""
+    import jax
+    import jax.numpy as jnp
+
+    from ftdo_jax.arm import TwoLinkArm, coriolis_matrix, gravity_vector, jacobian, mass_matrix
+    from ftdo_jax.planar import PlanarArm
+
+    two = TwoLinkArm()
+    pa = PlanarArm.from_two_link(two)
+    rng = np.random.default_rng(seed)
+    q = jnp.asarray(rng.uniform(-np.pi, np.pi, (n_states, 2)))
+    dq = jnp.asarray(rng.uniform(-3, 3, (n_states, 2)))
+
+    def diff(x, v):
+        return {k: jnp.max(jnp.abs(f(pa, x, v) - f(two, x, v))) for k, f in (
+            ("M", lambda a, x, v: mass_matrix(a, x)), ("C", coriolis_matrix),
+            ("G", lambda a, x, v: gravity_vector(a, x)), ("J", lambda a, x, v: jacobian(a, x)))}
+
+    d = jax.jit(jax.vmap(diff))(q, dq)
+    return {"n_states": n_states, **{k: float(jnp.max(v)) for k, v in d.items()}}
+
+
 # --------------------------------------------------------------------------- figures
+
+
+def plot_energy(t, T, V, v_hang, path, *, n_joints: int) -> str:
+    """Kinetic and potential energy of the released arm, and the relative drift of T + V."""
+    from ftdo_jax.plotting import _plt
+
+    plt = _plt()
+    E = T + V
+    swing = E[0] - v_hang
+    fig, ax = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    ax[0].plot(t, T, label="T")
+    ax[0].plot(t, V - v_hang, label=r"V − V$_{hang}$")
+    ax[0].plot(t, E - v_hang, "k", lw=1, label="T + V − V$_{hang}$")
+    ax[0].set_ylabel("energy [J]")
+    ax[0].legend(fontsize=8)
+    ax[1].plot(t, (E - E[0]) / swing, "k", lw=1)
+    ax[1].set_ylabel(r"(E − E$_0$) / (E$_0$ − V$_{hang}$)")
+    ax[1].set_xlabel("t [s]")
+    for a in ax:
+        a.grid(alpha=0.3)
+    fig.suptitle(f"{n_joints}-link arm released at rest, τ = 0 (RK4, dt = {ENERGY_DT:g} s)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
 
 
 def plot_arm(arm, traj, reference, path, snapshots=SNAPSHOTS) -> str:
@@ -220,6 +300,10 @@ def run(args) -> int:
         plot_starts(np.asarray(res["traj"].t), res["errors"],
                     os.path.join(args.out, "planar_starts.png"), t5=t5),
     ]
+    t_e, T_e, V_e, v_hang, summary["energy"] = energy_check(s.arm)
+    files.append(plot_energy(t_e, T_e, V_e, v_hang, os.path.join(args.out, "planar_energy.png"),
+                             n_joints=s.arm.n_joints))
+    summary["two_link_check"] = two_link_check()
     path = os.path.join(args.out, "planar_summary.json")
     with open(path, "w") as fh:
         json.dump(summary, fh, indent=2)
@@ -251,3 +335,11 @@ def _print_summary(sm: dict) -> None:
     if sm["bounds"] is not None:
         print(f"  T5 = {sm['bounds']['T5']:.4g} s; all within T5: {st['all_within_T5']}; "
               f"max error after T5: {st['max_error_after_T5']:.3g} rad")
+    en = sm.get("energy")
+    if en:
+        print(f"  unforced arm, {en['t_final']} s at dt {en['dt']} s: max |E − E0| / (E0 − V_hang)"
+              f" = {en['max_relative_drift']:.3g} (E0 − V_hang = {en['swing_energy']:.4g} J)")
+    ck = sm.get("two_link_check")
+    if ck:
+        print(f"  planar:2 vs TwoLinkArm at {ck['n_states']} states: max |dM| {ck['M']:.2g}, "
+              f"|dC| {ck['C']:.2g}, |dG| {ck['G']:.2g}, |dJ| {ck['J']:.2g}")

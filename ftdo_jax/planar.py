@@ -25,6 +25,7 @@ tuner run on it unchanged.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import re
 
 import jax
@@ -35,12 +36,15 @@ from ftdo_jax._pytree import pytree_dataclass
 from ftdo_jax.arm import (
     TwoLinkArm,
     coriolis_matrix,
+    forward_dynamics,
     gravity_vector,
     jacobian,
+    kinetic_energy,
     mass_matrix,
     potential_energy,
 )
 from ftdo_jax.errors import ConfigError
+from ftdo_jax.integrate import rollout
 
 #: Per-link fields of a PlanarArm (arrays of length n).
 LINK_FIELDS = ("mass", "length", "com", "inertia")
@@ -194,6 +198,53 @@ def _(arm: PlanarArm, q):
     return jax.jacfwd(lambda x: end_effector(arm, x))(q)
 
 
+# --------------------------------------------------------------------------- energy check
+
+
+def _unforced(t, y, arm):
+    q, dq = y
+    return (dq, forward_dynamics(arm, q, dq, jnp.zeros_like(q))), ()
+
+
+@functools.partial(jax.jit, static_argnames=("dt", "n_steps", "save_every"))
+def _unforced_energy(arm, q0, dq0, *, dt, n_steps, save_every):
+    ys, _, y_fin, div, _ = rollout(_unforced, (q0, dq0), arm, dt=dt, n_steps=n_steps,
+                                   save_every=save_every)
+    qs = jnp.concatenate([ys[0], y_fin[0][None]])
+    dqs = jnp.concatenate([ys[1], y_fin[1][None]])
+    T = jax.vmap(lambda x, v: kinetic_energy(arm, x, v))(qs, dqs)
+    V = jax.vmap(lambda x: potential_energy(arm, x))(qs)
+    return qs, T, V, div
+
+
+def unforced_energy(arm, q0, dq0=None, *, t_final: float, dt: float, save_every: int = 1):
+    """Release the arm (τ = 0, no force) and record its energy, RK4 in ``lax.scan``.
+
+    Works for any arm with the generic functions of :mod:`ftdo_jax.arm`. The
+    total T + V of the exact motion is constant, so its drift measures the
+    integration error and any inconsistency between M, C and G.
+
+    Args:
+      arm: e.g. ``default_planar_arm(3)``.
+      q0, dq0: (n,) initial angles [rad] and rates [rad/s] (default rest).
+      t_final, dt: horizon and RK4 step [s]; ``save_every`` must divide the steps.
+
+    Returns:
+      ``(t, q, T, V, diverged)``: t (N+1,), q (N+1, n), kinetic and potential
+      energy (N+1,) [J], and whether the state became non-finite.
+    """
+    n_steps = int(round(t_final / dt))
+    if n_steps < 1 or n_steps % save_every:
+        raise ConfigError("t_final", t_final, f"must be a positive multiple of dt * save_every "
+                          f"({dt} * {save_every})")
+    q0 = jnp.asarray(q0, dtype=jnp.result_type(float))
+    dq0 = jnp.zeros_like(q0) if dq0 is None else jnp.asarray(dq0, dtype=q0.dtype)
+    qs, T, V, div = _unforced_energy(arm, q0, dq0, dt=float(dt), n_steps=n_steps,
+                                     save_every=int(save_every))
+    t = jnp.arange(qs.shape[0], dtype=q0.dtype) * (dt * save_every)
+    return t, qs, T, V, div
+
+
 # --------------------------------------------------------------------------- validation
 
 
@@ -323,5 +374,5 @@ _register_kind()
 __all__ = [
     "LINK_FIELDS", "PlanarArm", "WRIST_LINK", "com_positions", "default_planar_arm",
     "end_effector", "joint_positions", "link_angles", "link_kinetic_energy",
-    "planar_arm_from_table", "validate_planar_arm",
+    "planar_arm_from_table", "unforced_energy", "validate_planar_arm",
 ]

@@ -1,7 +1,5 @@
 """The n-link planar arm (ftdo_jax.planar): dynamics from the Lagrangian by autodiff."""
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -26,13 +24,13 @@ from ftdo_jax.arm import forward_dynamics
 from ftdo_jax.cli import main
 from ftdo_jax.config import arm_from_spec
 from ftdo_jax.errors import ConfigError
-from ftdo_jax.integrate import rollout
 from ftdo_jax.planar import (
     default_planar_arm,
     end_effector,
     joint_positions,
     link_kinetic_energy,
     planar_arm_from_table,
+    unforced_energy,
     validate_planar_arm,
 )
 
@@ -202,21 +200,6 @@ def test_vmap_over_arms_and_jit_agree_with_loop():
 # --------------------------------------------------------------------------- energy
 
 
-def _free(t, y, arm):
-    q, dq = y
-    return (dq, forward_dynamics(arm, q, dq, jnp.zeros_like(q))), ()
-
-
-@functools.partial(jax.jit, static_argnames=("dt", "n_steps"))
-def _energies(arm, q0, dq0, *, dt, n_steps):
-    ys, _, y_fin, div, _ = rollout(_free, (q0, dq0), arm, dt=dt, n_steps=n_steps, save_every=20)
-    qs = jnp.concatenate([ys[0], y_fin[0][None]])
-    dqs = jnp.concatenate([ys[1], y_fin[1][None]])
-    T = jax.vmap(lambda x, v: link_kinetic_energy(arm, x, v))(qs, dqs)
-    V = jax.vmap(lambda x: potential_energy(arm, x))(qs)
-    return T, V, div
-
-
 @pytest.mark.parametrize("n,dt", [(3, 5e-4), (5, 5e-4)])
 def test_energy_of_unforced_arm_conserved(n, dt):
     """RK4 over 10 s: |E(t) − E(0)| ≤ 1e-8 (E(0) − V_min), V_min the arm hanging straight down.
@@ -227,7 +210,7 @@ def test_energy_of_unforced_arm_conserved(n, dt):
     arm = default_planar_arm(n)
     hang = jnp.zeros(n).at[0].set(-jnp.pi / 2)
     q0 = hang + 0.5 * jnp.asarray([(-1.0) ** i for i in range(n)])
-    T, V, div = _energies(arm, q0, jnp.zeros(n), dt=dt, n_steps=int(round(10.0 / dt)))
+    _, _, T, V, div = unforced_energy(arm, q0, t_final=10.0, dt=dt, save_every=20)
     E = np.asarray(T + V)
     swing = E[0] - float(potential_energy(arm, hang))
     assert not bool(div)
@@ -344,3 +327,10 @@ def test_cli_simulate_planar_3(capsys):
     r = json.loads(out)
     assert r["diverged"] is False and np.isfinite(r["metrics"]["rmse"])
     assert r["metrics"]["convergence_time"] <= r["bounds"]["T5"]
+
+
+def test_planar_example_command_is_registered():
+    from ftdo_jax.cli import build_parser
+
+    args = build_parser().parse_args(["planar-example", "--out", "somewhere"])
+    assert args.arm == "planar:3" and args.out == "somewhere" and callable(args.func)
