@@ -459,8 +459,9 @@ def draw_from_indices(key, indices, config, nominal_arm=None, dtype=None) -> Sce
     return jax.vmap(lambda k: draw_scenario(k, config, nominal_arm, dtype))(keys)
 
 
-def scenario_parameters(scenario: Scenario, nominal_arm=None) -> dict:
-    """Per-sample scenario parameters as flat NumPy arrays (for ``samples.npz``)."""
+def scenario_parameters(scenario: Scenario) -> dict:
+    """Per-sample scenario parameters as a dict of arrays (for ``samples.npz``);
+    traceable, so a study computes them inside its jitted chunk."""
     out = {"q0": scenario.q0, "dq0": scenario.dq0,
            "force_amplitude": force_amplitude(scenario.disturbance)}
     for f in dataclasses.fields(scenario.disturbance):
@@ -470,7 +471,7 @@ def scenario_parameters(scenario: Scenario, nominal_arm=None) -> dict:
         if f.name not in getattr(plant, "__pytree_static__", ()):
             out[f"plant_{f.name}"] = getattr(plant, f.name)
     out.update(noise_q=scenario.noise_q, noise_dq=scenario.noise_dq, tau_max=scenario.tau_max)
-    return {k: np.asarray(v) for k, v in out.items()}
+    return out
 
 
 # --------------------------------------------------------------------------- wrappers
