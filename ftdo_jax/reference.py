@@ -46,10 +46,12 @@ class SinusoidReference:
         })
 
 
-def as_reference(ref):
-    """A pytree callable for ``ref`` (None → the default reference)."""
+def as_reference(ref, n_joints: int | None = None):
+    """A pytree callable for ``ref`` (None → the default reference, on
+    ``n_joints`` joints by :meth:`SinusoidReference.for_joints` when given)."""
     if ref is None:
-        return SinusoidReference()
+        ref = SinusoidReference()
+        return ref if n_joints in (None, 2) else ref.for_joints(n_joints)
     if not callable(ref):
         from ftdo_jax.errors import ConfigError
 

@@ -190,7 +190,7 @@ def simulate(arm, gains=None, q0=(0.2, 0.2), dq0=None, *, t_final: float, dt: fl
                 )
     traj = _simulate(
         as_arrays(arm, dtype), as_arrays(model, dtype), as_arrays(gains, dtype), q0, dq0,
-        as_arrays(as_reference(reference), dtype), as_arrays(as_disturbance(disturbance), dtype),
+        as_arrays(as_reference(reference, n), dtype), as_arrays(as_disturbance(disturbance), dtype),
         controller=ctrl, eps=float(eps), dt=float(dt), n_steps=n_steps,
         save_every=save_every, q_bound=float(q_bound),
     )

@@ -234,9 +234,9 @@ def test_bfttc_ftdo_converges_within_T5_on_three_links():
               ((1.3, -0.7, -1.4), (-1.0, 1.0, 2.0)), ((0.0, 0.0, 1.0), (0.0, 0.0, 0.0))]
     tol = 1e-3
     for q0, dq0 in starts:  # one compiled rollout (the same as `ftdo simulate --arm planar:3`)
-        traj = simulate(arm, gains, jnp.asarray(q0), jnp.asarray(dq0), t_final=T_CHECK,
-                        reference=ref)
+        traj = simulate(arm, gains, jnp.asarray(q0), jnp.asarray(dq0), t_final=T_CHECK)
         assert not bool(traj.diverged)
+        np.testing.assert_allclose(traj.q_ref[7], ref(traj.t[7]))  # default: ref on 3 joints
         tc = float(trajectory_metrics(traj, tol=tol).convergence_time)
         assert 0 < tc <= T5, (q0, dq0, tc)
         e = np.abs(np.asarray(traj.q - traj.q_ref)).max(-1)
