@@ -198,6 +198,37 @@ def _(arm: PlanarArm, q):
     return jax.jacfwd(lambda x: end_effector(arm, x))(q)
 
 
+# --------------------------------------------------------------------------- model error
+
+
+def n_perturbation_factors(arm: PlanarArm) -> int:
+    """How many factors :func:`perturb_planar_arm` takes: 3n (masses, inertias, centres of mass)."""
+    return 3 * arm.n_joints
+
+
+def perturb_planar_arm(arm: PlanarArm, factors, payload):
+    """``arm`` with scaled links and a point ``payload`` [kg] at the tip.
+
+    The plant of a model-error study (the planar counterpart of
+    ``ftdo_jax.scenarios.perturb_arm`` for TwoLinkArm): ``factors`` (3n,)
+    scale (mass_1…n, inertia_1…n, com_1…n); the payload is merged into the
+    last link (mass, centre of mass, and inertia about the new centre of mass
+    by the parallel-axis rule), so the kinetic and potential energy equal
+    those of the scaled arm plus a point mass at the tip. Traceable.
+    """
+    n = arm.n_joints
+    f = jnp.asarray(factors)
+    m = jnp.asarray(arm.mass) * f[:n]
+    inertia = jnp.asarray(arm.inertia) * f[n:2 * n]
+    r = jnp.asarray(arm.com) * f[2 * n:3 * n]
+    ell = jnp.asarray(arm.length)[-1]
+    m_last = m[-1] + payload
+    r_last = (m[-1] * r[-1] + payload * ell) / m_last
+    i_last = inertia[-1] + m[-1] * (r[-1] - r_last) ** 2 + payload * (ell - r_last) ** 2
+    return arm.replace(mass=m.at[-1].set(m_last), com=r.at[-1].set(r_last),
+                       inertia=inertia.at[-1].set(i_last))
+
+
 # --------------------------------------------------------------------------- energy check
 
 
@@ -374,5 +405,5 @@ _register_kind()
 __all__ = [
     "LINK_FIELDS", "PlanarArm", "WRIST_LINK", "com_positions", "default_planar_arm",
     "end_effector", "joint_positions", "link_angles", "link_kinetic_energy",
-    "planar_arm_from_table", "unforced_energy", "validate_planar_arm",
+    "n_perturbation_factors", "perturb_planar_arm", "planar_arm_from_table", "unforced_energy", "validate_planar_arm",
 ]

@@ -29,6 +29,8 @@ from ftdo_jax.planar import (
     end_effector,
     joint_positions,
     link_kinetic_energy,
+    n_perturbation_factors,
+    perturb_planar_arm,
     planar_arm_from_table,
     unforced_energy,
     validate_planar_arm,
@@ -334,3 +336,41 @@ def test_planar_example_command_is_registered():
 
     args = build_parser().parse_args(["planar-example", "--out", "somewhere"])
     assert args.arm == "planar:3" and args.out == "somewhere" and callable(args.func)
+
+
+def test_perturbed_arm_is_scaled_arm_plus_tip_mass():
+    """T and V of the merged payload equal those of the scaled arm plus a point mass at the tip."""
+    arm = default_planar_arm(3)
+    f = jnp.asarray(rng.uniform(0.8, 1.2, n_perturbation_factors(arm)))
+    p = 0.15
+    pert = perturb_planar_arm(arm, f, p)
+    scaled = perturb_planar_arm(arm, f, 0.0)
+    np.testing.assert_allclose(scaled.mass, np.asarray(arm.mass) * np.asarray(f[:3]))
+    q, dq = _states(3, 1)[0]
+    _, v_tip = jax.jvp(lambda x: end_effector(arm, x), (q,), (dq,))
+    np.testing.assert_allclose(
+        link_kinetic_energy(pert, q, dq), link_kinetic_energy(scaled, q, dq) + 0.5 * p * v_tip @ v_tip,
+        rtol=1e-12)
+    np.testing.assert_allclose(
+        potential_energy(pert, q),
+        potential_energy(scaled, q) + p * arm.g * end_effector(arm, q)[1], rtol=1e-12, atol=1e-14)
+    ident = perturb_planar_arm(arm, jnp.ones(9), 0.0)
+    for k in ("mass", "com", "inertia"):
+        np.testing.assert_allclose(getattr(ident, k), getattr(arm, k), rtol=1e-15)
+
+
+def test_forward_dynamics_gradient_in_arm_parameters_matches_finite_differences():
+    """The arm's fields are differentiable leaves: ∂q̈/∂mass by autodiff vs central differences."""
+    arm = default_planar_arm(3)
+    q, dq = _states(3, 1)[0]
+    tau = jnp.asarray([2.0, -1.0, 0.3])
+
+    @jax.jit
+    def ddq(mass):
+        return forward_dynamics(arm.replace(mass=mass), q, dq, tau, jnp.array([0.2, 0.1]))
+
+    m0 = jnp.asarray(arm.mass)
+    jac = np.asarray(jax.jacfwd(ddq)(m0))
+    h = 1e-6
+    fd = np.stack([(ddq(m0.at[i].add(h)) - ddq(m0.at[i].add(-h))) / (2 * h) for i in range(3)], 1)
+    np.testing.assert_allclose(jac, fd, rtol=1e-6, atol=1e-6 * np.max(np.abs(fd)))
