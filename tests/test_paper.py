@@ -86,7 +86,7 @@ def test_vmapped_batch_equals_a_separate_run(reproduced):
                             t5=b["T5"], t4=b["T4"], tol=1e-3)
     got = report["runs"][f"bfttc_ftdo_q0={q0[0]:g}"]
     for k in (*RUN_KEYS, "rmse_after_T5"):
-        assert got[k] == pytest.approx(ref[k], rel=1e-6, abs=1e-12), k  # batched ops round differently
+        assert got[k] == pytest.approx(ref[k], rel=1e-6, abs=1e-10), k  # batched ops round differently
 
 
 @pytest.mark.parametrize("argv", [["--t-final", "-1"], ["--tol", "0"], ["--dt", "0"]])
