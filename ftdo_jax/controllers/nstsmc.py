@@ -107,7 +107,9 @@ POSITIVE = ("k2", "k3", "k4", "k5", "rho", "a", "b", "g", "h", "gamma", "rbf_spa
 def validate_nstsmc_gains(gains: NSTSMCGains) -> NSTSMCGains:
     """Check what (S) and (A) need; ConfigError naming the field (concrete values only)."""
     nodes = gains.nodes
-    side = math.isqrt(int(nodes)) if isinstance(nodes, (int, np.integer)) and nodes > 0 else 0
+    ok = isinstance(nodes, (int, float, np.integer)) and not isinstance(nodes, bool) \
+        and float(nodes).is_integer() and nodes > 0
+    side = math.isqrt(int(nodes)) if ok else 0
     if side < 2 or side * side != nodes:
         raise ConfigError("gains.nodes", nodes, "must be a perfect square >= 4 (e.g. 16)")
     vals = {}
