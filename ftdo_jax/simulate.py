@@ -178,6 +178,8 @@ def simulate(arm, gains=None, q0=(0.2, 0.2), dq0=None, *, t_final: float, dt: fl
         validate_arm(arm)
     if _is_concrete(model):
         validate_arm(model)
+    if ctrl.validate is not None and _is_concrete(gains):
+        ctrl.validate(gains)
     if isinstance(gains, Gains):
         validate_gains(gains, n)
         if check_dt and _is_concrete(gains):

@@ -123,3 +123,9 @@ def test_help_lists_commands(capsys):
         main(["--help"])
     assert e.value.code == 0
     assert "simulate" in capsys.readouterr().out
+
+
+def test_controller_specific_gains_validated(tmp_path, capsys):
+    cfg = write(tmp_path, "[simulation]\ncontroller = 'nstsmc'\n[gains]\nk4 = -1\n")
+    rc, out, err = run(capsys, "simulate", "--config", cfg, "--t-final", "0.1")
+    assert rc == 2 and "gains.k4 = -1.0: must be > 0" in err

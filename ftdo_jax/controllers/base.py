@@ -27,3 +27,6 @@ class Controller(NamedTuple):
     init: Callable[..., Any]
     law: Callable[..., tuple]
     description: str = ""
+    #: optional ``validate(gains) -> gains`` raising ConfigError (concrete values only);
+    #: controllers taking :class:`~ftdo_jax.gains.Gains` are checked by ``validate_gains``.
+    validate: Callable[..., Any] | None = None

@@ -197,6 +197,7 @@ def _law(t, q, dq, W, gains, model, reference, eps):
 NSTSMC = Controller(
     "nstsmc", NSTSMCGains, _init, _law,
     "adaptive NSTSMC with an RBF network, ref. [21] eq. (47), reconstructed (NOTES.md)",
+    validate_nstsmc_gains,
 )
 
 __all__ = ["NSTSMC", "NSTSMCGains", "rbf_centres", "rbf_features", "sliding_surface",
