@@ -16,7 +16,7 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
-from ftdo_jax.arm import forward_dynamics
+from ftdo_jax.arm import forward_dynamics, jacobian, mass_matrix, matvec, solve_small
 
 
 class LoopState(NamedTuple):
@@ -46,16 +46,33 @@ class LoopOutputs(NamedTuple):
     omega_hat: Any
 
 
-def make_vector_field(controller, eps: float):
-    """The closed loop ``f(t, y: LoopState, args: LoopArgs) -> (dy, LoopOutputs)``."""
+def make_vector_field(controller, eps: float, *, model_is_plant: bool = False):
+    """The closed loop ``f(t, y: LoopState, args: LoopArgs) -> (dy, LoopOutputs)``.
+
+    Args:
+      controller: a :class:`~ftdo_jax.controllers.Controller`.
+      eps: signed-power regularisation (static).
+      model_is_plant: static promise that the controller's model is the plant
+        (no model error); ``args.model`` is then not read. The controller is
+        handed ``args.plant``, so XLA computes M, C, G once for both, and
+        eq. (8) is split as q̈ = M⁻¹(τ − C q̇ − G) + ω with ω = −M⁻¹Jᵀf
+        (eq. 10), which saves one solve. Equal to the full form to rounding
+        (tests/test_fast.py). With model error it must stay False.
+    """
 
     def f(t, y, args):
+        model = args.plant if model_is_plant else args.model
         tau, dctrl, omega_hat = controller.law(
-            t, y.q, y.dq, y.ctrl, args.gains, args.model, args.reference, eps
+            t, y.q, y.dq, y.ctrl, args.gains, model, args.reference, eps
         )
         force = args.disturbance(t)
-        ddq = forward_dynamics(args.plant, y.q, y.dq, tau, force)
-        omega = ddq - forward_dynamics(args.model, y.q, y.dq, tau)
+        if model_is_plant:
+            jf = matvec(jnp.swapaxes(jacobian(args.plant, y.q), 0, 1), force)
+            omega = -solve_small(mass_matrix(args.plant, y.q), jf)
+            ddq = forward_dynamics(args.plant, y.q, y.dq, tau) + omega
+        else:
+            ddq = forward_dynamics(args.plant, y.q, y.dq, tau, force)
+            omega = ddq - forward_dynamics(args.model, y.q, y.dq, tau)
         out = LoopOutputs(args.reference(t), tau, omega, omega_hat)
         return LoopState(y.dq, ddq, dctrl), out
 
