@@ -29,7 +29,7 @@ DEFAULTS: dict = {
         "tune_exponents": False,
         "alpha1_range": [0.1, 0.95],
         "beta1_range": [1.05, 3.0],
-        "learning_rate": 0.05,
+        "learning_rate": 0.15,
         "schedule": "cosine",
         "warmup_steps": 5,
         "final_lr_fraction": 0.1,
@@ -113,6 +113,7 @@ def parse_baselines(v) -> tuple:
 
 
 def register(sub, common) -> None:
+    _register_sections()  # so that any command accepts a config file with these tables
     p = sub.add_parser(
         "tune", parents=[common],
         help="tune the gains through the simulator (Adam), against CMA-ES and random search",
@@ -297,8 +298,9 @@ def run(args) -> int:
                                       "curves": curves,
                                       "wall_total_s": time.perf_counter() - t_total})
     plot_curves(curves, out / "tuning.png", results)
+    (out / "result.md").write_text(markdown_table(results) + "\n")
     _print_table(results)
-    print(f"wrote {out}/gains.json, result.json, history.json, tuning.png "
+    print(f"wrote {out}/gains.json, result.json, result.md, history.json, tuning.png "
           f"({time.perf_counter() - t_total:.0f} s)")
     return 0
 
@@ -317,6 +319,22 @@ def _print_table(results: dict) -> None:
         print(f"{name:<10}{r['train']['cost']:>12.5g}{r['heldout']['cost']:>12.5g}"
               f"{r['heldout']['peak']:>10.4g}{r['heldout']['T5']:>8.4g}"
               f"{r['rollouts']:>10d}{r['wall_s']:>9.1f}")
+
+
+def markdown_table(results: dict) -> str:
+    """The comparison as a Markdown table (what docs/sections/tuning.md shows)."""
+    lines = ["| gains | training cost | held-out cost | held-out peak |τ| [N m] | T5 bound [s] "
+             "| RK4 ρ·dt/2.785 | rollouts | wall [s] |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for name, r in results.items():
+        if "heldout" not in r:
+            lines.append(f"| {name} | {r.get('note', '')} | | | | | {r['rollouts']} | "
+                         f"{r['wall_s']:.0f} |")
+            continue
+        h = r["heldout"]
+        lines.append(f"| {name} | {r['train']['cost']:.5f} | {h['cost']:.5f} | {h['peak']:.1f} | "
+                     f"{h['T5']:.3f} | {h['rate_dt']:.3f} | {r['rollouts']} | {r['wall_s']:.0f} |")
+    return "\n".join(lines)
 
 
 def plot_curves(curves: dict, path, results: dict | None = None) -> str:
