@@ -1,0 +1,136 @@
+"""The fast struct-of-arrays rollout equals the straightforward ``simulate`` (float64)."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ftdo_jax import Gains, SinusoidForce, SinusoidReference, TwoLinkArm, simulate, trajectory_metrics
+from ftdo_jax._pytree import as_arrays
+from ftdo_jax.errors import ConfigError
+from ftdo_jax.fast import fast_rollout, make_fast_rollout
+
+T = 0.3
+Q0 = np.array([[0.2, 0.2], [0.5, -0.3], [-1.0, 1.5]])
+TOL = 1e-10
+
+
+def _simulate_batch(q0, *, gains_list=None, controller="bfttc_ftdo", eps=1e-4, model=None,
+                    q_bound=100.0, t_final=T):
+    """simulate, one sample at a time (the straightforward reference)."""
+    gains_list = gains_list or [Gains()] * len(q0)
+    return [simulate(TwoLinkArm(), g, q, t_final=t_final, controller=controller, eps=eps,
+                     model=model, q_bound=q_bound, check_dt=False)
+            for g, q in zip(gains_list, q0)]
+
+
+def _assert_equal(res, trajs, tol=TOL, observer=True):
+    for i, tr in enumerate(trajs):
+        np.testing.assert_allclose(res.q[i], tr.q[-1], rtol=0, atol=tol)
+        np.testing.assert_allclose(res.dq[i], tr.dq[-1], rtol=0, atol=tol)
+        if observer:
+            np.testing.assert_allclose(res.ctrl[i], tr.ctrl_state[-1], rtol=0, atol=tol)
+        assert bool(res.diverged[i]) == bool(tr.diverged)
+        np.testing.assert_allclose(float(res.t_diverged[i]), float(tr.t_diverged), rtol=1e-12)
+        np.testing.assert_allclose(float(res.ise[i]), float(trajectory_metrics(tr).ise),
+                                   rtol=1e-10, atol=1e-14)
+
+
+@pytest.mark.parametrize("model_is_plant", [True, False])
+def test_equals_simulate_paper_case(model_is_plant):
+    """Both the M·M⁻¹-cancelled form and the full form equal simulate to 1e-10."""
+    res = fast_rollout(TwoLinkArm(), Gains(), Q0, t_final=T, model_is_plant=model_is_plant,
+                       model=None if model_is_plant else TwoLinkArm())
+    _assert_equal(res, _simulate_batch(Q0))
+
+
+def test_equals_simulate_with_model_error_and_no_observer():
+    model = TwoLinkArm(m2=1.1, I2=0.025)
+    res = fast_rollout(TwoLinkArm(), Gains(), Q0, t_final=T, model=model)
+    _assert_equal(res, _simulate_batch(Q0, model=model))
+    res = fast_rollout(TwoLinkArm(), Gains(), Q0, t_final=T, controller="bfttc")
+    _assert_equal(res, _simulate_batch(Q0, controller="bfttc"), observer=False)
+    assert res.ctrl == ()
+
+
+def test_equals_simulate_exact_powers():
+    res = fast_rollout(TwoLinkArm(), Gains(), Q0, t_final=T, eps=0.0)
+    _assert_equal(res, _simulate_batch(Q0, eps=0.0))
+
+
+def test_batched_gains_equal_per_sample_simulate():
+    gl = [Gains(), Gains(k1=10.0, kappa4=(50.0, 500.0)), Gains(alpha=10.0, beta1=1.5)]
+    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[as_arrays(g, jnp.float64) for g in gl])
+    res = fast_rollout(TwoLinkArm(), stacked, Q0, t_final=T, batched=("gains",))
+    _assert_equal(res, _simulate_batch(Q0, gains_list=gl))
+
+
+def test_divergence_freeze_matches_simulate():
+    """|q| > q_bound freezes the state at the same step as simulate's rollout."""
+    q0 = np.array([[0.2, 0.2], [0.2, 0.9]])
+    with pytest.warns(RuntimeWarning):
+        trajs = _simulate_batch(q0, q_bound=0.95)
+    res = fast_rollout(TwoLinkArm(), Gains(), q0, t_final=T, q_bound=0.95)
+    assert bool(np.any(res.diverged))
+    _assert_equal(res, trajs)
+
+
+def test_gradient_matches_simulate_gradient():
+    """Reverse mode through the fast rollout (with and without checkpointing)
+    equals the gradient of the same cost computed from simulate."""
+    t_final, n = 0.05, 50
+    arm = as_arrays(TwoLinkArm(), jnp.float64)
+    ref, dist = as_arrays(SinusoidReference(), jnp.float64), as_arrays(SinusoidForce(), jnp.float64)
+    q0 = jnp.asarray(Q0)
+
+    def slow_cost(g):
+        def one(q):
+            return trajectory_metrics(simulate(TwoLinkArm(), g, q, t_final=t_final, check_dt=False)).ise
+
+        return jnp.mean(jax.vmap(one)(q0))
+
+    g0 = as_arrays(Gains(), jnp.float64)
+    want = jax.grad(slow_cost)(g0)
+    for ck in (False, True):
+        run = make_fast_rollout(dt=1e-3, n_steps=n, model_is_plant=True, checkpoint=ck)
+        got = jax.grad(lambda g: jnp.mean(run(arm, arm, g, ref, dist, q0, jnp.zeros_like(q0)).ise))(g0)
+        for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+            np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-14)
+
+
+def test_bad_input_is_config_error():
+    with pytest.raises(ConfigError):
+        fast_rollout(TwoLinkArm(), Gains(), Q0, t_final=T, controller="ctpd")
+    with pytest.raises(ConfigError):
+        fast_rollout(TwoLinkArm(), Gains(), np.zeros((3, 3)), t_final=T)
+    with pytest.raises(ConfigError):
+        fast_rollout(TwoLinkArm(), Gains(), Q0, t_final=T, batched=("nope",))
+
+
+_SHARDED = r"""
+import json, sys
+import jax, jax.numpy as jnp, numpy as np
+jax.config.update("jax_enable_x64", True)
+from ftdo_jax import Gains, TwoLinkArm, simulate
+from ftdo_jax.fast import fast_rollout
+q0 = np.array(json.loads(sys.argv[1]))
+res = fast_rollout(TwoLinkArm(), Gains(), q0, t_final=0.05)
+ref = np.stack([np.asarray(simulate(TwoLinkArm(), Gains(), q, t_final=0.05).q[-1]) for q in q0])
+print(json.dumps({"n_devices": jax.device_count(), "diff": float(np.max(np.abs(np.asarray(res.q) - ref)))}))
+"""
+
+
+def test_sharded_over_two_host_devices_with_padding():
+    """Three samples over two CPU devices (padded to four) equal simulate."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    out = subprocess.run([sys.executable, "-c", _SHARDED, json.dumps(Q0.tolist())], env=env,
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    rep = json.loads(out.stdout.strip().splitlines()[-1])
+    assert rep["n_devices"] == 2
+    assert rep["diff"] <= TOL
