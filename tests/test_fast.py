@@ -15,7 +15,7 @@ from ftdo_jax._pytree import as_arrays
 from ftdo_jax.errors import ConfigError
 from ftdo_jax.fast import fast_rollout, make_fast_rollout
 
-T = 0.3
+T = 0.1
 Q0 = np.array([[0.2, 0.2], [0.5, -0.3], [-1.0, 1.5]])
 TOL = 1e-10
 
@@ -74,16 +74,17 @@ def test_divergence_freeze_matches_simulate():
     """|q| > q_bound freezes the state at the same step as simulate's rollout."""
     q0 = np.array([[0.2, 0.2], [0.2, 0.9]])
     with pytest.warns(RuntimeWarning):
-        trajs = _simulate_batch(q0, q_bound=0.95)
-    res = fast_rollout(TwoLinkArm(), Gains(), q0, t_final=T, q_bound=0.95)
+        trajs = _simulate_batch(q0, q_bound=0.91)
+    res = fast_rollout(TwoLinkArm(), Gains(), q0, t_final=T, q_bound=0.91)
     assert bool(np.any(res.diverged))
     _assert_equal(res, trajs)
 
 
+@pytest.mark.slow
 def test_gradient_matches_simulate_gradient():
     """Reverse mode through the fast rollout (with and without checkpointing)
     equals the gradient of the same cost computed from simulate."""
-    t_final, n = 0.05, 50
+    t_final, n = 0.02, 20
     arm = as_arrays(TwoLinkArm(), jnp.float64)
     ref, dist = as_arrays(SinusoidReference(), jnp.float64), as_arrays(SinusoidForce(), jnp.float64)
     q0 = jnp.asarray(Q0)

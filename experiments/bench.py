@@ -1,0 +1,386 @@
+"""``ftdo bench``: closed-loop throughput of JAX against NumPy and SciPy, in one run.
+
+The B-FTTC + FTDO loop on the paper's case (RK4, dt = 1 ms, eps = 1e-4), timed as
+
+* JAX, :func:`ftdo_jax.fast.fast_rollout`, on one device (``jax``) and sharded
+  over all local devices (``jax_sharded``), float64 and float32;
+* JAX, ``vmap`` of :func:`ftdo_jax.simulate` (``jax_vmap``: the straightforward
+  version that records every sample), for reference;
+* the gradient of a tracking cost (mean ∫‖e1‖² dt) with respect to the gains,
+  with and without ``jax.checkpoint``, as a multiple of the forward rollout;
+* NumPy, RK4 vectorised over the batch, and SciPy ``solve_ivp`` (RK45,
+  rtol 1e-6), one rollout at a time (:mod:`experiments.baselines_numpy`).
+
+Throughput is closed-loop RK4 steps per second: batch × steps / wall time,
+the median of several repeats after a warm-up call, with compile time apart.
+For SciPy's adaptive steps the number of 1 ms steps of the same horizon is
+counted. Baselines run shorter horizons (and SciPy fewer samples) when they
+would take too long. A final check confirms that all implementations agree on
+the final state.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+
+import numpy as np
+
+# ----------------------------------------------------------------- settings
+
+DT = 1e-3
+EPS = 1e-4
+BATCHES = (1, 64, 1024, 4096)
+SEED = 0
+#: horizon [s] per batch, for the JAX rollouts (quick, full)
+JAX_HORIZON = {"quick": {1: 2.0, 64: 1.0, 1024: 0.5, 4096: 0.25},
+               "full": {1: 10.0, 64: 5.0, 1024: 2.0, 4096: 2.0}}
+REPEATS = {"quick": 3, "full": 7}
+#: which (dtype, batch) also run sharded over all devices
+SHARDED = {"quick": {"float64": (1024, 4096), "float32": (4096,)},
+           "full": {"float64": (64, 1024, 4096), "float32": (64, 1024, 4096)}}
+#: vmap(simulate), recording every sample: (batch, horizon)
+VMAP = {"quick": (4096, 0.1), "full": (4096, 0.5)}
+#: gradient of the tracking cost: (batch, horizon)
+GRAD = {"quick": (64, 0.5), "full": (64, 2.0)}
+#: NumPy RK4 horizon [s] per batch; SciPy (samples, horizon)
+NUMPY_HORIZON = {"quick": {1: 0.05, 64: 0.05, 1024: 0.02, 4096: 0.01},
+                 "full": {1: 0.5, 64: 0.5, 1024: 0.2, 4096: 0.1}}
+SCIPY = {"quick": (1, 0.2), "full": (4, 1.0)}
+SCIPY_RTOL, SCIPY_ATOL = 1e-6, 1e-9
+#: agreement check: samples, horizon [s], tolerance on the final (q, q̇, Γ)
+AGREE = {"quick": (2, 0.3), "full": (8, 2.0)}
+AGREE_TOL = 1e-6
+
+
+# ----------------------------------------------------------------- helpers
+
+
+def initial_states(batch: int, seed: int = SEED) -> np.ndarray:
+    """(batch, 2) initial angles: 0.2 rad plus N(0, 0.1²) per joint (dq0 = 0)."""
+    rng = np.random.default_rng(seed)
+    return 0.2 + 0.1 * rng.standard_normal((batch, 2))
+
+
+def set_dtype(dtype: str) -> None:
+    import jax
+
+    jax.config.update("jax_enable_x64", dtype == "float64")
+
+
+def time_calls(fn, repeats: int):
+    """(first-call seconds, median of ``repeats`` later calls, all of them)."""
+    import jax
+
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - t0
+    walls = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        walls.append(time.perf_counter() - t0)
+    return first, statistics.median(walls), walls
+
+
+def machine_info() -> dict:
+    import jax
+    import scipy
+
+    cpu = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            cpu = next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")), cpu)
+    except OSError:
+        pass
+    return {
+        "cores": os.cpu_count(), "cpu": cpu, "platform": platform.platform(),
+        "python": platform.python_version(), "jax": jax.__version__,
+        "jaxlib": getattr(__import__("jaxlib"), "__version__", "?"), "numpy": np.__version__,
+        "scipy": scipy.__version__, "backend": jax.default_backend(),
+        "devices": [str(d) for d in jax.devices()], "n_devices": jax.device_count(),
+        "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+    }
+
+
+def _record(impl, dtype, batch, n_steps, wall, **extra) -> dict:
+    return {"impl": impl, "dtype": dtype, "batch": batch, "steps": n_steps,
+            "t_final": n_steps * DT, "wall_s": wall, "steps_per_s": batch * n_steps / wall, **extra}
+
+
+# ----------------------------------------------------------------- JAX
+
+
+def bench_jax(dtype: str, batch: int, t_final: float, repeats: int, *, sharded: bool) -> dict:
+    """Forward rollouts of :func:`fast_rollout` on one device or all of them."""
+    import jax
+    import jax.numpy as jnp
+
+    from ftdo_jax.fast import fast_rollout
+
+    set_dtype(dtype)
+    q0 = jnp.asarray(initial_states(batch), dtype=jnp.dtype(dtype))
+    devices = jax.local_devices() if sharded else jax.local_devices()[:1]
+    n_steps = int(round(t_final / DT))
+
+    def call():
+        return fast_rollout(q0=q0, t_final=t_final, dt=DT, eps=EPS, devices=devices).q
+
+    first, wall, walls = time_calls(call, repeats)
+    res = fast_rollout(q0=q0, t_final=t_final, dt=DT, eps=EPS, devices=devices)
+    return _record("jax_sharded" if sharded else "jax", dtype, batch, n_steps, wall,
+                   compile_s=max(first - wall, 0.0), repeats=walls, n_devices=len(devices),
+                   diverged=int(np.sum(np.asarray(res.diverged))))
+
+
+def bench_jax_vmap(batch: int, t_final: float, repeats: int) -> dict:
+    """``vmap`` of :func:`simulate`: the straightforward version, every sample recorded."""
+    import jax
+    import jax.numpy as jnp
+
+    from ftdo_jax import Gains, TwoLinkArm, simulate
+
+    set_dtype("float64")
+    q0 = jnp.asarray(initial_states(batch))
+    run = jax.jit(jax.vmap(lambda q: simulate(TwoLinkArm(), Gains(), q, t_final=t_final, dt=DT,
+                                              eps=EPS, check_dt=False).q))
+    first, wall, walls = time_calls(lambda: run(q0), repeats)
+    return _record("jax_vmap", "float64", batch, int(round(t_final / DT)), wall,
+                   compile_s=max(first - wall, 0.0), repeats=walls, n_devices=1)
+
+
+def bench_gradient(batch: int, t_final: float, repeats: int) -> list[dict]:
+    """d(mean ∫‖e1‖² dt)/d(gains): wall time as a multiple of the forward rollout,
+    with and without ``jax.checkpoint``; XLA's temp-buffer size of each program."""
+    import jax
+    import jax.numpy as jnp
+
+    from ftdo_jax import Gains, TwoLinkArm
+    from ftdo_jax._pytree import as_arrays
+    from ftdo_jax.disturbance import SinusoidForce
+    from ftdo_jax.fast import make_fast_rollout
+    from ftdo_jax.reference import SinusoidReference
+
+    set_dtype("float64")
+    n_steps = int(round(t_final / DT))
+    arm = as_arrays(TwoLinkArm(), jnp.float64)
+    gains = as_arrays(Gains(), jnp.float64)
+    ref, dist = as_arrays(SinusoidReference(), jnp.float64), as_arrays(SinusoidForce(), jnp.float64)
+    q0 = jnp.asarray(initial_states(batch))
+    dq0 = jnp.zeros_like(q0)
+
+    def cost_fn(checkpoint):
+        run = make_fast_rollout("bfttc_ftdo", EPS, dt=DT, n_steps=n_steps, model_is_plant=True,
+                                checkpoint=checkpoint)
+        return lambda g: jnp.mean(run(arm, arm, g, ref, dist, q0, dq0).ise)
+
+    def temp_mib(jitted):
+        mem = jitted.lower(gains).compile().memory_analysis()
+        return None if mem is None else mem.temp_size_in_bytes / 2**20
+
+    fwd = jax.jit(cost_fn(False))
+    first, t_fwd, _ = time_calls(lambda: fwd(gains), repeats)
+    out = [_record("jax_forward_cost", "float64", batch, n_steps, t_fwd, compile_s=max(first - t_fwd, 0),
+                   temp_mib=temp_mib(fwd), cost=float(fwd(gains)))]
+    for ck in (False, True):
+        grad = jax.jit(jax.grad(cost_fn(ck)))
+        first, t_g, _ = time_calls(lambda: grad(gains), repeats)
+        g = grad(gains)
+        finite = all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(g))
+        out.append(_record("jax_grad_checkpoint" if ck else "jax_grad", "float64", batch, n_steps,
+                           t_g, compile_s=max(first - t_g, 0), temp_mib=temp_mib(grad),
+                           cost_vs_forward=t_g / t_fwd, finite=finite))
+    return out
+
+
+# ----------------------------------------------------------------- baselines
+
+
+def bench_numpy(batch: int, t_final: float, repeats: int) -> dict:
+    from experiments.baselines_numpy import PaperCase, rollout_numpy
+
+    case = PaperCase(eps=EPS)
+    q0 = initial_states(batch)
+    walls = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        rollout_numpy(case, q0, t_final=t_final, dt=DT)
+        walls.append(time.perf_counter() - t0)
+    return _record("numpy", "float64", batch, int(round(t_final / DT)), statistics.median(walls),
+                   repeats=walls)
+
+
+def bench_scipy(n_samples: int, t_final: float) -> dict:
+    from experiments.baselines_numpy import PaperCase, rollout_scipy
+
+    case = PaperCase(eps=EPS)
+    t0 = time.perf_counter()
+    _, nfev = rollout_scipy(case, initial_states(n_samples), t_final=t_final, rtol=SCIPY_RTOL,
+                            atol=SCIPY_ATOL)
+    wall = time.perf_counter() - t0
+    return _record("scipy", "float64", n_samples, int(round(t_final / DT)), wall, nfev=nfev,
+                   method="RK45", rtol=SCIPY_RTOL, atol=SCIPY_ATOL,
+                   note="one rollout at a time; steps = 1 ms steps of the same horizon")
+
+
+# ----------------------------------------------------------------- agreement
+
+
+def check_agreement(n_samples: int = 4, t_final: float = 0.5, tol: float = AGREE_TOL) -> dict:
+    """Final (q, q̇, Γ) of every implementation against ``simulate`` (float64).
+
+    Checked to ``tol`` (max abs difference): the fast rollout (float64), NumPy
+    RK4, and SciPy RK45 at rtol 1e-9. Reported only: SciPy at the benchmark's
+    rtol 1e-6 (its own error is of that order) and the fast rollout in float32.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.baselines_numpy import PaperCase, rollout_numpy, rollout_scipy
+    from ftdo_jax import Gains, TwoLinkArm, simulate
+    from ftdo_jax.fast import fast_rollout
+
+    set_dtype("float64")
+    q0 = initial_states(n_samples)
+    trajs = [simulate(TwoLinkArm(), Gains(), q, t_final=t_final, dt=DT, eps=EPS) for q in q0]
+    ref = np.concatenate([np.stack([np.asarray(x[-1]) for x in (tr.q, tr.dq, tr.ctrl_state)], 0)
+                          for tr in trajs], axis=1)  # (3, B*2): q, dq, Γ
+
+    def flat(y):
+        return np.stack([np.asarray(a, float).reshape(-1) for a in y], 0)
+
+    case = PaperCase(eps=EPS)
+    fast = fast_rollout(q0=jnp.asarray(q0), t_final=t_final, dt=DT, eps=EPS)
+    results = {
+        "jax_fast_float64": flat((fast.q, fast.dq, fast.ctrl)),
+        "numpy": flat(rollout_numpy(case, q0, t_final=t_final, dt=DT)),
+        "scipy_rtol1e-9": flat(rollout_scipy(case, q0, t_final=t_final, rtol=1e-9, atol=1e-12)[0]),
+        "scipy_rtol1e-6": flat(rollout_scipy(case, q0, t_final=t_final, rtol=SCIPY_RTOL,
+                                             atol=SCIPY_ATOL)[0]),
+    }
+    set_dtype("float32")
+    f32 = fast_rollout(q0=jnp.asarray(q0, jnp.float32), t_final=t_final, dt=DT, eps=EPS)
+    results["jax_fast_float32"] = flat((f32.q, f32.dq, f32.ctrl))
+    set_dtype("float64")
+    checked = ("jax_fast_float64", "numpy", "scipy_rtol1e-9")
+    dev = {k: float(np.max(np.abs(v - ref))) for k, v in results.items()}
+    return {"reference": "simulate (float64)", "n_samples": n_samples, "t_final": t_final,
+            "tol": tol, "max_abs_diff": dev, "checked": list(checked),
+            "ok": all(dev[k] <= tol for k in checked), "jax_version": jax.__version__}
+
+
+# ----------------------------------------------------------------- report
+
+
+def ratios(results: list[dict]) -> dict:
+    """JAX (best of one device and sharded) over NumPy per batch, and over SciPy."""
+    best = {}
+    for r in results:
+        if r["impl"] in ("jax", "jax_sharded") and r["dtype"] == "float64":
+            best[r["batch"]] = max(best.get(r["batch"], 0.0), r["steps_per_s"])
+    numpy_ = {r["batch"]: r["steps_per_s"] for r in results if r["impl"] == "numpy"}
+    scipy_ = [r["steps_per_s"] for r in results if r["impl"] == "scipy"]
+    out = {"jax_over_numpy": {str(b): best[b] / numpy_[b] for b in best if b in numpy_}}
+    if scipy_:
+        out["jax_over_scipy"] = {str(b): v / scipy_[0] for b, v in best.items()}
+    return out
+
+
+def format_table(report: dict) -> str:
+    lines = [f"{'impl':<20} {'dtype':<8} {'batch':>6} {'dev':>4} {'steps':>6} "
+             f"{'steps/s':>12} {'compile s':>10}  note"]
+    for r in report["results"]:
+        note = ""
+        if "cost_vs_forward" in r:
+            note = f"{r['cost_vs_forward']:.2f}x forward"
+        if r.get("temp_mib") is not None:
+            note += f"{', ' if note else ''}temp {r['temp_mib']:.1f} MiB"
+        if r["impl"] == "scipy":
+            note = f"RK45 rtol {r['rtol']:g}, {r['nfev']} f-evals"
+        if r.get("diverged"):
+            note += f" {r['diverged']} diverged"
+        comp = f"{r['compile_s']:10.2f}" if "compile_s" in r else f"{'-':>10}"
+        lines.append(f"{r['impl']:<20} {r['dtype']:<8} {r['batch']:>6} {r.get('n_devices', 1):>4} "
+                     f"{r['steps']:>6} {r['steps_per_s']:>12.4g} {comp}  {note}")
+    rt = report["ratios"]
+    lines.append("JAX/NumPy (float64, best JAX per batch): "
+                 + ", ".join(f"B={b}: {v:.3g}x" for b, v in rt["jax_over_numpy"].items()))
+    if "jax_over_scipy" in rt:
+        lines.append("JAX/SciPy: " + ", ".join(f"B={b}: {v:.3g}x"
+                                               for b, v in rt["jax_over_scipy"].items()))
+    a = report["agreement"]
+    lines.append(f"agreement with simulate (float64) over {a['n_samples']} samples, "
+                 f"{a['t_final']} s, max |final (q, dq, Gamma) diff|: "
+                 + ", ".join(f"{k} {v:.2e}" for k, v in a["max_abs_diff"].items())
+                 + f" -> {'OK' if a['ok'] else 'FAILED'} (tol {a['tol']:g} on {', '.join(a['checked'])})")
+    m = report["machine"]
+    lines.append(f"machine: {m['cores']} cores ({m['cpu']}), {m['backend']} backend, "
+                 f"{m['n_devices']} devices, JAX {m['jax']}, NumPy {m['numpy']}, SciPy {m['scipy']}, "
+                 f"load average at start {m['load_average']}")
+    return "\n".join(lines)
+
+
+def run_bench(quick: bool = True, log=print) -> dict:
+    mode = "quick" if quick else "full"
+    t_start = time.perf_counter()
+    report = {"mode": mode, "dt": DT, "eps": EPS, "case": "paper (B-FTTC + FTDO, RK4)",
+              "machine": machine_info(), "results": []}
+    res = report["results"]
+    rep = REPEATS[mode]
+    for dtype in ("float64", "float32"):
+        for b in BATCHES:
+            res.append(bench_jax(dtype, b, JAX_HORIZON[mode][b], rep, sharded=False))
+            log(f"  {res[-1]['impl']} {dtype} B={b}: {res[-1]['steps_per_s']:.4g} steps/s")
+            if b in SHARDED[mode][dtype]:
+                res.append(bench_jax(dtype, b, JAX_HORIZON[mode][b], rep, sharded=True))
+                log(f"  {res[-1]['impl']} {dtype} B={b}: {res[-1]['steps_per_s']:.4g} steps/s")
+    b, t = VMAP[mode]
+    res.append(bench_jax_vmap(b, t, rep))
+    log(f"  jax_vmap B={b}: {res[-1]['steps_per_s']:.4g} steps/s")
+    res.extend(bench_gradient(*GRAD[mode], rep))
+    log(f"  gradient: {res[-2]['cost_vs_forward']:.2f}x, checkpointed {res[-1]['cost_vs_forward']:.2f}x")
+    for b in BATCHES:
+        res.append(bench_numpy(b, NUMPY_HORIZON[mode][b], 1 if quick else 3))
+        log(f"  numpy B={b}: {res[-1]['steps_per_s']:.4g} steps/s")
+    res.append(bench_scipy(*SCIPY[mode]))
+    log(f"  scipy: {res[-1]['steps_per_s']:.4g} steps/s")
+    report["agreement"] = check_agreement(*AGREE[mode])
+    report["ratios"] = ratios(res)
+    report["machine"]["load_average_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    report["total_s"] = time.perf_counter() - t_start
+    return report
+
+
+# ----------------------------------------------------------------- CLI
+
+
+def register(sub, common) -> None:
+    p = sub.add_parser(
+        "bench", parents=[common], help="throughput of JAX against NumPy and SciPy",
+        description="Time the B-FTTC + FTDO closed loop (paper case, RK4, dt = 1 ms) in JAX "
+                    "(one device and sharded, float64 and float32, and its gradient) against "
+                    "NumPy and SciPy baselines; print a table and check agreement. --dtype is "
+                    "ignored: both precisions are timed.",
+    )
+    p.add_argument("--quick", action="store_true", help="short horizons and few repeats (< 3 min)")
+    p.add_argument("--out", metavar="FILE.json", help="write the report as JSON")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ftdo_jax.errors import ConfigError
+
+    if args.out and os.path.isdir(args.out):
+        raise ConfigError("out", args.out, "must be a file path, not a directory")
+    report = run_bench(quick=args.quick, log=lambda s: print(s, file=sys.stderr, flush=True))
+    print(format_table(report))
+    print(f"total {report['total_s']:.0f} s")
+    if args.out:
+        with open(args.out, "w") as fh:
+            json.dump(report, fh, indent=2, default=float)
+        print(f"wrote {args.out}")
+    return 0 if report["agreement"]["ok"] else 1

@@ -1,0 +1,99 @@
+"""The benchmark's implementations agree; the NumPy baseline's hand-written α̇_v is right."""
+
+import numpy as np
+import pytest
+
+from experiments import bench
+from experiments.baselines_numpy import PaperCase, dsig, rollout_numpy, rollout_scipy, sig, vector_field
+from ftdo_jax import Gains, TwoLinkArm
+
+
+def test_implementations_agree_short_horizon():
+    """The check ``ftdo bench`` prints: fast JAX, NumPy and SciPy equal simulate to 1e-6."""
+    rep = bench.check_agreement(n_samples=2, t_final=0.1)
+    assert rep["ok"], rep["max_abs_diff"]
+    # the fixed-step implementations run the same arithmetic: far tighter than 1e-6
+    assert rep["max_abs_diff"]["jax_fast_float64"] < 1e-10
+    assert rep["max_abs_diff"]["numpy"] < 1e-10
+    assert rep["max_abs_diff"]["jax_fast_float32"] < 1e-2
+
+
+def test_paper_case_matches_core_defaults():
+    assert PaperCase.from_core(TwoLinkArm(), Gains(), 1e-4) == PaperCase()
+
+
+@pytest.mark.parametrize("eps", [0.0, 1e-3])
+@pytest.mark.parametrize("p", [9 / 13, 2 - 9 / 13, 0.6, 2.0])
+def test_dsig_is_derivative_of_sig(p, eps):
+    x = np.concatenate([np.linspace(-2, 2, 41), [-3e-4, 2e-4, 5e-4, -2e-3]])
+    x = x[np.abs(x) > 1e-6]
+    h = 1e-7
+    fd = (sig(x + h, p, eps) - sig(x - h, p, eps)) / (2 * h)
+    np.testing.assert_allclose(dsig(x, p, eps), fd, rtol=1e-5, atol=1e-6)
+
+
+def test_alpha_v_rate_matches_finite_difference_along_motion():
+    """α̇_v (by hand) against a central difference of α_v along (t, q + t q̇)."""
+    c = PaperCase()
+    q = np.array([0.3, 0.7])
+    dq = np.array([-0.4, 0.9])
+    gamma = dq.copy()
+    hi, lo = 2 - c.m / c.n, c.m / c.n
+
+    def alpha_v(t, qq):
+        from experiments.baselines_numpy import reference
+
+        qd, vd, _ = reference(c, t)
+        e1 = qq - qd
+        return vd - c.alpha * sig(e1, hi, c.eps) - c.beta * sig(e1, lo, c.eps) - c.k0 * e1
+
+    t, h = 0.37, 1e-6
+    fd = (alpha_v(t + h, q + h * dq) - alpha_v(t - h, q - h * dq)) / (2 * h)
+    # recover α̇_v from the vector field: with Γ = q̇, ω̂ = 0, so the bracket of eq. (38)
+    # is −k1 e2 − α sig(e2) − β sig(e2) + α̇_v = M⁻¹(τ − C q̇ − G) = Γ̇ − ω̂ = Γ̇.
+    _, _, dgamma = vector_field(c, t, q, dq, gamma)
+    e2 = dq - alpha_v(t, q)
+    bracket_wo_rate = -c.k1 * e2 - c.alpha * sig(e2, hi, c.eps) - c.beta * sig(e2, lo, c.eps)
+    np.testing.assert_allclose(dgamma - bracket_wo_rate, fd, rtol=1e-6, atol=1e-6)
+
+
+def test_numpy_batch_equals_one_at_a_time_and_scipy_is_close():
+    c = PaperCase()
+    q0 = np.array([[0.2, 0.2], [0.4, -0.1]])
+    yb = rollout_numpy(c, q0, t_final=0.05)
+    for i in range(2):
+        yi = rollout_numpy(c, q0[i:i + 1], t_final=0.05)
+        for a, b in zip(yb, yi):
+            np.testing.assert_allclose(a[i], b[0], rtol=0, atol=1e-14)
+    ys, nfev = rollout_scipy(c, q0, t_final=0.05, rtol=1e-9, atol=1e-12)
+    assert nfev > 0
+    for a, b in zip(yb, ys):
+        np.testing.assert_allclose(a, b, atol=1e-7)
+
+
+def test_ratios_and_table():
+    res = [
+        {"impl": "jax", "dtype": "float64", "batch": 64, "steps": 100, "steps_per_s": 2e6, "compile_s": 1.0},
+        {"impl": "jax_sharded", "dtype": "float64", "batch": 64, "steps": 100, "steps_per_s": 3e6,
+         "compile_s": 1.0, "n_devices": 2},
+        {"impl": "numpy", "dtype": "float64", "batch": 64, "steps": 10, "steps_per_s": 1e5},
+        {"impl": "scipy", "dtype": "float64", "batch": 1, "steps": 10, "steps_per_s": 1e3,
+         "nfev": 100, "rtol": 1e-6},
+    ]
+    r = bench.ratios(res)
+    assert r["jax_over_numpy"]["64"] == pytest.approx(30.0)
+    assert r["jax_over_scipy"]["64"] == pytest.approx(3000.0)
+    rep = {"results": res, "ratios": r,
+           "agreement": {"n_samples": 2, "t_final": 0.1, "max_abs_diff": {"numpy": 1e-15}, "ok": True,
+                         "tol": 1e-6, "checked": ["numpy"]},
+           "machine": {"cores": 2, "cpu": "x", "backend": "cpu", "n_devices": 2, "jax": "0", "numpy": "0",
+                       "scipy": "0", "load_average": [0, 0, 0]}}
+    text = bench.format_table(rep)
+    assert "jax_sharded" in text and "30x" in text and "OK" in text
+
+
+def test_cli_rejects_directory_out(tmp_path, capsys):
+    from ftdo_jax.cli import main
+
+    assert main(["bench", "--quick", "--out", str(tmp_path)]) == 2
+    assert "out" in capsys.readouterr().err
