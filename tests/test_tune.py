@@ -198,26 +198,23 @@ def test_non_finite_gradient_stops_the_run(train):
 
 @pytest.mark.slow
 def test_checkpointing_same_gradient_less_memory(train):
-    """jax.checkpoint on √N-step chunks: the same gradient, far less temp memory.
+    """jax.checkpoint on √N-step chunks: the same 40 s gradient, far less temp memory.
 
     Measured with XLA's compiled memory analysis (temp buffers) of the gradient
     of one 40 s rollout (40 000 RK4 steps, float64).
     """
     theta = encode(BASE, PARAM)
-    plain_cfg = dataclasses.replace(CFG, checkpoint_chunk=0)
-    _, g_ck = _grads(theta, train)
-    _, g_pl = _grads(theta, train, plain_cfg)
-    a, b = np.asarray(flatten(g_ck)[0]), np.asarray(flatten(g_pl)[0])
-    np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-14 * np.max(np.abs(b)))
-
     one = jax.tree_util.tree_map(lambda x: x[:1], train)
-    temp = {}
+    temp, grads = {}, {}
     for chunk in ("auto", 0):
         cfg = ObjectiveConfig(t_final=40.0, checkpoint_chunk=chunk)
         f = jax.jit(jax.grad(lambda th, s, cfg=cfg: evaluate_theta(
             th, s, _base(), None, None, param=PARAM, cfg=cfg).objective))
-        ma = f.lower(theta, one).compile().memory_analysis()
-        temp[chunk] = ma.temp_size_in_bytes
+        compiled = f.lower(theta, one).compile()
+        temp[chunk] = compiled.memory_analysis().temp_size_in_bytes
+        grads[chunk] = np.asarray(flatten(compiled(theta, one))[0])
+    a, b = grads["auto"], grads[0]
+    np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-14 * np.max(np.abs(b)))
     print(f"40 s gradient temp memory: plain {temp[0] / 2**20:.1f} MiB, "
           f"checkpointed (chunks of 200) {temp['auto'] / 2**20:.2f} MiB")
     assert temp["auto"] < 0.1 * temp[0]

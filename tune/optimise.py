@@ -27,6 +27,8 @@ from ftdo_jax.gains import gains_to_dict
 from tune.objective import Breakdown, ObjectiveConfig, breakdown, is_feasible
 from tune.params import Parametrisation, decode
 
+_global_norm = getattr(getattr(optax, "tree", None), "norm", None) or optax.global_norm
+
 
 class NonFiniteGradient(FloatingPointError):
     """The gradient of the objective is NaN or infinite."""
@@ -115,7 +117,7 @@ def update_step(theta, opt_state, scenarios, base, model, reference, *,
 
     (_, b), grads = jax.value_and_grad(loss, has_aux=True)(theta)
     updates, opt_state = make_optimiser(opt_cfg).update(grads, opt_state, theta)
-    return optax.apply_updates(theta, updates), opt_state, b, grads, optax.global_norm(grads)
+    return optax.apply_updates(theta, updates), opt_state, b, grads, _global_norm(grads)
 
 
 def first_non_finite(grads: dict):
