@@ -58,9 +58,10 @@ def _offer_population(best: Incumbent, X, b: Breakdown, unflatten, cfg) -> np.nd
     return vals
 
 
-def _record(history, rnd, rollouts, vals, b: Breakdown, cfg):
+def _record(history, rnd, rollouts, vals, b: Breakdown, cfg, t_start):
     i = int(np.argmin(vals))
-    history.append({"round": rnd, "rollouts": rollouts, "best_objective": float(vals[i]),
+    history.append({"round": rnd, "rollouts": rollouts, "wall_s": time.perf_counter() - t_start,
+                    "best_objective": float(vals[i]),
                     "median_objective": float(np.median(vals)),
                     "n_feasible": int(sum(is_feasible(_row(b, j), cfg) for j in range(len(vals)))),
                     **{f"best_{k}": v for k, v in breakdown_to_dict(_row(b, i)).items()}})
@@ -100,7 +101,7 @@ def run_cma(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfig,
         finite = vals[np.isfinite(vals)]
         worst = float(np.max(finite)) if finite.size else 1.0
         es.tell(list(X), [float(v) if np.isfinite(v) else 10.0 * abs(worst) + 1e6 for v in vals])
-        _record(history, gen, rollouts, vals, b, cfg)
+        _record(history, gen, rollouts, vals, b, cfg, t_start)
         _curve_point(curve, heldout, best, "cma", rollouts)
         if progress is not None:
             progress(gen, float(np.min(vals)), rollouts)
@@ -133,7 +134,7 @@ def run_random(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfig,
         b = evaluate(jnp.asarray(X, dtype=x0_dtype), batch_fn(rnd))
         rollouts += p * batch_size
         vals = _offer_population(best, X, b, unflatten, cfg)
-        _record(history, rnd, rollouts, vals, b, cfg)
+        _record(history, rnd, rollouts, vals, b, cfg, t_start)
         _curve_point(curve, heldout, best, "random", rollouts)
         if progress is not None:
             progress(rnd, float(np.min(vals)), rollouts)

@@ -236,6 +236,7 @@ def run_gradient(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfi
         history.append({
             "step": step, "rollouts": rollouts, **breakdown_to_dict(b),
             "grad_norm": float(gnorm), "feasible": is_feasible(b, cfg),
+            "wall_s": time.perf_counter() - t_start,
             "gains": gains_to_dict(decode(theta, base, param)),
         })
         if bad is not None:
