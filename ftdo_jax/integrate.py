@@ -17,15 +17,33 @@ def _axpy(a, x, y):
     return jax.tree_util.tree_map(lambda xi, yi: yi + a * xi, x, y)
 
 
+#: Stages 2–4 of classical RK4: input y + a·k_prev at t + a, weight w in the sum.
+_STAGE_A = (0.5, 0.5, 1.0)
+_STAGE_W = (2.0, 2.0, 1.0)
+
+
 def rk4_step(f, t, y, dt, args):
-    """One classical Runge–Kutta step. Returns ``(y_next, aux_at_t)``."""
+    """One classical Runge–Kutta step. Returns ``(y_next, aux_at_t)``.
+
+    Stages 2–4 run as a ``lax.scan`` over one copy of ``f``: the same
+    arithmetic as writing them out (inputs y + (dt/2)·k, sum
+    ((k1 + 2 k2) + 2 k3) + k4), but XLA compiles ``f`` twice instead of four
+    times, and on the CPU each stage's derivative is materialised once instead
+    of being recomputed inside every fused op of the next stage.
+    """
     k1, aux = f(t, y, args)
-    k2, _ = f(t + dt / 2, _axpy(dt / 2, k1, y), args)
-    k3, _ = f(t + dt / 2, _axpy(dt / 2, k2, y), args)
-    k4, _ = f(t + dt, _axpy(dt, k3, y), args)
-    y_next = jax.tree_util.tree_map(
-        lambda y0, a, b, c, d: y0 + dt / 6 * (a + 2 * b + 2 * c + d), y, k1, k2, k3, k4
-    )
+    dtype = jax.tree_util.tree_leaves(y)[0].dtype
+
+    def stage(carry, aw):
+        k_prev, acc = carry
+        a, w = aw
+        k, _ = f(t + a, _axpy(a, k_prev, y), args)
+        return (k, jax.tree_util.tree_map(lambda s, ki: s + w * ki, acc, k)), None
+
+    a = jnp.asarray(_STAGE_A, dtype) * dt
+    w = jnp.asarray(_STAGE_W, dtype)
+    (_, acc), _ = lax.scan(stage, (k1, k1), (a, w))
+    y_next = jax.tree_util.tree_map(lambda y0, s: y0 + dt / 6 * s, y, acc)
     return y_next, aux
 
 
