@@ -59,7 +59,7 @@ def init_accumulator(n_joints: int, dtype) -> Accumulator:
 
 
 def accumulate(acc: Accumulator, k, t, e1, tau, omega, omega_hat, *, tol, t_obs,
-               last: bool = False) -> Accumulator:
+               last=False) -> Accumulator:
     """Add sample k (time t) to ``acc``.
 
     Args:
@@ -67,8 +67,9 @@ def accumulate(acc: Accumulator, k, t, e1, tau, omega, omega_hat, *, tol, t_obs,
       k: () int sample index; t: () its time.
       e1: (n,) tracking error q − q_d; tau, omega, omega_hat: (n,).
       tol: convergence tolerance [rad]; t_obs: observer-error window start [s].
-      last: True for the final sample N (static): it enters rmse, peak,
-        chattering, convergence and observer error, not iae/ise.
+      last: True for the final sample N (a bool or a traced () bool): it
+        enters rmse, peak, chattering, convergence and observer error, not
+        iae/ise.
     """
     over = jnp.max(jnp.abs(e1)) > tol
     a_abs = jnp.sum(jnp.abs(e1))
@@ -78,8 +79,8 @@ def accumulate(acc: Accumulator, k, t, e1, tau, omega, omega_hat, *, tol, t_obs,
     in_obs = t >= t_obs
     return Accumulator(
         last_over=jnp.where(over, jnp.asarray(k, jnp.int32), acc.last_over),
-        sum_abs=acc.sum_abs if last else acc.sum_abs + a_abs,
-        sum_sq=acc.sum_sq if last else acc.sum_sq + a_sq,
+        sum_abs=jnp.where(last, acc.sum_abs, acc.sum_abs + a_abs),
+        sum_sq=jnp.where(last, acc.sum_sq, acc.sum_sq + a_sq),
         sum_sq_all=acc.sum_sq_all + a_sq,
         peak=jnp.maximum(acc.peak, jnp.max(jnp.abs(tau))),
         chatter=acc.chatter + dtau,

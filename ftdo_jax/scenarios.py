@@ -241,7 +241,7 @@ class ScenarioConfig:
                 raise ConfigError(hi_name, list(hi), f"must have as many values as {lo_name}")
             n = max(len(lo), len(hi))
             lo, hi = (lo * n if len(lo) == 1 else lo), (hi * n if len(hi) == 1 else hi)
-            if any(a > b for a, b in zip(lo, hi)):
+            if any(a > b for a, b in zip(lo, hi, strict=True)):
                 raise ConfigError(f"{lo_name}/{hi_name}", [list(lo), list(hi)],
                                   "box low must be <= high in every joint")
             set_(self, lo_name, lo)
@@ -321,7 +321,7 @@ def _(arm: TwoLinkArm, factors, payload):
     """Factors for (m1, m2, I1, I2, r1, r2); the payload at the tip of link 2 is
     merged into link 2 (mass, centre of mass and inertia by the parallel-axis rule)."""
     m1, m2, I1, I2, r1, r2 = (v * f for v, f in zip(
-        (arm.m1, arm.m2, arm.I1, arm.I2, arm.r1, arm.r2), factors))
+        (arm.m1, arm.m2, arm.I1, arm.I2, arm.r1, arm.r2), factors, strict=True))
     m2p = m2 + payload
     r2p = (m2 * r2 + payload * arm.l2) / m2p
     I2p = I2 + m2 * (r2 - r2p) ** 2 + payload * (arm.l2 - r2p) ** 2
@@ -343,7 +343,7 @@ def draw_scenario(key, config: ScenarioConfig, nominal_arm=None, dtype=None) -> 
     arm = TwoLinkArm() if nominal_arm is None else nominal_arm
     dtype = jnp.result_type(float) if dtype is None else dtype
     n = arm.n_joints
-    ks = dict(zip(FAMILIES, jax.random.split(key, len(FAMILIES))))
+    ks = dict(zip(FAMILIES, jax.random.split(key, len(FAMILIES)), strict=True))
     u = functools.partial(_uniform, dtype=dtype)
     zeros2 = jnp.zeros(2, dtype)
     two_pi = (0.0, 2 * math.pi)
@@ -587,11 +587,9 @@ def simulate_scenario(scenario: Scenario, gains=None, *, controller="bfttc_ftdo"
     Returns:
       A :class:`~ftdo_jax.simulate.Trajectory` of the true plant.
     """
-    from ftdo_jax.powers import DEFAULT_EPS
-    from ftdo_jax.simulate import simulate
-
     from ftdo_jax.gains import Gains
-    from ftdo_jax.simulate import _is_concrete, max_stable_dt
+    from ftdo_jax.powers import DEFAULT_EPS
+    from ftdo_jax.simulate import _is_concrete, max_stable_dt, simulate
 
     ctrl = get_controller(controller)
     gains = ctrl.gains_type() if gains is None else gains

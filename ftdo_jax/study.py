@@ -1,24 +1,28 @@
-"""Batched studies: many closed-loop runs, chunked and sharded over every device.
+"""Batched studies: many closed-loop runs, chunked and spread over every device.
 
 A study runs one controller over a batch of scenarios and keeps, per sample,
 only its metrics (online accumulators in the scan carry, :mod:`ftdo_jax.online`),
 so memory is O(chunk), not O(chunk × steps). The batch is split into chunks of
-``chunk`` samples; each chunk is sharded over a 1-D mesh of all the devices
-JAX sees (``jax.shard_map``: every device runs ``vmap`` of the same per-sample
-function on its slice, no communication), so one command uses all CPU cores,
-one GPU or many.
+``chunk`` samples and each chunk into blocks of ``block`` samples; the blocks
+are spread over all the devices JAX sees (every device runs the same jitted,
+vmapped single-device program on its blocks, concurrently, no communication),
+so one command uses all CPU cores, one GPU or many.
 
 Determinism: sample i is drawn from ``fold_in(key, i)``, and its rollout
-depends on nothing else, so results are the same whatever the chunk size or
-device count (the tests check bit-identity for 1, 2 and 4 host devices).
+depends on nothing else, and every block runs the same compiled program, so
+results are bit-identical whatever the chunk size or device count for one
+block size (the tests check 1, 2 and 4 host devices). Why not ``shard_map``:
+see :func:`make_block_fn`.
 
 Resumability: with a :class:`ChunkStore`, each finished chunk is written
 atomically (temporary file + ``os.replace``); a restarted study skips the
 chunks already on disk, so an interrupted study loses no finished chunk.
 
 Multi-host: call ``jax.distributed.initialize()`` in every process before
-anything else; the mesh then spans all hosts' devices, each process feeds its
-addressable shards and process 0 writes the chunks (see docs/sections/montecarlo.md).
+anything else (``ftdo montecarlo --distributed``); ``jax.devices()`` then lists
+every host's devices, each process runs the blocks of its own devices, the
+results are all-gathered per chunk and process 0 writes the chunks (see
+docs/sections/montecarlo.md).
 """
 
 from __future__ import annotations
@@ -37,7 +41,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ftdo_jax._pytree import as_arrays
 from ftdo_jax.arm import TwoLinkArm
@@ -110,24 +113,30 @@ def sample_metrics(scenario: Scenario, gains, model, reference, spec: LoopSpec):
     acc_kw = dict(tol=spec.tol, t_obs=spec.t_obs)
 
     def step(carry, k):
-        y, div, t_div, acc = carry
+        y, div, t_div, acc, metrics = carry
         t = k.astype(dtype) * dt
         y_new, out = rk4_step(f, t, y, dt, args)
-        acc = accumulate(acc, k, t, y.q - out.q_ref, out.tau, out.omega, out.omega_hat, **acc_kw)
-        ok = _finite(y_new) & jnp.all(jnp.abs(y_new.q) <= spec.q_bound)
+        last = k == n_steps
+        acc = accumulate(acc, k, t, y.q - out.q_ref, out.tau, out.omega, out.omega_hat,
+                         last=last, **acc_kw)
+        done = finalize(acc, n_samples=n_steps + 1, h=dt, n_joints=n)
+        metrics = jax.tree_util.tree_map(lambda a, b: jnp.where(last, a, b), done, metrics)
+        ok = (_finite(y_new) & jnp.all(jnp.abs(y_new.q) <= spec.q_bound)) | last
         t_div = jnp.where((~ok) & (~div), t + dt, t_div)
         div = div | (~ok)
-        y = jax.tree_util.tree_map(lambda a, b: jnp.where(div, a, b), y, y_new)
-        return (y, div, t_div, acc), None
+        y = jax.tree_util.tree_map(lambda a, b: jnp.where(div | last, a, b), y, y_new)
+        return (y, div, t_div, acc, metrics), None
 
+    # Steps k = 0 … N − 1 advance the state; the extra iteration k = N only
+    # records the final sample and the metrics (its step is discarded), so all
+    # the arithmetic of a sample is in one compiled loop body.
     y0 = LoopState(q0, dq0, ctrl.init(wgains, q0, dq0))
-    carry0 = (y0, jnp.array(False), jnp.array(jnp.inf, dtype), init_accumulator(n, dtype))
-    (y, div, t_div, acc), _ = lax.scan(step, carry0, jnp.arange(n_steps))
-    t_fin = jnp.asarray(n_steps * dt, dtype)
-    _, out = f(t_fin, y, args)
-    acc = accumulate(acc, jnp.asarray(n_steps), t_fin, y.q - out.q_ref, out.tau, out.omega,
-                     out.omega_hat, last=True, **acc_kw)
-    return finalize(acc, n_samples=n_steps + 1, h=dt, n_joints=n), div, t_div
+    acc0 = init_accumulator(n, dtype)
+    m0 = jax.tree_util.tree_map(jnp.zeros_like, finalize(acc0, n_samples=n_steps + 1, h=dt,
+                                                         n_joints=n))
+    carry0 = (y0, jnp.array(False), jnp.array(jnp.inf, dtype), acc0, m0)
+    (_, div, t_div, _, metrics), _ = lax.scan(step, carry0, jnp.arange(n_steps + 1))
+    return metrics, div, t_div
 
 
 def batch_metrics(scenarios: Scenario, gains, model, reference, spec: LoopSpec) -> dict:
@@ -139,50 +148,35 @@ def batch_metrics(scenarios: Scenario, gains, model, reference, spec: LoopSpec) 
 # --------------------------------------------------------------------------- sharding
 
 
-def device_mesh(devices=None) -> Mesh:
-    """A 1-D mesh ``('batch',)`` over ``devices`` (default: every device, all hosts)."""
-    devices = jax.devices() if devices is None else devices
-    return Mesh(np.asarray(devices), ("batch",))
-
-
-def _shard_map(fn, mesh, in_specs, out_specs):
-    # No collectives run inside (each device maps over its own slice), so the
-    # varying-manual-axes check, which rejects a scan carry that starts
-    # replicated and becomes per-device, is switched off.
-    if hasattr(jax, "shard_map"):
-        return jax.shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=out_specs,
-                             check_vma=False)
-    from jax.experimental.shard_map import shard_map  # older JAX
-
-    return shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_rep=False)
+def study_devices(devices=None) -> list:
+    """The devices a study spreads over (default: every device, all hosts)."""
+    return list(jax.devices() if devices is None else devices)
 
 
 @functools.lru_cache(maxsize=32)
-def make_chunk_fn(source: Callable, spec: LoopSpec, mesh: Mesh):
-    """A jitted ``fn(indices, data, gains, model, reference) -> dict of (B,) arrays``,
-    sharded over ``mesh``.
+def make_block_fn(source: Callable, spec: LoopSpec):
+    """A jitted ``fn(indices, data, gains, model, reference) -> dict of (block,) arrays``.
 
     ``source(indices, data) -> Scenario`` builds the scenarios of the global
     sample indices (:class:`DrawSource`: random draws; :func:`take_source`: an
-    explicit batch); ``data``, the gains, the nominal model and the reference
-    are replicated; ``indices`` is split over the mesh's ``batch`` axis.
-    Cached on (source, spec, mesh), so repeated studies compile once.
+    explicit batch). Cached on (source, spec), so repeated studies compile once.
 
-    One call runs one block of ``block`` samples per device (the indices have
-    shape (n_devices × block,)); a chunk is several calls. So the compiled code
-    that computes a sample is the same whatever the chunk size, and it is the
-    same per device whatever the device count: XLA's CPU code generation
-    (vector body vs remainder loop, FMA contraction, a degenerate batch of 1)
-    otherwise changes the last bit of some results with the batch shape.
+    One call computes one block on one device, and :func:`run_chunks` spreads
+    the blocks over the devices (each device runs the same single-device
+    program). So the compiled code that computes a sample is the same whatever
+    the chunk size and device count. We measured that it is not otherwise: XLA
+    compiles the rollout of a ``shard_map``/``pmap``-partitioned program
+    differently from a 1-device one, and the chattering and observer error of
+    some samples then differed in the last bit between 1 and 2 devices; a
+    different vmap batch (a chunk of another size, a degenerate batch of 1)
+    changed it too.
     """
-    batch, rep = PartitionSpec("batch"), PartitionSpec()
 
-    def local(idx, data, gains, model, reference):
+    def block(idx, data, gains, model, reference):
         scen = source(idx, data)
         return {**batch_metrics(scen, gains, model, reference, spec), **scenario_parameters(scen)}
 
-    fn = _shard_map(local, mesh, in_specs=(batch, rep, rep, rep, rep), out_specs=batch)
-    return jax.jit(fn)
+    return jax.jit(block)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -204,18 +198,20 @@ def take_source(idx, batch):
     return jax.tree_util.tree_map(lambda x: x[safe], batch)
 
 
-def _global_indices(idx: np.ndarray, mesh: Mesh):
-    """``idx`` as a global array sharded over the mesh (works across hosts)."""
-    sharding = NamedSharding(mesh, PartitionSpec("batch"))
-    return jax.make_array_from_callback(idx.shape, sharding, lambda s: idx[s])
+def _gather_units(local: dict, n_units: int) -> list:
+    """Every unit's host arrays, on every process (units were run by their owner)."""
+    if jax.process_count() == 1:
+        return [local[u] for u in range(n_units)]
+    from jax.experimental import multihost_utils
 
-
-def _to_host(tree):
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        tree = multihost_utils.process_allgather(tree, tiled=True)
-    return jax.tree_util.tree_map(np.asarray, tree)
+    template = next(iter(local.values()))
+    stacked = {k: np.stack([local[u][k] if u in local else np.zeros_like(v)
+                            for u in range(n_units)]) for k, v in template.items()}
+    owner = np.array([u in local for u in range(n_units)])
+    every = multihost_utils.process_allgather((stacked, owner))  # leading axis: process
+    got, owners = every
+    pick = np.argmax(np.asarray(owners), axis=0)
+    return [{k: np.asarray(v)[pick[u], u] for k, v in got.items()} for u in range(n_units)]
 
 
 # --------------------------------------------------------------------------- storage
@@ -310,35 +306,52 @@ def chunk_plan(n: int, chunk: int, n_devices: int, block: int = 1) -> tuple[int,
     return chunk, int(math.ceil(n / chunk)) if n else 0
 
 
-def run_chunks(chunk_fn, args: tuple, n: int, chunk: int, mesh: Mesh, block: int, *,
+def run_chunks(block_fn, args: tuple, n: int, chunk: int, devices: list, block: int, *,
                store: ChunkStore | None = None, progress=None) -> StudyResult:
     """Run samples 0 … n − 1 in chunks; skip (load) chunks already in ``store``.
 
-    ``chunk_fn`` takes ``n_devices × block`` indices per call; a chunk is a
-    whole number of calls, and the last one is padded with the following
-    indices (their results are dropped).
+    A chunk is a whole number of blocks; block u of a chunk runs on device
+    ``devices[u % len(devices)]`` (those of this process, one thread per
+    device, so the devices run and compile concurrently). The last block is
+    padded with the following indices (their results are dropped).
     ``progress`` is a callable ``(n_done_samples_increment) -> None`` or None.
     """
-    chunk, n_chunks = chunk_plan(n, chunk, mesh.devices.size, block)
-    unit = mesh.devices.size * block
+    from concurrent.futures import ThreadPoolExecutor
+
+    n_dev = len(devices)
+    chunk, n_chunks = chunk_plan(n, chunk, n_dev, block)
+    me = jax.process_index()
+    mine = [d for d in devices if d.process_index == me]
+    placed = {d.id: jax.device_put(args, d) for d in mine}
+
+    def run_on(d, starts):
+        return {u: jax.tree_util.tree_map(np.asarray, block_fn(
+            jax.device_put(np.arange(s, s + block, dtype=np.uint32), d), *placed[d.id]))
+            for u, s in starts}
+
     parts, computed, wall = [], 0, 0.0
-    for c in range(n_chunks):
-        start, count = c * chunk, min(chunk, n - c * chunk)
-        if store is not None and store.has(c):
-            part = store.load(c)
-        else:
-            t0 = time.perf_counter()
-            outs = [chunk_fn(_global_indices(np.arange(s, s + unit, dtype=np.uint32), mesh), *args)
-                    for s in range(start, start + chunk, unit)]  # dispatched asynchronously
-            outs = [_to_host(o) for o in outs]
-            part = {k: np.concatenate([o[k] for o in outs])[:count] for k in outs[0]}
-            wall += time.perf_counter() - t0
-            computed += count
-            if store is not None:
-                store.save(c, part)
-        parts.append(part)
-        if progress is not None:
-            progress(count)
+    with ThreadPoolExecutor(max_workers=max(len(mine), 1)) as pool:
+        for c in range(n_chunks):
+            start, count = c * chunk, min(chunk, n - c * chunk)
+            if store is not None and store.has(c):
+                part = store.load(c)
+            else:
+                t0 = time.perf_counter()
+                units = list(enumerate(range(start, start + chunk, block)))
+                jobs = [pool.submit(run_on, d, [(u, s) for u, s in units
+                                                if devices[u % n_dev] is d]) for d in mine]
+                local = {}
+                for j in jobs:
+                    local.update(j.result())
+                outs = _gather_units(local, len(units))
+                part = {k: np.concatenate([o[k] for o in outs])[:count] for k in outs[0]}
+                wall += time.perf_counter() - t0
+                computed += count
+                if store is not None:
+                    store.save(c, part)
+            parts.append(part)
+            if progress is not None:
+                progress(count)
     if parts:
         samples = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     else:
@@ -418,12 +431,12 @@ def run_study(spec: StudySpec, *, out_dir=None, progress=None, devices=None, dty
     gains = as_arrays(ctrl.gains_type() if spec.gains is None else spec.gains, dtype)
     model = as_arrays(TwoLinkArm() if spec.model is None else spec.model, dtype)
     reference = as_arrays(as_reference(spec.reference), dtype)
-    mesh = device_mesh(devices)
+    devices = study_devices(devices)
     block = spec.block or default_block()
-    fn = make_chunk_fn(DrawSource(spec.scenarios), spec.loop, mesh)
+    fn = make_block_fn(DrawSource(spec.scenarios), spec.loop)
     store = ChunkStore(out_dir, spec.fingerprint(dtype)) if out_dir is not None else None
     key = jax.random.PRNGKey(spec.seed)
-    return run_chunks(fn, ((key, model), gains, model, reference), spec.n, spec.chunk, mesh,
+    return run_chunks(fn, ((key, model), gains, model, reference), spec.n, spec.chunk, devices,
                       block, store=store, progress=progress)
 
 
@@ -441,11 +454,11 @@ def run_batch(scenarios: Scenario, spec: LoopSpec, *, gains=None, model=None, re
     gains = as_arrays(ctrl.gains_type() if gains is None else gains, dtype)
     model = as_arrays(TwoLinkArm() if model is None else model, dtype)
     reference = as_arrays(as_reference(reference), dtype)
-    mesh = device_mesh(devices)
+    devices = study_devices(devices)
     block = block or default_block()
-    fn = make_chunk_fn(take_source, spec, mesh)
+    fn = make_block_fn(take_source, spec)
     n = int(scenarios.q0.shape[0])
-    return run_chunks(fn, (scenarios, gains, model, reference), n, chunk, mesh, block,
+    return run_chunks(fn, (scenarios, gains, model, reference), n, chunk, devices, block,
                       progress=progress)
 
 

@@ -1,0 +1,286 @@
+"""``ftdo montecarlo``: robustness of controllers over random scenarios.
+
+    ftdo montecarlo --controller bfttc_ftdo --controller bfttc --n 10000 \\
+        --seed 0 --t-final 10 [--family sinusoid model_error initial_state] \\
+        [--model-error 20] [--chunk 1024] [--gains FILE] [--config FILE.toml] \\
+        [--out DIR] [--resume DIR]
+
+Every controller runs on the same scenarios (same seed). Writes to DIR:
+``summary.json`` (n, n_diverged, the fraction converged within T5, mean and
+5/50/95/99 % quantiles of every metric, the diverged samples listed),
+``samples.npz`` (per-sample metrics ``<controller>__<metric>`` and scenario
+parameters ``scenario__<name>``), three figures, ``run.json`` (the settings,
+for ``--resume``) and ``chunks/<controller>/`` (finished chunks, written
+atomically; ``--resume DIR`` continues from them).
+
+A ``[montecarlo]`` table in ``--config`` sets the keys below, a ``[scenarios]``
+table the :class:`~ftdo_jax.scenarios.ScenarioConfig`; options override both.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+# Settings (defaults of the command; a [montecarlo] table or options override them).
+DEFAULTS = {
+    "controllers": ["bfttc_ftdo"],
+    "n": 1000,
+    "seed": 0,
+    "t_final": 10.0,
+    "chunk": 1024,
+    "block": None,  # None: 64 on CPU, 1024 on accelerators
+    "tol": 1e-3,
+    "out": "montecarlo",
+}
+MONTECARLO_KEYS = tuple(DEFAULTS)
+
+#: The options that ``run.json`` records and ``--resume`` restores.
+RESUMED = ("controller", "n", "seed", "t_final", "family", "model_error", "chunk", "block", "gains",
+           "config", "arm", "dt", "eps", "tol", "dtype", "plots")
+
+
+def _register_section():
+    from ftdo_jax.config import register_section
+
+    register_section("montecarlo", MONTECARLO_KEYS)
+
+
+_register_section()
+
+
+def register(sub, common):
+    p = sub.add_parser(
+        "montecarlo", parents=[common], help="Monte Carlo robustness study over random scenarios",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_study_options(p)
+    p.add_argument("--n", type=int, help=f"number of samples (default {DEFAULTS['n']})")
+    p.add_argument("--seed", type=int, help="PRNG seed (default 0)")
+    p.add_argument("--family", nargs="+", action="extend", metavar="F",
+                   help="scenario families (default sinusoid model_error initial_state); "
+                        "any of sinusoid multisine step pulse model_error payload "
+                        "initial_state noise saturation")
+    p.add_argument("--model-error", type=float, metavar="P",
+                   help="model error ±P %% (default 20; 0 <= P < 100)")
+    p.add_argument("--chunk", type=int, help="samples per chunk, written to disk as it finishes "
+                   "(default 1024)")
+    p.add_argument("--block", type=int, help="samples vmapped together per device (default 64 "
+                   "on CPU); results are bit-identical for one block size")
+    p.add_argument("--resume", metavar="DIR", help="continue the study in DIR (its settings are "
+                   "read from DIR/run.json)")
+    p.add_argument("--no-plots", dest="plots", action="store_false", help="skip the figures")
+    p.add_argument("--distributed", action="store_true",
+                   help="call jax.distributed.initialize() first: one process per host, the "
+                        "mesh spans every host's devices (coordinator from the environment: "
+                        "SLURM, Open MPI, or JAX_COORDINATOR_ADDRESS etc.)")
+    p.set_defaults(func=run, plots=True)
+
+
+def add_study_options(p):
+    """Loop options shared with ``ftdo sweep`` (``--controller`` may repeat)."""
+    p.add_argument("--config", metavar="FILE.toml", help="settings from a TOML file "
+                   "([simulation], [gains], [montecarlo], [scenarios], ...)")
+    p.add_argument("--controller", action="append", metavar="NAME",
+                   help="controller; repeat to compare several (default bfttc_ftdo)")
+    p.add_argument("--arm", help="nominal arm: two_link (default) or FILE.toml")
+    p.add_argument("--gains", metavar="FILE", help="gains from a JSON (ftdo tune) or TOML file "
+                   "(for the B-FTTC controllers)")
+    p.add_argument("--t-final", type=float, help="horizon in seconds")
+    p.add_argument("--dt", type=float, help="RK4 step in seconds (default 1e-3)")
+    p.add_argument("--eps", type=float, help="signed-power regularisation (default 1e-4)")
+    p.add_argument("--tol", type=float, help="convergence tolerance on |e1| [rad] (default 1e-3)")
+    p.add_argument("--out", metavar="DIR", help="output directory")
+
+
+def resolve_controllers(args, table: dict, t_final: float):
+    """One resolved loop (``cli.resolve_loop``) per ``--controller``."""
+    from ftdo_jax.cli import resolve_loop
+    from ftdo_jax.errors import ConfigError
+
+    names = args.controller or table.get("controllers") or DEFAULTS["controllers"]
+    if isinstance(names, str):
+        names = [names]
+    if not isinstance(names, list) or not names:
+        raise ConfigError("controllers", names, "must be a list of controller names")
+    loops = {}
+    for name in dict.fromkeys(names):
+        ns = argparse.Namespace(**{**vars(args), "controller": name, "t_final": t_final})
+        loops[name] = resolve_loop(ns, t_final_default=t_final)
+    return loops
+
+
+def _pick(args, name, table, default):
+    v = getattr(args, name, None)
+    return v if v is not None else table.get(name, default)
+
+
+def _bounds(loops):
+    from ftdo_jax.bounds import fixed_time_bounds
+    from ftdo_jax.gains import Gains
+
+    for s in loops.values():
+        if isinstance(s.gains, Gains):
+            return {k: float(v) for k, v in fixed_time_bounds(s.gains)._asdict().items()}
+    return None
+
+
+def _load_resume(args):
+    from ftdo_jax.errors import ConfigError
+
+    path = Path(args.resume) / "run.json"
+    if not path.is_file():
+        raise ConfigError("resume", args.resume, "has no run.json (not a montecarlo output dir)")
+    saved = json.loads(path.read_text())
+    for k in RESUMED:
+        setattr(args, k, saved.get(k))
+    args.out = args.resume
+    return args
+
+
+def run(args) -> int:
+    import numpy as np
+    from tqdm import tqdm
+
+    from ftdo_jax.config import load_toml
+    from ftdo_jax.errors import ConfigError
+    from ftdo_jax.scenarios import ScenarioConfig
+    from ftdo_jax.study import LoopSpec, StudySpec, run_study, summarize
+
+    if getattr(args, "distributed", False):
+        import jax
+
+        jax.distributed.initialize()  # before anything touches a device
+    if args.resume:
+        args = _load_resume(args)
+    cfg = load_toml(args.config) if args.config else {}
+    table = dict(cfg.get("montecarlo", {}))
+    n = _pick(args, "n", table, DEFAULTS["n"])
+    seed = _pick(args, "seed", table, DEFAULTS["seed"])
+    t_final = _pick(args, "t_final", table, cfg.get("simulation", {}).get("t_final",
+                                                                         DEFAULTS["t_final"]))
+    chunk = _pick(args, "chunk", table, DEFAULTS["chunk"])
+    block = _pick(args, "block", table, DEFAULTS["block"])
+    tol = _pick(args, "tol", table, DEFAULTS["tol"])
+    out = Path(_pick(args, "out", table, DEFAULTS["out"]))
+    for name, v in (("n", n), ("seed", seed), ("chunk", chunk)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < (1 if name == "chunk" else 0):
+            raise ConfigError(name, v, "must be an integer >= " + ("1" if name == "chunk" else "0"))
+    if block is not None and (isinstance(block, bool) or not isinstance(block, int) or block < 1):
+        raise ConfigError("block", block, "must be an integer >= 1")
+    if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not tol > 0:
+        raise ConfigError("tol", tol, "must be a number > 0")
+    scen = dict(cfg.get("scenarios", {}))
+    if args.family:
+        scen["families"] = list(args.family)
+    if args.model_error is not None:
+        scen["model_error_percent"] = args.model_error
+    scenarios = ScenarioConfig.from_dict(scen)
+    loops = resolve_controllers(args, table, float(t_final))
+    bounds = _bounds(loops)
+    t_obs = bounds["T4"] if bounds else 0.0
+
+    out.mkdir(parents=True, exist_ok=True)
+    run_json = {k: getattr(args, k, None) for k in RESUMED}
+    (out / "run.json").write_text(json.dumps(run_json, indent=2))
+    dtype = np.float64 if args.dtype == "float64" else np.float32
+
+    import jax
+
+    results, t_start = {}, time.perf_counter()
+    for name, s in loops.items():
+        spec = StudySpec(
+            loop=LoopSpec(controller=name, t_final=s.t_final, dt=s.dt, eps=s.eps, tol=float(tol),
+                          t_obs=float(t_obs)),
+            scenarios=scenarios, n=n, seed=seed, chunk=chunk, block=block, gains=s.gains,
+            model=s.arm, reference=s.reference,
+        )
+        with tqdm(total=n, unit="sample", desc=name, file=sys.stderr, dynamic_ncols=True,
+                  smoothing=0.3) as bar:
+            results[name] = run_study(spec, out_dir=out / "chunks" / name, progress=bar.update,
+                                      dtype=dtype)
+    wall = time.perf_counter() - t_start
+
+    summary = {
+        "settings": {"n": n, "seed": seed, "t_final": float(t_final), "tol": float(tol),
+                     "chunk": chunk, "block": block, "dtype": args.dtype,
+                     "dt": next(iter(loops.values())).dt, "eps": next(iter(loops.values())).eps,
+                     "scenarios": scenarios.to_dict()},
+        "bounds": bounds,
+        "devices": {"count": jax.device_count(), "platform": jax.default_backend(),
+                    "processes": jax.process_count()},
+        "wall_s": round(wall, 2),
+        "controllers": {},
+    }
+    t5 = bounds["T5"] if bounds else None
+    arrays = {}
+    for name, r in results.items():
+        summary["controllers"][name] = {
+            **summarize(r.samples, t5=t5),
+            "wall_s": round(r.wall_s, 2), "n_computed": r.n_computed,
+            "samples_per_s": round(r.n_computed / r.wall_s, 1) if r.wall_s > 0 else None,
+        }
+        for k, v in r.samples.items():
+            if k in _METRIC_KEYS:
+                arrays[f"{name}__{k}"] = v
+            else:
+                arrays.setdefault(f"scenario__{k}", v)
+    if jax.process_index() == 0:
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        np.savez(out / "samples.npz", **arrays)
+        if args.plots:
+            summary["plots"] = make_plots(results, out, t5=t5, t_final=float(t_final))
+            (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    print_summary(summary, out)
+    return 0
+
+
+_METRIC_KEYS = ("convergence_time", "rmse", "iae", "ise", "peak_torque", "chattering",
+                "observer_rms", "diverged", "t_diverged")
+
+
+def make_plots(results: dict, out: Path, *, t5, t_final):
+    """The study's three figures; returns their paths."""
+    import numpy as np
+
+    from experiments.study_plots import distribution_figure, scatter_figure
+
+    ok = {k: ~np.asarray(r.samples["diverged"], bool) for k, r in results.items()}
+    conv = {k: r.samples["convergence_time"][ok[k]] for k, r in results.items()}
+    peak = {k: r.samples["peak_torque"][ok[k]] for k, r in results.items()}
+    amp = {k: r.samples["force_amplitude"][ok[k]] for k, r in results.items()}
+    n = next(iter(results.values())).n
+    paths = [
+        distribution_figure(conv, out / "convergence_time.png", quantity="convergence time",
+                            unit="s", t5=t5, t_final=t_final,
+                            title=f"Convergence time (|e1| ≤ tol), {n} scenarios"),
+        distribution_figure(peak, out / "peak_torque.png", quantity="peak |τ|", unit="N m",
+                            log=True, title=f"Peak torque, {n} scenarios"),
+        scatter_figure(amp, conv, out / "convergence_vs_amplitude.png",
+                       xlabel="disturbance amplitude bound max_i Σ|a| [N]",
+                       ylabel="convergence time [s]", t5=t5,
+                       title="Convergence time against disturbance amplitude"),
+    ]
+    return [os.path.basename(p) for p in paths]
+
+
+def print_summary(summary: dict, out: Path) -> None:
+    b = summary["bounds"]
+    print(f"{summary['settings']['n']} scenarios, t_final {summary['settings']['t_final']} s, "
+          f"{summary['devices']['count']} {summary['devices']['platform']} device(s), "
+          f"{summary['wall_s']} s" + (f", T5 = {b['T5']:.4g} s" if b else ""))
+    for name, s in summary["controllers"].items():
+        conv = s["metrics"]["convergence_time"]
+        frac = s.get("fraction_converged_within_T5")
+        fmt = lambda v: "inf" if v is None else f"{v:.4g}"  # noqa: E731
+        print(f"  {name:<12} diverged {s['n_diverged']:>5}   "
+              + (f"within T5 {100 * frac:6.2f} %   " if frac is not None else "")
+              + f"conv. time median {fmt(conv['q50'])} s, q99 {fmt(conv['q99'])} s   "
+              f"rmse median {fmt(s['metrics']['rmse']['q50'])} rad   "
+              f"peak |tau| q99 {fmt(s['metrics']['peak_torque']['q99'])} N m")
+    print(f"  wrote {out}/summary.json, samples.npz" + (
+        ", " + ", ".join(summary["plots"]) if summary.get("plots") else ""))

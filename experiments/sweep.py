@@ -1,0 +1,139 @@
+"""``ftdo sweep``: convergence time over a grid of initial states.
+
+    ftdo sweep --q1 -1 1 41 --q2 -1 1 41 [--controller bfttc_ftdo --controller bfttc]
+               [--dq0 0 0] [--t-final 5] [--out DIR]
+
+The nominal arm (plant = model), the paper's disturbance f = [0.2 sin t,
+0.2 cos t], q̇(0) = ``--dq0``, and q(0) on the grid. Writes ``sweep.json``
+(per controller: max and median convergence time, fraction within T5,
+diverged and unconverged cells), ``sweep.npz`` (the grids) and
+``sweep_heatmap.png``: convergence time with T5 marked on the colour bar —
+the picture of "fixed time, independent of the initial state".
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+# Settings.
+T_FINAL = 5.0
+PAPER_FORCE = {"sin_amplitude": (0.2, 0.2), "sin_frequency": (1.0, 1.0),
+               "sin_phase": (0.0, math.pi / 2)}
+OUT = "sweep"
+
+
+def register(sub, common):
+    from experiments.montecarlo import add_study_options
+
+    p = sub.add_parser("sweep", parents=[common], help="convergence time over a grid of q(0)",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_study_options(p)
+    p.add_argument("--q1", type=float, nargs=3, metavar=("LOW", "HIGH", "N"),
+                   default=[-1.0, 1.0, 41], help="grid of q1(0) [rad] (default -1 1 41)")
+    p.add_argument("--q2", type=float, nargs=3, metavar=("LOW", "HIGH", "N"),
+                   default=[-1.0, 1.0, 41], help="grid of q2(0) [rad] (default -1 1 41)")
+    p.add_argument("--dq0", type=float, nargs=2, metavar="DQ", default=[0.0, 0.0],
+                   help="initial rates [rad/s] (default 0 0)")
+    p.add_argument("--chunk", type=int, default=1024, help="samples per chunk (default 1024)")
+    p.add_argument("--block", type=int, help="samples vmapped together per device")
+    p.set_defaults(func=run)
+
+
+def grid_axis(spec, name):
+    """``numpy.linspace`` of a (low, high, n) triple; ConfigError if malformed."""
+    import numpy as np
+
+    from ftdo_jax.errors import ConfigError
+
+    lo, hi, n = spec
+    if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
+        raise ConfigError(name, list(spec), "low must be <= high, both finite")
+    if n != int(n) or n < 1:
+        raise ConfigError(name, list(spec), "the number of points must be an integer >= 1")
+    return np.linspace(lo, hi, int(n))
+
+
+def grid_scenarios(q1, q2, dq0, nominal, dtype):
+    """A batch of scenarios: q(0) over the grid (row-major, q2 slowest), nominal plant."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from ftdo_jax._pytree import as_arrays
+    from ftdo_jax.scenarios import Scenario, ScenarioForce
+
+    Q1, Q2 = np.meshgrid(q1, q2)
+    n = Q1.size
+    rep = lambda x: jnp.broadcast_to(jnp.asarray(x, dtype), (n,) + np.shape(x))  # noqa: E731
+    force = ScenarioForce(
+        sin_amplitude=rep(PAPER_FORCE["sin_amplitude"]), sin_frequency=rep(PAPER_FORCE["sin_frequency"]),
+        sin_phase=rep(PAPER_FORCE["sin_phase"]), ms_amplitude=rep(((0.0, 0.0),)),
+        ms_frequency=rep(((0.0, 0.0),)), ms_phase=rep(((0.0, 0.0),)), step_value=rep((0.0, 0.0)),
+        step_on=rep(0.0), step_off=rep(0.0),
+    )
+    plant = as_arrays(nominal, dtype)
+    plant = type(plant)(**{k: rep(v) for k, v in vars(plant).items()})
+    return Scenario(
+        q0=jnp.asarray(np.stack([Q1.ravel(), Q2.ravel()], axis=1), dtype), dq0=rep(dq0),
+        plant=plant, disturbance=force, noise_key=jnp.zeros((n, 2), jnp.uint32),
+        noise_q=rep(0.0), noise_dq=rep(0.0), tau_max=rep(jnp.inf),
+    )
+
+
+def run(args) -> int:
+    import numpy as np
+    from tqdm import tqdm
+
+    from experiments.montecarlo import _bounds, resolve_controllers
+    from ftdo_jax.study import LoopSpec, run_batch
+
+    q1, q2 = grid_axis(args.q1, "q1"), grid_axis(args.q2, "q2")
+    t_final = args.t_final if args.t_final is not None else T_FINAL
+    loops = resolve_controllers(args, {}, float(t_final))
+    bounds = _bounds(loops)
+    t5 = bounds["T5"] if bounds else None
+    tol = args.tol if args.tol is not None else 1e-3
+    dtype = np.float64 if args.dtype == "float64" else np.float32
+    out = Path(args.out or OUT)
+    out.mkdir(parents=True, exist_ok=True)
+    grids, report, arrays = {}, {"q1": list(args.q1), "q2": list(args.q2), "dq0": args.dq0,
+                                 "t_final": float(t_final), "tol": tol, "bounds": bounds,
+                                 "controllers": {}}, {"q1": q1, "q2": q2}
+    for name, s in loops.items():
+        scen = grid_scenarios(q1, q2, args.dq0, s.arm, dtype)
+        spec = LoopSpec(controller=name, t_final=s.t_final, dt=s.dt, eps=s.eps, tol=float(tol),
+                        t_obs=bounds["T4"] if bounds else 0.0)
+        with tqdm(total=q1.size * q2.size, unit="sample", desc=name, file=sys.stderr) as bar:
+            r = run_batch(scen, spec, gains=s.gains, model=s.arm, reference=s.reference,
+                          chunk=args.chunk, block=args.block, progress=bar.update)
+        conv = np.where(r.samples["diverged"], np.inf, r.samples["convergence_time"])
+        grid = conv.reshape(q2.size, q1.size)
+        grids[name] = grid
+        arrays[f"{name}__convergence_time"] = grid
+        arrays[f"{name}__peak_torque"] = r.samples["peak_torque"].reshape(grid.shape)
+        fin = np.isfinite(grid)
+        report["controllers"][name] = {
+            "max_convergence_time": float(grid[fin].max()) if fin.any() else None,
+            "median_convergence_time": float(np.median(grid[fin])) if fin.any() else None,
+            "n_not_converged": int((~fin).sum()), "n_diverged": int(r.samples["diverged"].sum()),
+            "fraction_within_T5": float(np.mean(grid <= t5)) if t5 is not None else None,
+            "wall_s": round(r.wall_s, 2),
+        }
+    from experiments.study_plots import heatmap_figure
+
+    report["plot"] = Path(heatmap_figure(q1, q2, grids, out / "sweep_heatmap.png", t5=t5,
+                                         t_final=float(t_final),
+                                         title=f"Convergence time over q(0), q̇(0) = {args.dq0}")
+                          ).name
+    (out / "sweep.json").write_text(json.dumps(report, indent=2))
+    np.savez(out / "sweep.npz", **arrays)
+    for name, c in report["controllers"].items():
+        mx = c["max_convergence_time"]
+        print(f"{name:<12} max conv. time {mx if mx is None else round(mx, 4)} s"
+              + (f" (T5 = {t5:.4g} s), within T5 {100 * c['fraction_within_T5']:.1f} %" if t5 else "")
+              + f", not converged {c['n_not_converged']}, diverged {c['n_diverged']}")
+    print(f"wrote {out}/sweep.json, sweep.npz, {report['plot']}")
+    return 0
