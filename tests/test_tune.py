@@ -193,6 +193,23 @@ def test_non_finite_gradient_stops_the_run(train):
             assert np.all(np.isfinite(v))
 
 
+def test_incumbent_selection():
+    """Fixed set: the lowest feasible objective wins; fresh batches: the latest round's."""
+    from tune.objective import Breakdown
+    from tune.optimise import Incumbent
+
+    def bd(v, peak=100.0):
+        return Breakdown(*(jnp.asarray(x) for x in (v, v, 0.0, 0.0, 0.0, 0.0, peak, 1.7, 0.5, 0)))
+
+    best, latest = Incumbent("best"), Incumbent("latest")
+    for inc in (best, latest):
+        assert inc.offer("a", bd(1.0), CFG, 0)
+        assert not inc.offer("x", bd(0.1, peak=CFG.tau_max + 1), CFG, 1)  # infeasible
+        inc.offer("b", bd(2.0), CFG, 1)
+        inc.offer("c", bd(1.5), CFG, 1)
+    assert best.theta == "a" and latest.theta == "c"
+
+
 # --------------------------------------------------------------------------- checkpointing
 
 

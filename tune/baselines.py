@@ -47,13 +47,13 @@ def _row(b: Breakdown, i: int) -> Breakdown:
     return Breakdown(*(v[i] for v in b))
 
 
-def _offer_population(best: Incumbent, X, b: Breakdown, unflatten, cfg) -> np.ndarray:
+def _offer_population(best: Incumbent, X, b: Breakdown, unflatten, cfg, rnd) -> np.ndarray:
     vals = np.asarray(b.objective, dtype=float)
     vals = np.where(np.isfinite(vals), vals, np.inf)
     for i in np.argsort(vals):
         if not np.isfinite(vals[i]):
             break
-        if best.offer(unflatten(jnp.asarray(X[i])), _row(b, i), cfg):
+        if best.offer(unflatten(jnp.asarray(X[i])), _row(b, i), cfg, rnd):
             break  # the lowest feasible one
     return vals
 
@@ -76,7 +76,7 @@ def run_cma(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfig,
             batch_fn: Callable[[int], Any], budget: int, batch_size: int, *,
             sigma0: float = 0.3, popsize: int | None = None, seed: int = 0,
             heldout: HeldOut | None = None, model=None, reference=None,
-            progress=None) -> TunerResult:
+            progress=None, select: str = "best") -> TunerResult:
     """CMA-ES (the ``cma`` package) from ``theta0`` with step ``sigma0`` (log units).
 
     Generation g is evaluated on ``batch_fn(g)``; it runs while a whole
@@ -91,13 +91,13 @@ def run_cma(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfig,
         opts["popsize"] = int(popsize)
     es = cma.CMAEvolutionStrategy(np.asarray(x0, float), float(sigma0), opts)
     evaluate = make_population_eval(unflatten, base, param, cfg, model, reference)
-    best, history, curve = Incumbent(), [], []
+    best, history, curve = Incumbent(select), [], []
     rollouts, gen = 0, 0
     while rollouts + es.popsize * batch_size <= budget:
         X = np.asarray(es.ask())
         b = evaluate(jnp.asarray(X, dtype=x0.dtype), batch_fn(gen))
         rollouts += len(X) * batch_size
-        vals = _offer_population(best, X, b, unflatten, cfg)
+        vals = _offer_population(best, X, b, unflatten, cfg, gen)
         finite = vals[np.isfinite(vals)]
         worst = float(np.max(finite)) if finite.size else 1.0
         es.tell(list(X), [float(v) if np.isfinite(v) else 10.0 * abs(worst) + 1e6 for v in vals])
@@ -114,7 +114,7 @@ def run_random(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfig,
                batch_fn: Callable[[int], Any], budget: int, batch_size: int, *,
                spread: float = math.log(4.0), round_size: int = 10, seed: int = 0,
                heldout: HeldOut | None = None, model=None, reference=None,
-               progress=None) -> TunerResult:
+               progress=None, select: str = "best") -> TunerResult:
     """Random search: θ uniform in θ0 ± ``spread`` per entry (log units for
     positive gains: a factor e^spread either way), in rounds of ``round_size``
     candidates; the first candidate of the first round is θ0 itself."""
@@ -124,7 +124,7 @@ def run_random(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfig,
     x0 = np.asarray(x0, float)
     rng = np.random.default_rng(seed)
     evaluate = make_population_eval(unflatten, base, param, cfg, model, reference)
-    best, history, curve = Incumbent(), [], []
+    best, history, curve = Incumbent(select), [], []
     rollouts, rnd = 0, 0
     while rollouts + batch_size <= budget:
         p = min(round_size, (budget - rollouts) // batch_size)
@@ -133,7 +133,7 @@ def run_random(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfig,
             X[0] = x0
         b = evaluate(jnp.asarray(X, dtype=x0_dtype), batch_fn(rnd))
         rollouts += p * batch_size
-        vals = _offer_population(best, X, b, unflatten, cfg)
+        vals = _offer_population(best, X, b, unflatten, cfg, rnd)
         _record(history, rnd, rollouts, vals, b, cfg, t_start)
         _curve_point(curve, heldout, best, "random", rollouts)
         if progress is not None:

@@ -214,8 +214,8 @@ def run(args) -> int:
             return fixed_train
         return draw_scenarios(train_key, B, scen_cfg, nominal, start=i * B, dtype=dtype)
 
-    common = dict(model=nominal, reference=None)
-    heldout = HeldOut(heldout_set, base, param, obj_cfg, **common)
+    common = dict(model=nominal, reference=None, select="latest" if fresh else "best")
+    heldout = HeldOut(heldout_set, base, param, obj_cfg, model=nominal)
     show = not args.no_progress
     t_total = time.perf_counter()
 

@@ -134,18 +134,31 @@ def first_non_finite(grads: dict):
 
 
 class Incumbent:
-    """The best feasible candidate seen so far (by training objective)."""
+    """The chosen candidate so far: the feasible one with the lowest training objective.
 
-    def __init__(self):
+    ``select = "best"`` (a fixed training set) compares every candidate seen.
+    ``select = "latest"`` (fresh batches: objectives of different rounds are on
+    different scenarios and do not compare) keeps the best feasible candidate
+    of the latest round that had one.
+    """
+
+    def __init__(self, select: str = "best"):
+        if select not in ("best", "latest"):
+            raise ConfigError("select", select, "allowed: best, latest")
+        self.select = select
         self.theta = None
         self.train: Breakdown | None = None
         self.value = math.inf
+        self.round = -1
         self.version = 0
 
-    def offer(self, theta, b: Breakdown, cfg: ObjectiveConfig) -> bool:
+    def offer(self, theta, b: Breakdown, cfg: ObjectiveConfig, round_: int = 0) -> bool:
         v = float(b.objective)
-        if is_feasible(b, cfg) and v < self.value:
-            self.theta, self.train, self.value = theta, b, v
+        if not is_feasible(b, cfg):
+            return False
+        newer = self.select == "latest" and round_ > self.round
+        if newer or v < self.value:
+            self.theta, self.train, self.value, self.round = theta, b, v, round_
             self.version += 1
             return True
         return False
@@ -198,7 +211,8 @@ class HeldOut:
 def run_gradient(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfig,
                  opt_cfg: OptimiserConfig, batch_fn: Callable[[int], Any], *,
                  heldout: HeldOut | None = None, eval_every: int = 10, model=None,
-                 reference=None, progress=None, batch_size: int | None = None) -> TunerResult:
+                 reference=None, progress=None, batch_size: int | None = None,
+                 select: str = "best") -> TunerResult:
     """Tune by Adam on the objective.
 
     Args:
@@ -213,6 +227,8 @@ def run_gradient(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfi
         ``eval_every`` steps and at the end.
       progress: optional callable ``(step, objective, grad_norm)``.
       batch_size: rollouts per step (default: the batch's leading size).
+      select: "best" (fixed training set) or "latest" (fresh batches); see
+        :class:`Incumbent`.
 
     Raises:
       NonFiniteGradient: naming the step and the parameter.
@@ -221,7 +237,7 @@ def run_gradient(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfi
     theta = jax.tree_util.tree_map(jnp.asarray, theta0)
     opt_state = make_optimiser(opt_cfg).init(theta)
     base_arr = as_arrays(base)
-    best = Incumbent()
+    best = Incumbent(select)
     history, curve = [], []
     rollouts = 0
     for step in range(opt_cfg.steps):
@@ -232,7 +248,7 @@ def run_gradient(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfi
             param=param, cfg=cfg, opt_cfg=opt_cfg)
         rollouts += bsz
         bad = first_non_finite(grads)
-        best.offer(theta, b, cfg)
+        best.offer(theta, b, cfg, step)
         history.append({
             "step": step, "rollouts": rollouts, **breakdown_to_dict(b),
             "grad_norm": float(gnorm), "feasible": is_feasible(b, cfg),
