@@ -9,6 +9,7 @@ with ``--gains``), ``gains_<tuner>.json`` for every tuner, ``history.json``,
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import math
 import sys
@@ -39,6 +40,7 @@ DEFAULTS: dict = {
         "cma_popsize": 8,
         "random_spread": 1.0,
         "random_round": 10,
+        "mn_pairs": [],
     },
     "objective": {
         "t_final": 3.0,
@@ -98,6 +100,18 @@ def _num(v, name):
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
         raise ConfigError(name, v, "must be a finite number > 0")
     return float(v)
+
+
+def mn_pairs(v, base) -> list:
+    """The (m, n) pairs of the outer search: ``[]`` means the starting gains' own."""
+    if not isinstance(v, (list, tuple)):
+        raise ConfigError("tune.mn_pairs", v, "must be a list of [m, n] pairs")
+    out = []
+    for pair in v:
+        if not isinstance(pair, (list, tuple)) or len(pair) != 2:
+            raise ConfigError("tune.mn_pairs", v, "must be a list of [m, n] pairs")
+        out.append((pair[0], pair[1]))
+    return list(dict.fromkeys(out)) or [(base.m, base.n)]
 
 
 def parse_baselines(v) -> tuple:
@@ -219,12 +233,12 @@ def run(args) -> int:
     show = not args.no_progress
     t_total = time.perf_counter()
 
-    def describe(name, theta, rollouts, wall, train_b):
+    def describe(name, theta, rollouts, wall, train_b, gains_base=base, scorer=heldout):
         if theta is None:
             return {"tuner": name, "feasible": False, "rollouts": rollouts, "wall_s": wall,
                     "note": "no feasible candidate found"}
-        gains = decode(theta, base, param)
-        held_b = heldout(theta, (name, "final"))
+        gains = decode(theta, gains_base, param)
+        held_b = scorer(theta, (name, "final"))
         return {
             "tuner": name, "rollouts": rollouts, "wall_s": wall,
             "train": breakdown_to_dict(train_b), "heldout": breakdown_to_dict(held_b),
@@ -243,26 +257,46 @@ def run(args) -> int:
     curves = {}
     histories = {}
 
-    # gradient tuner
-    bar = _tqdm(show, total=opt_cfg.steps, desc="gradient")
+    # gradient tuner, once per (m, n) pair (the steps split between the pairs)
+    pairs = mn_pairs(t["mn_pairs"], base)
+    bases = [validate_gains(dataclasses.replace(base, m=m, n=n), nominal.n_joints)
+             for m, n in pairs]
+    pair_cfg = dataclasses.replace(opt_cfg, steps=max(1, opt_cfg.steps // len(pairs)))
+    curve, hist, runs, offset, wall = [(0, results["paper"]["heldout"]["cost"])], [], [], 0, 0.0
+    for (m, n), base_mn in zip(pairs, bases, strict=True):
+        held_mn = heldout if (m, n) == (base.m, base.n) else HeldOut(
+            heldout_set, base_mn, param, obj_cfg, model=nominal)
+        label = "gradient" if len(pairs) == 1 else f"gradient m/n={m}/{n}"
+        bar = _tqdm(show, total=pair_cfg.steps, desc=label)
 
-    def grad_progress(step, value, gnorm):
-        bar.set_postfix(cost=f"{value:.5g}", grad=f"{gnorm:.3g}")
-        bar.update(1)
+        def grad_progress(step, value, gnorm, bar=bar):
+            bar.set_postfix(cost=f"{value:.5g}", grad=f"{gnorm:.3g}")
+            bar.update(1)
 
-    try:
-        res = run_gradient(theta0, base, param, obj_cfg, opt_cfg, batch_fn, heldout=heldout,
-                           eval_every=max(1, eval_every // B), progress=grad_progress,
-                           batch_size=B, **common)
-    except NonFiniteGradient as exc:
+        try:
+            res = run_gradient(theta0, base_mn, param, obj_cfg, pair_cfg, batch_fn,
+                               heldout=held_mn, eval_every=max(1, eval_every // B),
+                               progress=grad_progress, batch_size=B, **common)
+        except NonFiniteGradient as exc:
+            bar.close()
+            _write_json(out / "history.json", {"gradient": hist + exc.history})
+            print(f"ftdo: {exc} (m/n = {m}/{n})", file=sys.stderr)
+            return 1
         bar.close()
-        _write_json(out / "history.json", {"gradient": exc.history})
-        print(f"ftdo: {exc}", file=sys.stderr)
-        return 1
-    bar.close()
-    histories["gradient"] = res.history
-    curves["gradient"] = [(0, results["paper"]["heldout"]["cost"])] + res.curve
-    results["gradient"] = describe("gradient", res.theta, res.rollouts, res.wall_s, res.train)
+        hist += [{**h, "m": m, "n": n} for h in res.history]
+        curve += [(offset + r, c) for r, c in res.curve]
+        offset += res.rollouts
+        wall += res.wall_s
+        runs.append((res, base_mn, held_mn))
+    feasible = [r for r in runs if r[0].theta is not None]
+    histories["gradient"] = hist
+    curves["gradient"] = curve
+    if feasible:
+        res, base_mn, held_mn = min(feasible, key=lambda r: float(r[0].train.objective))
+        results["gradient"] = describe("gradient", res.theta, offset, wall, res.train,
+                                       base_mn, held_mn)
+    else:
+        results["gradient"] = describe("gradient", None, offset, wall, None)
 
     for name in t["baselines"]:
         bar = _tqdm(show, total=budget, desc=name)
