@@ -186,11 +186,11 @@ def rollout_numpy(c: PaperCase, q0, dq0=None, *, t_final: float, dt: float = 1e-
     for k in range(n_steps):
         t = k * dt
         k1 = f(t, y)
-        k2 = f(t + dt / 2, tuple(a + dt / 2 * b for a, b in zip(y, k1)))
-        k3 = f(t + dt / 2, tuple(a + dt / 2 * b for a, b in zip(y, k2)))
-        k4 = f(t + dt, tuple(a + dt * b for a, b in zip(y, k3)))
+        k2 = f(t + dt / 2, tuple(a + dt / 2 * b for a, b in zip(y, k1, strict=True)))
+        k3 = f(t + dt / 2, tuple(a + dt / 2 * b for a, b in zip(y, k2, strict=True)))
+        k4 = f(t + dt, tuple(a + dt * b for a, b in zip(y, k3, strict=True)))
         y = tuple(a + dt / 6 * (b1 + 2 * b2 + 2 * b3 + b4)
-                  for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
+                  for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4, strict=True))
     return y
 
 

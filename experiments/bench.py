@@ -73,18 +73,20 @@ def set_dtype(dtype: str) -> None:
 
 
 def time_calls(fn, repeats: int):
-    """(first-call seconds, median of ``repeats`` later calls, all of them)."""
+    """(first-call seconds, median of ``repeats`` later calls, all of them, median
+    process CPU seconds of those calls, all threads)."""
     import jax
 
     t0 = time.perf_counter()
     jax.block_until_ready(fn())
     first = time.perf_counter() - t0
-    walls = []
+    walls, cpus = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         jax.block_until_ready(fn())
         walls.append(time.perf_counter() - t0)
-    return first, statistics.median(walls), walls
+        cpus.append(time.process_time() - c0)
+    return first, statistics.median(walls), walls, statistics.median(cpus)
 
 
 def machine_info() -> dict:
@@ -107,9 +109,16 @@ def machine_info() -> dict:
     }
 
 
-def _record(impl, dtype, batch, n_steps, wall, **extra) -> dict:
-    return {"impl": impl, "dtype": dtype, "batch": batch, "steps": n_steps,
-            "t_final": n_steps * DT, "wall_s": wall, "steps_per_s": batch * n_steps / wall, **extra}
+def _record(impl, dtype, batch, n_steps, wall, cpu=None, **extra) -> dict:
+    """One result; ``cpu_ns_per_step`` is process CPU time per sample-step (all
+    threads), which other processes on a shared machine disturb far less than
+    the wall time."""
+    rec = {"impl": impl, "dtype": dtype, "batch": batch, "steps": n_steps,
+           "t_final": n_steps * DT, "wall_s": wall, "steps_per_s": batch * n_steps / wall}
+    if cpu is not None:
+        rec["cpu_ns_per_step"] = cpu / (batch * n_steps) * 1e9
+    rec.update(extra)
+    return rec
 
 
 # ----------------------------------------------------------------- JAX
@@ -130,9 +139,9 @@ def bench_jax(dtype: str, batch: int, t_final: float, repeats: int, *, sharded: 
     def call():
         return fast_rollout(q0=q0, t_final=t_final, dt=DT, eps=EPS, devices=devices).q
 
-    first, wall, walls = time_calls(call, repeats)
+    first, wall, walls, cpu = time_calls(call, repeats)
     res = fast_rollout(q0=q0, t_final=t_final, dt=DT, eps=EPS, devices=devices)
-    return _record("jax_sharded" if sharded else "jax", dtype, batch, n_steps, wall,
+    return _record("jax_sharded" if sharded else "jax", dtype, batch, n_steps, wall, cpu,
                    compile_s=max(first - wall, 0.0), repeats=walls, n_devices=len(devices),
                    diverged=int(np.sum(np.asarray(res.diverged))))
 
@@ -148,8 +157,8 @@ def bench_jax_vmap(batch: int, t_final: float, repeats: int) -> dict:
     q0 = jnp.asarray(initial_states(batch))
     run = jax.jit(jax.vmap(lambda q: simulate(TwoLinkArm(), Gains(), q, t_final=t_final, dt=DT,
                                               eps=EPS, check_dt=False).q))
-    first, wall, walls = time_calls(lambda: run(q0), repeats)
-    return _record("jax_vmap", "float64", batch, int(round(t_final / DT)), wall,
+    first, wall, walls, cpu = time_calls(lambda: run(q0), repeats)
+    return _record("jax_vmap", "float64", batch, int(round(t_final / DT)), wall, cpu,
                    compile_s=max(first - wall, 0.0), repeats=walls, n_devices=1)
 
 
@@ -183,16 +192,17 @@ def bench_gradient(batch: int, t_final: float, repeats: int) -> list[dict]:
         return None if mem is None else mem.temp_size_in_bytes / 2**20
 
     fwd = jax.jit(cost_fn(False))
-    first, t_fwd, _ = time_calls(lambda: fwd(gains), repeats)
-    out = [_record("jax_forward_cost", "float64", batch, n_steps, t_fwd, compile_s=max(first - t_fwd, 0),
+    first, t_fwd, _, cpu = time_calls(lambda: fwd(gains), repeats)
+    out = [_record("jax_forward_cost", "float64", batch, n_steps, t_fwd, cpu,
+                   compile_s=max(first - t_fwd, 0),
                    temp_mib=temp_mib(fwd), cost=float(fwd(gains)))]
     for ck in (False, True):
         grad = jax.jit(jax.grad(cost_fn(ck)))
-        first, t_g, _ = time_calls(lambda: grad(gains), repeats)
+        first, t_g, _, cpu = time_calls(lambda: grad(gains), repeats)
         g = grad(gains)
         finite = all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(g))
         out.append(_record("jax_grad_checkpoint" if ck else "jax_grad", "float64", batch, n_steps,
-                           t_g, compile_s=max(first - t_g, 0), temp_mib=temp_mib(grad),
+                           t_g, cpu, compile_s=max(first - t_g, 0), temp_mib=temp_mib(grad),
                            cost_vs_forward=t_g / t_fwd, finite=finite))
     return out
 
@@ -205,24 +215,25 @@ def bench_numpy(batch: int, t_final: float, repeats: int) -> dict:
 
     case = PaperCase(eps=EPS)
     q0 = initial_states(batch)
-    walls = []
+    walls, cpus = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         rollout_numpy(case, q0, t_final=t_final, dt=DT)
         walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
     return _record("numpy", "float64", batch, int(round(t_final / DT)), statistics.median(walls),
-                   repeats=walls)
+                   statistics.median(cpus), repeats=walls)
 
 
 def bench_scipy(n_samples: int, t_final: float) -> dict:
     from experiments.baselines_numpy import PaperCase, rollout_scipy
 
     case = PaperCase(eps=EPS)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     _, nfev = rollout_scipy(case, initial_states(n_samples), t_final=t_final, rtol=SCIPY_RTOL,
                             atol=SCIPY_ATOL)
-    wall = time.perf_counter() - t0
-    return _record("scipy", "float64", n_samples, int(round(t_final / DT)), wall, nfev=nfev,
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return _record("scipy", "float64", n_samples, int(round(t_final / DT)), wall, cpu, nfev=nfev,
                    method="RK45", rtol=SCIPY_RTOL, atol=SCIPY_ATOL,
                    note="one rollout at a time; steps = 1 ms steps of the same horizon")
 
@@ -292,7 +303,7 @@ def ratios(results: list[dict]) -> dict:
 
 def format_table(report: dict) -> str:
     lines = [f"{'impl':<20} {'dtype':<8} {'batch':>6} {'dev':>4} {'steps':>6} "
-             f"{'steps/s':>12} {'compile s':>10}  note"]
+             f"{'steps/s':>12} {'CPU ns/step':>12} {'compile s':>10}  note"]
     for r in report["results"]:
         note = ""
         if "cost_vs_forward" in r:
@@ -304,8 +315,9 @@ def format_table(report: dict) -> str:
         if r.get("diverged"):
             note += f" {r['diverged']} diverged"
         comp = f"{r['compile_s']:10.2f}" if "compile_s" in r else f"{'-':>10}"
+        cpu = f"{r['cpu_ns_per_step']:12.4g}" if "cpu_ns_per_step" in r else f"{'-':>12}"
         lines.append(f"{r['impl']:<20} {r['dtype']:<8} {r['batch']:>6} {r.get('n_devices', 1):>4} "
-                     f"{r['steps']:>6} {r['steps_per_s']:>12.4g} {comp}  {note}")
+                     f"{r['steps']:>6} {r['steps_per_s']:>12.4g} {cpu} {comp}  {note}")
     rt = report["ratios"]
     lines.append("JAX/NumPy (float64, best JAX per batch): "
                  + ", ".join(f"B={b}: {v:.3g}x" for b, v in rt["jax_over_numpy"].items()))

@@ -4,7 +4,14 @@ import numpy as np
 import pytest
 
 from experiments import bench
-from experiments.baselines_numpy import PaperCase, dsig, rollout_numpy, rollout_scipy, sig, vector_field
+from experiments.baselines_numpy import (
+    PaperCase,
+    dsig,
+    rollout_numpy,
+    rollout_scipy,
+    sig,
+    vector_field,
+)
 from ftdo_jax import Gains, TwoLinkArm
 
 
@@ -63,11 +70,11 @@ def test_numpy_batch_equals_one_at_a_time_and_scipy_is_close():
     yb = rollout_numpy(c, q0, t_final=0.05)
     for i in range(2):
         yi = rollout_numpy(c, q0[i:i + 1], t_final=0.05)
-        for a, b in zip(yb, yi):
+        for a, b in zip(yb, yi, strict=True):
             np.testing.assert_allclose(a[i], b[0], rtol=0, atol=1e-14)
     ys, nfev = rollout_scipy(c, q0, t_final=0.05, rtol=1e-9, atol=1e-12)
     assert nfev > 0
-    for a, b in zip(yb, ys):
+    for a, b in zip(yb, ys, strict=True):
         np.testing.assert_allclose(a, b, atol=1e-7)
 
 

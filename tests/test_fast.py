@@ -10,7 +10,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ftdo_jax import Gains, SinusoidForce, SinusoidReference, TwoLinkArm, simulate, trajectory_metrics
+from ftdo_jax import (
+    Gains,
+    SinusoidForce,
+    SinusoidReference,
+    TwoLinkArm,
+    simulate,
+    trajectory_metrics,
+)
 from ftdo_jax._pytree import as_arrays
 from ftdo_jax.errors import ConfigError
 from ftdo_jax.fast import fast_rollout, make_fast_rollout
@@ -26,7 +33,7 @@ def _simulate_batch(q0, *, gains_list=None, controller="bfttc_ftdo", eps=1e-4, m
     gains_list = gains_list or [Gains()] * len(q0)
     return [simulate(TwoLinkArm(), g, q, t_final=t_final, controller=controller, eps=eps,
                      model=model, q_bound=q_bound, check_dt=False)
-            for g, q in zip(gains_list, q0)]
+            for g, q in zip(gains_list, q0, strict=True)]
 
 
 def _assert_equal(res, trajs, tol=TOL, observer=True):
@@ -100,7 +107,7 @@ def test_gradient_matches_simulate_gradient():
     for ck in (False, True):
         run = make_fast_rollout(dt=1e-3, n_steps=n, model_is_plant=True, checkpoint=ck)
         got = jax.grad(lambda g: jnp.mean(run(arm, arm, g, ref, dist, q0, jnp.zeros_like(q0)).ise))(g0)
-        for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+        for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want), strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-14)
 
 
