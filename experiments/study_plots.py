@@ -107,8 +107,7 @@ def heatmap_figure(q1, q2, grids: dict, path, *, t5: float | None = None, t_fina
     fig, axes = plt.subplots(1, k, figsize=(5.2 * k + 1, 4.4), squeeze=False)
     finite = np.concatenate([g[np.isfinite(g)].ravel() for g in grids.values()] or [np.zeros(1)])
     vmax = max(float(finite.max()) if finite.size else 1.0, t5 or 0.0) * 1.02
-    cmap = plt.get_cmap("viridis").copy()
-    cmap.set_over("tab:red")
+    cmap = plt.get_cmap("viridis").with_extremes(over="tab:red")
     im = None
     for ax, (name, g) in zip(axes[0], grids.items(), strict=False):
         shown = np.where(np.isfinite(g), g, vmax * 10)
