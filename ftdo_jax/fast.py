@@ -53,7 +53,7 @@ from ftdo_jax.gains import Gains, validate_gains
 from ftdo_jax.powers import DEFAULT_EPS, sig_powers
 from ftdo_jax.reference import as_reference
 
-#: Controllers with a struct-of-arrays closed loop here (others fall back to vmap).
+#: Controllers with a struct-of-arrays closed loop here (for others, vmap ``simulate``).
 SOA_CONTROLLERS = ("bfttc_ftdo", "bfttc")
 
 
@@ -61,8 +61,8 @@ class FastResult(NamedTuple):
     """Final state of a batch of rollouts (batch-leading).
 
     Attributes:
-      q, dq: (B, n) joint angles and rates at t_final.
-      ctrl: (B, n) the observer's Γ at t_final (``()`` for B-FTTC without it).
+      q, dq: (B, 2) joint angles and rates at t_final.
+      ctrl: (B, 2) the observer's Γ at t_final (``()`` for B-FTTC without it).
       ise: (B,) ∫‖e1‖² dt by the rectangle rule over the steps (the ``ise`` of
         :func:`ftdo_jax.trajectory_metrics` on a trajectory with save_every = 1).
       diverged: (B,) bool; t_diverged: (B,) time of divergence (+inf if none).

@@ -77,6 +77,21 @@ def test_batched_gains_equal_per_sample_simulate():
     _assert_equal(res, _simulate_batch(Q0, gains_list=gl))
 
 
+def test_batched_arm_model_and_reference_equal_per_sample_simulate():
+    """Per-sample plant, model and reference (a study's draws) against simulate."""
+    arms = [TwoLinkArm(), TwoLinkArm(m2=1.0), TwoLinkArm(l1=0.4, g=9.7)]
+    models = [TwoLinkArm(), TwoLinkArm(m2=0.9), TwoLinkArm(I1=0.07)]
+    refs = [SinusoidReference(), SinusoidReference(amplitude=(0.5, 1.0)),
+            SinusoidReference(frequency=(2.0, 0.5), offset=(0.1, -0.2))]
+    stack = lambda xs: jax.tree_util.tree_map(  # noqa: E731
+        lambda *v: jnp.stack(v), *[as_arrays(x, jnp.float64) for x in xs])
+    res = fast_rollout(stack(arms), Gains(), Q0, t_final=T, model=stack(models),
+                       reference=stack(refs), batched=("arm", "model", "reference"))
+    trajs = [simulate(a, Gains(), q, t_final=T, model=m, reference=r, check_dt=False)
+             for a, m, r, q in zip(arms, models, refs, Q0, strict=True)]
+    _assert_equal(res, trajs)
+
+
 def test_divergence_freeze_matches_simulate():
     """|q| > q_bound freezes the state at the same step as simulate's rollout."""
     q0 = np.array([[0.2, 0.2], [0.2, 0.9]])
