@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import importlib.util
 import json
 import math
 import sys
@@ -123,6 +124,8 @@ def parse_baselines(v) -> tuple:
     for b in v:
         if b not in BASELINES:
             raise ConfigError("baseline", b, f"unknown; allowed: {', '.join(BASELINES)}")
+    if "cma" in v and importlib.util.find_spec("cma") is None:
+        raise ConfigError("baseline", "cma", "needs the cma package: pip install 'ftdo-jax[baselines]'")
     return tuple(dict.fromkeys(v))
 
 
