@@ -118,22 +118,25 @@ def run_metrics(traj, *, t5: float, t4: float, tol: float) -> dict:
     return m
 
 
-def simulate_all(t_final, dt, eps, save_every):
-    """The runs of both cases; returns (trajectories, metadata) keyed by run name."""
+def simulate_all(t_final, dt, eps, save_every, gains=None):
+    """The runs of both cases; returns (trajectories, metadata) keyed by run name.
+
+    ``gains`` replaces the paper's B-FTTC/FTDO gains (e.g. from ``ftdo tune``)."""
     import jax.numpy as jnp
 
     from ftdo_jax import Gains, TwoLinkArm
     from ftdo_jax.controllers.nstsmc import NSTSMCGains, validate_nstsmc_gains
 
     arm = TwoLinkArm()
+    gains = Gains() if gains is None else gains
     q0s = jnp.asarray(CASE1_Q0)
     runs, meta, timing = {}, {}, {}
     base = validate_nstsmc_gains(NSTSMCGains())
     rhos = jnp.asarray((base.rho, *NSTSMC_RHO_CHECK))
     jobs = (
-        ("bfttc_ftdo", lambda p: Gains(), q0s, lambda p: p,
+        ("bfttc_ftdo", lambda p: gains, q0s, lambda p: p,
          "Case 1: B-FTTC+FTDO from 3 initial states (vmapped)"),
-        ("bfttc", lambda p: Gains(), q0s, lambda p: p,
+        ("bfttc", lambda p: gains, q0s, lambda p: p,
          "B-FTTC without observer from 3 initial states (vmapped)"),
         ("nstsmc", lambda rho: base.replace(rho=rho), rhos,
          lambda p: jnp.asarray(CASE2_Q0, dtype=p.dtype),
@@ -314,17 +317,18 @@ def write_figures(runs, out: Path, bounds, t_final) -> list[str]:
 
 
 def reproduce(out, *, t_final=T_FINAL, dt=DT, eps=EPS, save_every=SAVE_EVERY, tol=None,
-              dtype="float64", plots=True) -> dict:
+              dtype="float64", plots=True, gains=None) -> dict:
     """Run both cases, write figures and metrics to ``out``; return the report."""
-    from ftdo_jax import Gains, fixed_time_bounds
+    from ftdo_jax import Gains, fixed_time_bounds, gains_to_dict
     from ftdo_jax.metrics import DEFAULT_TOL
 
     tol = DEFAULT_TOL if tol is None else tol
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    bounds = {k: float(v) for k, v in fixed_time_bounds(Gains())._asdict().items()}
-    runs, meta, timing = simulate_all(t_final, dt, eps, save_every)
+    gains = Gains() if gains is None else gains
+    bounds = {k: float(v) for k, v in fixed_time_bounds(gains)._asdict().items()}
+    runs, meta, timing = simulate_all(t_final, dt, eps, save_every, gains)
     report = summarise(runs, meta, bounds, tol)
     report["settings"] = {
         "t_final": t_final, "dt": dt, "eps": eps, "save_every": save_every, "tol": tol,
@@ -332,6 +336,7 @@ def reproduce(out, *, t_final=T_FINAL, dt=DT, eps=EPS, save_every=SAVE_EVERY, to
         "reference": "q_d(t) = [sin t, cos t] rad (not stated in the paper; NOTES.md)",
         "disturbance": "f(t) = [0.2 sin t, 0.2 cos t] N at the end effector",
         "nstsmc": "reconstruction of eq. (47), ftdo_jax/controllers/nstsmc.py",
+        "gains": gains_to_dict(gains),
     }
     _log(f"[4/4] metrics and figures -> {out}/")
     if plots:
@@ -362,6 +367,8 @@ def register(sub, common) -> None:
                    help="convergence tolerance on max_j |e1_j| in rad (default 1e-3, "
                         "ftdo_jax.metrics.DEFAULT_TOL)")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
+    p.add_argument("--gains", metavar="FILE", help="B-FTTC/FTDO gains from a JSON (ftdo tune's "
+                   "gains.json) or TOML file instead of the paper's")
     p.set_defaults(func=run)
 
 
@@ -370,9 +377,15 @@ def run(args) -> int:
 
     if args.tol is not None and not (math.isfinite(args.tol) and args.tol > 0):
         raise ConfigError("tol", args.tol, "must be a finite number > 0")
+    gains = None
+    if args.gains:
+        from ftdo_jax.config import load_gains_file
+        from ftdo_jax.gains import validate_gains
+
+        gains = validate_gains(load_gains_file(args.gains), 2)
     report = reproduce(args.out, t_final=args.t_final, dt=args.dt, eps=args.eps,
                        save_every=args.save_every, tol=args.tol, dtype=args.dtype,
-                       plots=not args.no_plots)
+                       plots=not args.no_plots, gains=gains)
     print()
     print("\n".join(table_lines(report)))
     print(f"\nwrote {args.out}/metrics.json, metrics.md"

@@ -94,3 +94,10 @@ def test_bad_input_exits_2(argv, tmp_path, capsys):
     assert main(["reproduce", "--out", str(tmp_path), "--no-plots", *argv]) == 2
     err = capsys.readouterr().err
     assert err.startswith("ftdo: error:") and err.count("\n") == 1
+
+
+def test_gains_file_is_read_and_checked(tmp_path, capsys):
+    bad = tmp_path / "gains.json"
+    bad.write_text('{"gains": {"alpha1": 1.5}}')
+    assert main(["reproduce", "--out", str(tmp_path), "--no-plots", "--gains", str(bad)]) == 2
+    assert "gains.alpha1 = 1.5: must lie in (0, 1)" in capsys.readouterr().err
