@@ -284,6 +284,64 @@ def check_agreement(n_samples: int = 4, t_final: float = 0.5, tol: float = AGREE
             "ok": all(dev[k] <= tol for k in checked), "jax_version": jax.__version__}
 
 
+# ----------------------------------------------------------------- diagnostics
+
+
+def transcendental_costs(n: int = 8192, reps: int = 500) -> dict:
+    """CPU ns per element of float64 exp, log, sin, tanh: XLA (inside a jitted
+    ``lax.scan``, as in the rollout) and NumPy (one call per repeat)."""
+    import jax
+    import jax.numpy as jnp
+
+    set_dtype("float64")
+    ops = {"exp": (jnp.exp, np.exp), "log": (jnp.log, np.log), "sin": (jnp.sin, np.sin),
+           "tanh": (jnp.tanh, np.tanh)}
+    x = np.linspace(0.1, 0.9, n)
+    out = {}
+    for name, (jop, nop) in ops.items():
+        f = jax.jit(lambda v, jop=jop: jax.lax.scan(
+            lambda c, _: (0.5 * jop(c) + 0.3, None), v, None, length=reps)[0])
+        jax.block_until_ready(f(x))
+        c0 = time.process_time()
+        jax.block_until_ready(f(x))
+        xla = (time.process_time() - c0) / (n * reps) * 1e9
+        c0 = time.process_time()
+        for _ in range(reps):
+            nop(x)
+        out[name] = {"xla_ns": xla, "numpy_ns": (time.process_time() - c0) / (n * reps) * 1e9}
+    return out
+
+
+def hlo_op_counts(batch: int = 4096) -> dict:
+    """Elementwise ops on (batch,) arrays in the compiled fast rollout (one RK4
+    stage, the body of its inner scan), and the transcendentals among them."""
+    import re
+    from collections import Counter
+
+    import jax
+    import jax.numpy as jnp
+
+    from ftdo_jax import Gains, TwoLinkArm
+    from ftdo_jax._pytree import as_arrays
+    from ftdo_jax.disturbance import SinusoidForce
+    from ftdo_jax.fast import make_fast_rollout
+    from ftdo_jax.reference import SinusoidReference
+
+    set_dtype("float64")
+    run = jax.jit(make_fast_rollout("bfttc_ftdo", EPS, dt=DT, n_steps=10, model_is_plant=True))
+    args = [as_arrays(x, jnp.float64) for x in
+            (TwoLinkArm(), TwoLinkArm(), Gains(), SinusoidReference(), SinusoidForce())]
+    q0 = jnp.full((batch, 2), 0.2)
+    txt = run.lower(*args, q0, jnp.zeros_like(q0)).compile().as_text()
+    ops = Counter(re.findall(rf"= f64\[{batch}\]\{{0\}} ([a-z][\w-]*)\(", txt))
+    skip = {"parameter", "broadcast", "bitcast", "constant"}
+    trans = ("exponential", "log", "sine", "cosine", "tanh", "divide")
+    return {"elementwise_ops": sum(v for k, v in ops.items() if k not in skip),
+            "fusions": txt.count(" fusion("), **{k: ops.get(k, 0) for k in trans},
+            "note": "static counts in the compiled program: the inner stage body once, plus "
+                    "the work outside it (initial stage inputs, divergence check)"}
+
+
 # ----------------------------------------------------------------- report
 
 
@@ -380,6 +438,9 @@ def register(sub, common) -> None:
     )
     p.add_argument("--quick", action="store_true", help="short horizons and few repeats (< 3 min)")
     p.add_argument("--out", metavar="FILE.json", help="write the report as JSON")
+    p.add_argument("--diagnostics", action="store_true",
+                   help="also time float64 exp/log/sin/tanh in XLA and NumPy, and count the "
+                        "ops in the compiled fast rollout")
     p.set_defaults(func=run)
 
 
@@ -389,7 +450,15 @@ def run(args) -> int:
     if args.out and os.path.isdir(args.out):
         raise ConfigError("out", args.out, "must be a file path, not a directory")
     report = run_bench(quick=args.quick, log=lambda s: print(s, file=sys.stderr, flush=True))
+    if args.diagnostics:
+        report["transcendentals_cpu_ns"] = transcendental_costs()
+        report["hlo_op_counts"] = hlo_op_counts()
     print(format_table(report))
+    if args.diagnostics:
+        for k, v in report["transcendentals_cpu_ns"].items():
+            print(f"float64 {k:<5} CPU ns/element: XLA {v['xla_ns']:.2f}, NumPy {v['numpy_ns']:.2f}")
+        print("compiled fast rollout (static counts):", {k: v for k, v in report["hlo_op_counts"].items()
+                                                         if k != "note"})
     print(f"total {report['total_s']:.0f} s")
     if args.out:
         with open(args.out, "w") as fh:

@@ -104,3 +104,11 @@ def test_cli_rejects_directory_out(tmp_path, capsys):
 
     assert main(["bench", "--quick", "--out", str(tmp_path)]) == 2
     assert "out" in capsys.readouterr().err
+
+
+def test_signed_powers_share_log_in_compiled_kernel():
+    """One log|x| per signed-power variable (e1, e2, E per joint) per RK4 stage,
+    two exps per variable, and the jvp that gives α̇_v adds none."""
+    counts = bench.hlo_op_counts(batch=8)
+    assert counts["log"] == 6
+    assert counts["exponential"] == 12
