@@ -105,7 +105,7 @@ def run(args) -> int:
     for name, s in loops.items():
         scen = grid_scenarios(q1, q2, args.dq0, s.arm, dtype)
         spec = LoopSpec(controller=name, t_final=s.t_final, dt=s.dt, eps=s.eps, tol=float(tol),
-                        t_obs=bounds["T4"] if bounds else 0.0)
+                        t_obs=bounds["T4"] if bounds else 0.0, model_is_plant=True)
         with tqdm(total=q1.size * q2.size, unit="sample", desc=name, file=sys.stderr) as bar:
             r = run_batch(scen, spec, gains=s.gains, model=s.arm, reference=s.reference,
                           chunk=args.chunk, block=args.block, progress=bar.update)

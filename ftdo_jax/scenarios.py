@@ -454,9 +454,16 @@ def draw_scenarios(key, n: int, config: ScenarioConfig | None = None, nominal_ar
 
 
 def draw_from_indices(key, indices, config, nominal_arm=None, dtype=None) -> Scenario:
-    """Scenarios for the given global sample indices (traceable; used by studies)."""
+    """Scenarios for the given global sample indices (jitted; traceable, used by studies)."""
+    arm = TwoLinkArm() if nominal_arm is None else nominal_arm
+    dtype = jnp.result_type(float) if dtype is None else jnp.dtype(dtype)
+    return _draw_jit(key, jnp.asarray(indices, jnp.uint32), arm, config=config, dtype=dtype)
+
+
+@functools.partial(jax.jit, static_argnames=("config", "dtype"))
+def _draw_jit(key, indices, arm, *, config, dtype):
     keys = sample_keys(key, indices)
-    return jax.vmap(lambda k: draw_scenario(k, config, nominal_arm, dtype))(keys)
+    return jax.vmap(lambda k: draw_scenario(k, config, arm, dtype))(keys)
 
 
 def scenario_parameters(scenario: Scenario) -> dict:

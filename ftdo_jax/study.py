@@ -76,6 +76,10 @@ class LoopSpec:
       tol: convergence tolerance [rad].
       t_obs: observer error is measured for t ≥ t_obs [s] (T4 by default in the CLI).
       q_bound: |q| beyond this [rad] counts as divergence (as in ``simulate``).
+      model_is_plant: the plant is the controller's model (no model error):
+        the closed loop's fast path (``make_vector_field(model_is_plant=True)``),
+        equal to the full form to rounding. :func:`run_study` sets it from the
+        scenario families.
     """
 
     controller: str = "bfttc_ftdo"
@@ -85,6 +89,7 @@ class LoopSpec:
     tol: float = DEFAULT_TOL
     t_obs: float = 0.0
     q_bound: float = 100.0
+    model_is_plant: bool = False
 
     @property
     def n_steps(self) -> int:
@@ -104,7 +109,7 @@ def sample_metrics(scenario: Scenario, gains, model, reference, spec: LoopSpec):
       ``(Metrics, diverged (), t_diverged ())``.
     """
     ctrl, wgains = wrap_for_scenario(spec.controller, gains, scenario, spec.dt)
-    f = make_vector_field(ctrl, spec.eps)
+    f = make_vector_field(ctrl, spec.eps, model_is_plant=spec.model_is_plant)
     args = LoopArgs(scenario.plant, model, wgains, reference, scenario.disturbance)
     q0, dq0 = scenario.q0, scenario.dq0
     dtype = q0.dtype
@@ -433,7 +438,10 @@ def run_study(spec: StudySpec, *, out_dir=None, progress=None, devices=None, dty
     reference = as_arrays(as_reference(spec.reference), dtype)
     devices = study_devices(devices)
     block = spec.block or default_block()
-    fn = make_block_fn(DrawSource(spec.scenarios), spec.loop)
+    # the draws start the plant from the model and only these families change it
+    same = not (spec.scenarios.has("model_error") or spec.scenarios.has("payload"))
+    loop = dataclasses.replace(spec.loop, model_is_plant=spec.loop.model_is_plant or same)
+    fn = make_block_fn(DrawSource(spec.scenarios), loop)
     store = ChunkStore(out_dir, spec.fingerprint(dtype)) if out_dir is not None else None
     key = jax.random.PRNGKey(spec.seed)
     return run_chunks(fn, ((key, model), gains, model, reference), spec.n, spec.chunk, devices,
