@@ -449,6 +449,12 @@ def run(args) -> int:
 
     if args.out and os.path.isdir(args.out):
         raise ConfigError("out", args.out, "must be a file path, not a directory")
+    import importlib.util
+
+    if importlib.util.find_spec("scipy") is None:
+        raise ConfigError("scipy", "not installed",
+                          "ftdo bench times a SciPy baseline: pip install 'ftdo-jax[bench]' "
+                          "(from a checkout: pip install '.[bench]')")
     report = run_bench(quick=args.quick, log=lambda s: print(s, file=sys.stderr, flush=True))
     if args.diagnostics:
         report["transcendentals_cpu_ns"] = transcendental_costs()
