@@ -217,6 +217,9 @@ class ScenarioConfig:
         for f in fams:
             if f not in FAMILIES:
                 raise ConfigError("family", f, f"unknown; allowed: {', '.join(FAMILIES)}")
+        if "step" in fams and "pulse" in fams:
+            raise ConfigError("family", ["step", "pulse"],
+                              "step and pulse share one force term; choose one")
         set_ = object.__setattr__
         set_(self, "families", tuple(dict.fromkeys(fams)))
         for name in ("sin_amplitude", "sin_frequency", "multisine_amplitude", "multisine_band",

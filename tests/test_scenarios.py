@@ -23,7 +23,7 @@ from ftdo_jax.scenarios import (
 )
 
 KEY = jax.random.PRNGKey(3)
-ALL = ScenarioConfig(families=FAMILIES)
+ALL = ScenarioConfig(families=tuple(f for f in FAMILIES if f != "step"))
 
 
 def _take(tree, i):
@@ -53,7 +53,7 @@ def test_switching_a_family_leaves_the_others_draws_alone():
 
 
 def test_draws_lie_in_their_ranges():
-    cfg = ScenarioConfig(families=FAMILIES, model_error_percent=10.0, payload_mass=(0.0, 0.0),
+    cfg = ScenarioConfig(families=ALL.families, model_error_percent=10.0, payload_mass=(0.0, 0.0),
                          q0_low=(-0.5, 0.0), q0_high=(0.5, 0.1))
     s = draw_scenarios(KEY, 200, cfg)
     nom = TwoLinkArm()
@@ -144,6 +144,7 @@ def test_wrappers_reduce_to_the_controller_and_do_their_job():
     {"dq0_low": 1.0, "dq0_high": 0.0},
     {"sin_amplitude": (0.5, 0.1)},
     {"tau_max": 0.0},
+    {"families": ("step", "pulse")},
 ])
 def test_bad_config_raises(kw):
     with pytest.raises(ConfigError):
