@@ -127,3 +127,19 @@ def test_converges_and_weights_bounded_over_40s():
     e = np.asarray(tr.q - tr.q_ref)
     assert np.max(np.abs(e[t >= 3.0])) < 1e-3
     assert np.isfinite(float(trajectory_metrics(tr, tol=1e-3).convergence_time))
+
+
+def test_nstsmc_runs_on_three_joints():
+    """Per-joint gains broadcast to n joints (ftdo_jax.gains.per_joint's rule)."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from ftdo_jax import simulate
+    from ftdo_jax.controllers.nstsmc import NSTSMCGains
+    from ftdo_jax.planar import default_planar_arm
+
+    g = NSTSMCGains().for_joints(3)
+    assert np.shape(g.k4) == (3,)
+    tr = simulate(default_planar_arm(3), g, jnp.full(3, 0.2), t_final=0.5, controller="nstsmc")
+    assert not bool(tr.diverged) and np.all(np.isfinite(np.asarray(tr.tau)))
+    assert tr.ctrl_state.shape[1] == 3

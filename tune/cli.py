@@ -210,8 +210,8 @@ def run(args) -> int:
         final_lr_fraction=t["final_lr_fraction"], clip_norm=t["clip_norm"])
     param = make_parametrisation(bool(t["tune_exponents"]), t["alpha1_range"], t["beta1_range"])
     nominal = arm_from_spec("two_link", cfg.get("arm"))
-    base = validate_gains(gains_from_dict(cfg["gains"]) if "gains" in cfg else Gains(),
-                          nominal.n_joints)
+    base = gains_from_dict(cfg["gains"]) if "gains" in cfg else Gains()
+    base = validate_gains(base.for_joints(nominal.n_joints), nominal.n_joints)
     theta0 = encode(base, param)
     B, H = _int(t["train_size"], "tune.train_size"), _int(t["heldout_size"], "tune.heldout_size")
     budget, seed = t["budget"], _int(t["seed"], "tune.seed", lo=0)

@@ -43,7 +43,7 @@ from ftdo_jax.controllers import get_controller
 from ftdo_jax.errors import ConfigError
 from ftdo_jax.integrate import rk4_step
 from ftdo_jax.powers import DEFAULT_EPS
-from ftdo_jax.reference import SinusoidReference
+from ftdo_jax.reference import as_reference
 from ftdo_jax.scenarios import wrap_for_scenario
 from ftdo_jax.simulate import RK4_REAL_STABILITY
 
@@ -212,7 +212,7 @@ def rollout_terms(gains, scenario, cfg: ObjectiveConfig, model=None, reference=N
     """
     dtype = scenario.q0.dtype
     model = as_arrays(TwoLinkArm() if model is None else model, dtype)
-    reference = as_arrays(SinusoidReference() if reference is None else reference, dtype)
+    reference = as_arrays(as_reference(reference, scenario.q0.shape[-1]), dtype)
     ctrl, wgains = wrap_for_scenario(get_controller(cfg.controller), gains, scenario, cfg.dt)
     f = make_vector_field(ctrl, float(cfg.eps))
     args = LoopArgs(scenario.plant, model, wgains, reference, scenario.disturbance)

@@ -100,6 +100,16 @@ class NSTSMCGains:
     rbf_width: float = 1.0
     nodes: int = 16
 
+    def for_joints(self, n_joints: int) -> "NSTSMCGains":
+        """These gains on ``n_joints`` joints, by the rule of :func:`ftdo_jax.gains.per_joint`."""
+        import dataclasses
+
+        from ftdo_jax.gains import per_joint
+
+        kw = {f.name: per_joint(getattr(self, f.name), n_joints)
+              for f in dataclasses.fields(self) if f.name != "nodes"}
+        return dataclasses.replace(self, **kw)
+
 
 POSITIVE = ("k2", "k3", "k4", "k5", "rho", "a", "b", "g", "h", "gamma", "rbf_span", "rbf_width")
 
