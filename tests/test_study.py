@@ -159,11 +159,12 @@ DEVICE_SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # two subprocesses that each compile the study (~40-60 s on 2 shared cores)
 def test_bit_identical_across_1_2_4_devices(tmp_path):
     script = tmp_path / "dev.py"
     script.write_text(DEVICE_SCRIPT)
     procs = []
-    for n_dev, chunk in ((1, 4), (2, 4), (4, 8)):
+    for n_dev, chunk in ((2, 4), (4, 8)):
         env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n_dev}",
                "PYTHONPATH": ROOT}
         procs.append(subprocess.Popen([sys.executable, str(script), str(chunk)], env=env,
@@ -173,9 +174,9 @@ def test_bit_identical_across_1_2_4_devices(tmp_path):
         out, err = p.communicate(timeout=600)
         assert p.returncode == 0, err[-2000:]
         outs.append(out.split())
-    assert [o[0] for o in outs] == ["1", "2", "4"]
-    assert len({o[1] for o in outs}) == 1
-    assert outs[0][1] == _digest(run_study(SPEC).samples)  # and equal to this process
+    assert [o[0] for o in outs] == ["2", "4"]
+    one_device = _digest(run_study(SPEC, devices=jax.devices()[:1]).samples)
+    assert outs[0][1] == outs[1][1] == one_device
 
 
 def test_model_error_observer_on_converges_within_T5_and_off_tracks_worse():
