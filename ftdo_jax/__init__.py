@@ -17,7 +17,13 @@ from ftdo_jax.arm import (
 )
 from ftdo_jax.bounds import Bounds, fixed_time_bounds
 from ftdo_jax.closed_loop import LoopArgs, LoopOutputs, LoopState, make_vector_field
-from ftdo_jax.controllers import CONTROLLERS, Controller, PDGains, get_controller, register_controller
+from ftdo_jax.controllers import (
+    CONTROLLERS,
+    Controller,
+    PDGains,
+    get_controller,
+    register_controller,
+)
 from ftdo_jax.disturbance import (
     ConstantForce,
     MultiSineForce,

@@ -51,10 +51,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ftdo_jax._pytree import pytree_dataclass
+from ftdo_jax._pytree import as_arrays, pytree_dataclass
 from ftdo_jax.arm import TwoLinkArm
 from ftdo_jax.controllers import Controller, get_controller
 from ftdo_jax.errors import ConfigError
+from ftdo_jax.planar import PlanarArm, n_perturbation_factors, perturb_planar_arm
 
 DISTURBANCE_FAMILIES = ("sinusoid", "multisine", "step", "pulse")
 FAMILIES = (*DISTURBANCE_FAMILIES, "model_error", "payload", "initial_state", "noise", "saturation")
@@ -197,12 +198,12 @@ class ScenarioConfig:
     pulse_width: tuple = (0.1, 1.0)
     model_error_percent: float = 20.0
     payload_mass: tuple = (0.0, 0.2)
-    q0: tuple = (0.2, 0.2)
-    dq0: tuple = (0.0, 0.0)
-    q0_low: tuple = (-1.0, -1.0)
-    q0_high: tuple = (1.0, 1.0)
-    dq0_low: tuple = (-0.5, -0.5)
-    dq0_high: tuple = (0.5, 0.5)
+    q0: tuple = (0.2,)  # one value: every joint (so the defaults fit any arm)
+    dq0: tuple = (0.0,)
+    q0_low: tuple = (-1.0,)
+    q0_high: tuple = (1.0,)
+    dq0_low: tuple = (-0.5,)
+    dq0_high: tuple = (0.5,)
     noise_q: float = 1e-4
     noise_dq: float = 1e-3
     noise_hold: float | None = None
@@ -308,15 +309,20 @@ def perturb_arm(arm, factors, payload):
     """The plant: ``arm`` with masses, inertias, centres of mass scaled by ``factors``
     and a point ``payload`` [kg] at the tip."""
     raise ConfigError("arm", type(arm).__name__,
-                      "model_error/payload scenarios support TwoLinkArm only")
+                      "model_error/payload scenarios support TwoLinkArm and PlanarArm only")
+
+
+perturb_arm.register(PlanarArm)(perturb_planar_arm)
 
 
 def n_perturbed(arm) -> int:
     """How many factors :func:`perturb_arm` takes for ``arm``."""
     if isinstance(arm, TwoLinkArm):
         return 6
+    if isinstance(arm, PlanarArm):
+        return n_perturbation_factors(arm)
     raise ConfigError("arm", type(arm).__name__,
-                      "model_error/payload scenarios support TwoLinkArm only")
+                      "model_error/payload scenarios support TwoLinkArm and PlanarArm only")
 
 
 @perturb_arm.register
@@ -458,8 +464,8 @@ def draw_scenarios(key, n: int, config: ScenarioConfig | None = None, nominal_ar
 
 def draw_from_indices(key, indices, config, nominal_arm=None, dtype=None) -> Scenario:
     """Scenarios for the given global sample indices (jitted; traceable, used by studies)."""
-    arm = TwoLinkArm() if nominal_arm is None else nominal_arm
     dtype = jnp.result_type(float) if dtype is None else jnp.dtype(dtype)
+    arm = as_arrays(TwoLinkArm() if nominal_arm is None else nominal_arm, dtype)
     return _draw_jit(key, jnp.asarray(indices, jnp.uint32), arm, config=config, dtype=dtype)
 
 

@@ -160,3 +160,17 @@ def test_bad_n_and_from_dict(tmp_path):
     f.write_text('[scenarios]\nfamilies = ["step", "payload"]\npayload_mass = [0.1, 0.2]\n')
     cfg = ScenarioConfig.from_dict(load_toml(f)["scenarios"])
     assert cfg.families == ("step", "payload") and cfg.payload_mass == (0.1, 0.2)
+
+
+def test_planar_arm_scenarios_with_model_error():
+    """The defaults fit any joint count; a PlanarArm plant is scaled link by link."""
+    from ftdo_jax.planar import default_planar_arm
+
+    arm = default_planar_arm(3)
+    cfg = ScenarioConfig(families=("sinusoid", "model_error", "initial_state"))
+    s = draw_scenarios(jax.random.PRNGKey(3), 5, cfg, arm)
+    assert s.q0.shape == (5, 3) and s.dq0.shape == (5, 3)
+    assert np.all(np.abs(np.asarray(s.q0)) <= 1.0)
+    ratio = np.asarray(s.plant.mass) / np.asarray(arm.mass)
+    assert ratio.shape == (5, 3)
+    assert np.all((ratio >= 0.8 - 1e-12) & (ratio <= 1.2 + 1e-12)) and np.ptp(ratio) > 0
