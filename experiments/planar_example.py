@@ -41,7 +41,7 @@ TOL = 1e-3                            # convergence tolerance on max_j |e1_j| [r
 ENERGY_SWING = 0.5                    # released at rest, ±0.5 rad from hanging straight down
 ENERGY_T_FINAL, ENERGY_DT = 10.0, 5e-4  # [s]
 N_CHECK_STATES = 20                   # random states of the n = 2 closed-form check
-OUT = os.path.join("docs", "figures", "planar")
+OUT = os.path.join("results", "planar")
 
 
 def example_reference(n_joints: int):
