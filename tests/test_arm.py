@@ -14,8 +14,8 @@ from ftdo_jax import (
     mass_matrix,
     potential_energy,
 )
-from ftdo_jax.closed_loop import LoopState
 from ftdo_jax.arm import forward_dynamics
+from ftdo_jax.closed_loop import LoopState
 from ftdo_jax.integrate import rk4_step
 
 ARM = TwoLinkArm()

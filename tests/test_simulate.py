@@ -138,7 +138,7 @@ def test_vmap_equals_loop_and_jit_equals_no_jit():
     with jax.disable_jit():
         nojit = simulate(ARM, GAINS, q0s[0], t_final=0.02)
     jitted = simulate(ARM, GAINS, q0s[0], t_final=0.02)
-    for a, b in zip(jax.tree_util.tree_leaves(nojit), jax.tree_util.tree_leaves(jitted)):
+    for a, b in zip(jax.tree_util.tree_leaves(nojit), jax.tree_util.tree_leaves(jitted), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10)
 
 
