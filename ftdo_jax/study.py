@@ -328,6 +328,12 @@ def run_chunks(block_fn, args: tuple, n: int, chunk: int, devices: list, block: 
     me = jax.process_index()
     mine = [d for d in devices if d.process_index == me]
     placed = {d.id: jax.device_put(args, d) for d in mine}
+    if store is None or not all(store.has(c) for c in range(n_chunks)):
+        # compile for each device one after the other: concurrent first calls would
+        # compile in parallel and add their (large) compile-time memory to the peak
+        for d in mine:
+            jax.block_until_ready(block_fn(
+                jax.device_put(np.arange(block, dtype=np.uint32), d), *placed[d.id]))
 
     def run_on(d, starts):
         return {u: jax.tree_util.tree_map(np.asarray, block_fn(
