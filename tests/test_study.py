@@ -207,7 +207,13 @@ MEMORY_SCRIPT = textwrap.dedent("""
     n, t_final = int(sys.argv[1]), float(sys.argv[2])
     r = run_study(StudySpec(loop=LoopSpec(t_final=t_final), n=n, chunk=1024, block=64))
     assert r.samples["rmse"].shape == (n,)
-    print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)  # MiB
+    # VmHWM is this process's own peak; ru_maxrss also counts the forked parent's pages
+    # (Linux keeps the pre-exec high-water mark), i.e. the test runner's
+    try:
+        hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM:")]
+        print(int(hwm[0].split()[1]) / 1024)  # MiB
+    except (OSError, IndexError):
+        print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)  # MiB
 """)
 
 #: Stated bound on the peak resident memory of a 4096-sample study [MiB], any horizon.
