@@ -211,7 +211,7 @@ def bench_gradient(batch: int, t_final: float, repeats: int) -> list[dict]:
 
 
 def bench_numpy(batch: int, t_final: float, repeats: int) -> dict:
-    from experiments.baselines_numpy import PaperCase, rollout_numpy
+    from ftdo_jax.experiments.baselines_numpy import PaperCase, rollout_numpy
 
     case = PaperCase(eps=EPS)
     q0 = initial_states(batch)
@@ -226,7 +226,7 @@ def bench_numpy(batch: int, t_final: float, repeats: int) -> dict:
 
 
 def bench_scipy(n_samples: int, t_final: float) -> dict:
-    from experiments.baselines_numpy import PaperCase, rollout_scipy
+    from ftdo_jax.experiments.baselines_numpy import PaperCase, rollout_scipy
 
     case = PaperCase(eps=EPS)
     t0, c0 = time.perf_counter(), time.process_time()
@@ -250,8 +250,8 @@ def check_agreement(n_samples: int = 4, t_final: float = 0.5, tol: float = AGREE
     """
     import jax
     import jax.numpy as jnp
+    from ftdo_jax.experiments.baselines_numpy import PaperCase, rollout_numpy, rollout_scipy
 
-    from experiments.baselines_numpy import PaperCase, rollout_numpy, rollout_scipy
     from ftdo_jax import Gains, TwoLinkArm, simulate
     from ftdo_jax.fast import fast_rollout
 

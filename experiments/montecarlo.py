@@ -246,8 +246,7 @@ _METRIC_KEYS = ("convergence_time", "rmse", "iae", "ise", "peak_torque", "chatte
 def make_plots(results: dict, out: Path, *, t5, t_final):
     """The study's three figures; returns their paths."""
     import numpy as np
-
-    from experiments.study_plots import distribution_figure, scatter_figure
+    from ftdo_jax.experiments.study_plots import distribution_figure, scatter_figure
 
     ok = {k: ~np.asarray(r.samples["diverged"], bool) for k, r in results.items()}
     conv = {k: r.samples["convergence_time"][ok[k]] for k, r in results.items()}

@@ -246,7 +246,7 @@ def metrics_markdown(report: dict) -> str:
 
 def write_figures(runs, out: Path, bounds, t_final) -> list[str]:
     """Figures 3–9 as PNGs in ``out``; returns their paths."""
-    from experiments.plots import Line, Row, full_and_zoom, save
+    from ftdo_jax.experiments.plots import Line, Row, full_and_zoom, save
 
     q = f"{CASE2_Q0[0]:g}"
     t5 = float(bounds["T5"])

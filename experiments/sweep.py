@@ -27,7 +27,7 @@ OUT = "sweep"
 
 
 def register(sub, common):
-    from experiments.montecarlo import add_study_options
+    from ftdo_jax.experiments.montecarlo import add_study_options
 
     p = sub.add_parser("sweep", parents=[common], help="convergence time over a grid of q(0)",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -85,9 +85,9 @@ def grid_scenarios(q1, q2, dq0, nominal, dtype):
 
 def run(args) -> int:
     import numpy as np
+    from ftdo_jax.experiments.montecarlo import _bounds, resolve_controllers
     from tqdm import tqdm
 
-    from experiments.montecarlo import _bounds, resolve_controllers
     from ftdo_jax.study import LoopSpec, run_batch
 
     q1, q2 = grid_axis(args.q1, "q1"), grid_axis(args.q2, "q2")
@@ -122,7 +122,7 @@ def run(args) -> int:
             "fraction_within_T5": float(np.mean(grid <= t5)) if t5 is not None else None,
             "wall_s": round(r.wall_s, 2),
         }
-    from experiments.study_plots import heatmap_figure
+    from ftdo_jax.experiments.study_plots import heatmap_figure
 
     report["plot"] = Path(heatmap_figure(q1, q2, grids, out / "sweep_heatmap.png", t5=t5,
                                          t_final=float(t_final),

@@ -18,12 +18,12 @@ import warnings
 
 #: Modules that add subcommands, loaded when present.
 PLUGINS = (
-    "experiments.paper",
-    "experiments.montecarlo",
-    "experiments.sweep",
-    "experiments.bench",
-    "experiments.planar_example",
-    "tune.cli",
+    "ftdo_jax.experiments.paper",
+    "ftdo_jax.experiments.montecarlo",
+    "ftdo_jax.experiments.sweep",
+    "ftdo_jax.experiments.bench",
+    "ftdo_jax.experiments.planar_example",
+    "ftdo_jax.tune.cli",
 )
 
 

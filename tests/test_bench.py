@@ -2,9 +2,8 @@
 
 import numpy as np
 import pytest
-
-from experiments import bench
-from experiments.baselines_numpy import (
+from ftdo_jax.experiments import bench
+from ftdo_jax.experiments.baselines_numpy import (
     PaperCase,
     dsig,
     rollout_numpy,
@@ -12,6 +11,7 @@ from experiments.baselines_numpy import (
     sig,
     vector_field,
 )
+
 from ftdo_jax import Gains, TwoLinkArm
 
 
@@ -48,7 +48,7 @@ def test_alpha_v_rate_matches_finite_difference_along_motion():
     hi, lo = 2 - c.m / c.n, c.m / c.n
 
     def alpha_v(t, qq):
-        from experiments.baselines_numpy import reference
+        from ftdo_jax.experiments.baselines_numpy import reference
 
         qd, vd, _ = reference(c, t)
         e1 = qq - qd

@@ -6,8 +6,8 @@ import json
 import jax
 import jax.numpy as jnp
 import pytest
+from ftdo_jax.experiments import paper
 
-from experiments import paper
 from ftdo_jax import Gains, TwoLinkArm, simulate
 from ftdo_jax.cli import main
 

@@ -15,12 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
-from ftdo_jax import Gains, trajectory_metrics
-from ftdo_jax.scenarios import ScenarioConfig, draw_scenarios, simulate_scenario
-from ftdo_jax.simulate import fastest_rate
-from tune.objective import ObjectiveConfig, divisor_near_sqrt, is_feasible, loop_rates
-from tune.optimise import (
+from ftdo_jax.tune.objective import ObjectiveConfig, divisor_near_sqrt, is_feasible, loop_rates
+from ftdo_jax.tune.optimise import (
     HeldOut,
     NonFiniteGradient,
     OptimiserConfig,
@@ -29,7 +25,11 @@ from tune.optimise import (
     run_gradient,
     update_step,
 )
-from tune.params import decode, encode, flatten, make_parametrisation
+from ftdo_jax.tune.params import decode, encode, flatten, make_parametrisation
+
+from ftdo_jax import Gains, trajectory_metrics
+from ftdo_jax.scenarios import ScenarioConfig, draw_scenarios, simulate_scenario
+from ftdo_jax.simulate import fastest_rate
 
 SCFG = ScenarioConfig(q0_low=(0.0, 0.0), q0_high=(0.4, 0.4), dq0_low=(-0.1, -0.1),
                       dq0_high=(0.1, 0.1))
@@ -195,8 +195,8 @@ def test_non_finite_gradient_stops_the_run(train):
 
 def test_incumbent_selection():
     """Fixed set: the lowest feasible objective wins; fresh batches: the latest round's."""
-    from tune.objective import Breakdown
-    from tune.optimise import Incumbent
+    from ftdo_jax.tune.objective import Breakdown
+    from ftdo_jax.tune.optimise import Incumbent
 
     def bd(v, peak=100.0):
         return Breakdown(*(jnp.asarray(x) for x in (v, v, 0.0, 0.0, 0.0, 0.0, peak, 1.7, 0.5, 0)))
@@ -242,7 +242,7 @@ def test_checkpointing_same_gradient_less_memory(train):
 
 @pytest.mark.slow
 def test_baselines_respect_budget_and_never_lose_to_their_start(train, held):
-    from tune.baselines import run_cma, run_random
+    from ftdo_jax.tune.baselines import run_cma, run_random
 
     theta0 = encode(BASE, PARAM)
     start = _value(theta0, train)
@@ -259,7 +259,7 @@ def test_baselines_respect_budget_and_never_lose_to_their_start(train, held):
 
 
 def test_default_toml_matches_defaults():
-    from tune.cli import DEFAULTS
+    from ftdo_jax.tune.cli import DEFAULTS
 
     path = Path(__file__).resolve().parents[1] / "tune" / "default.toml"
     assert tomllib.loads(path.read_text()) == DEFAULTS

@@ -18,11 +18,11 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+from ftdo_jax.tune.objective import Breakdown, ObjectiveConfig, breakdown, is_feasible
+from ftdo_jax.tune.optimise import HeldOut, Incumbent, TunerResult, breakdown_to_dict
+from ftdo_jax.tune.params import Parametrisation, decode, flatten
 
 from ftdo_jax._pytree import as_arrays
-from tune.objective import Breakdown, ObjectiveConfig, breakdown, is_feasible
-from tune.optimise import HeldOut, Incumbent, TunerResult, breakdown_to_dict
-from tune.params import Parametrisation, decode, flatten
 
 
 @functools.partial(jax.jit, static_argnames=("unflatten", "param", "cfg"))

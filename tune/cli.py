@@ -184,21 +184,21 @@ def _tqdm(enabled, **kw):
 def run(args) -> int:
     import jax
     import numpy as np
-
-    from ftdo_jax.config import arm_from_spec
-    from ftdo_jax.gains import Gains, gains_from_dict, gains_to_dict, validate_gains
-    from ftdo_jax.scenarios import ScenarioConfig, draw_scenarios
-    from ftdo_jax.simulate import max_stable_dt
-    from tune.baselines import run_cma, run_random
-    from tune.objective import ObjectiveConfig, is_feasible
-    from tune.optimise import (
+    from ftdo_jax.tune.baselines import run_cma, run_random
+    from ftdo_jax.tune.objective import ObjectiveConfig, is_feasible
+    from ftdo_jax.tune.optimise import (
         HeldOut,
         NonFiniteGradient,
         OptimiserConfig,
         breakdown_to_dict,
         run_gradient,
     )
-    from tune.params import decode, encode, make_parametrisation
+    from ftdo_jax.tune.params import decode, encode, make_parametrisation
+
+    from ftdo_jax.config import arm_from_spec
+    from ftdo_jax.gains import Gains, gains_from_dict, gains_to_dict, validate_gains
+    from ftdo_jax.scenarios import ScenarioConfig, draw_scenarios
+    from ftdo_jax.simulate import max_stable_dt
 
     cfg = _settings(args)
     t = cfg["tune"]
@@ -252,7 +252,7 @@ def run(args) -> int:
         }
 
     # the paper's (starting) gains
-    from tune.optimise import evaluate_theta
+    from ftdo_jax.tune.optimise import evaluate_theta
 
     paper_train = evaluate_theta(theta0, fixed_train, heldout._args[0], nominal, None,
                                  param=param, cfg=obj_cfg)

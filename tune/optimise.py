@@ -20,12 +20,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from ftdo_jax.tune.objective import Breakdown, ObjectiveConfig, breakdown, is_feasible
+from ftdo_jax.tune.params import Parametrisation, decode
 
 from ftdo_jax._pytree import as_arrays
 from ftdo_jax.errors import ConfigError
 from ftdo_jax.gains import gains_to_dict
-from tune.objective import Breakdown, ObjectiveConfig, breakdown, is_feasible
-from tune.params import Parametrisation, decode
 
 _global_norm = getattr(getattr(optax, "tree", None), "norm", None) or optax.global_norm
 
