@@ -22,7 +22,7 @@ Multi-host: call ``jax.distributed.initialize()`` in every process before
 anything else (``ftdo montecarlo --distributed``); ``jax.devices()`` then lists
 every host's devices, each process runs the blocks of its own devices, the
 results are all-gathered per chunk and process 0 writes the chunks (see
-docs/sections/montecarlo.md).
+docs/montecarlo.md).
 """
 
 from __future__ import annotations
@@ -319,21 +319,26 @@ def run_chunks(block_fn, args: tuple, n: int, chunk: int, devices: list, block: 
     ``devices[u % len(devices)]`` (those of this process, one thread per
     device, so the devices run and compile concurrently). The last block is
     padded with the following indices (their results are dropped).
-    ``progress`` is a callable ``(n_done_samples_increment) -> None`` or None.
+    ``progress`` is a callable ``(n_done_samples_increment) -> None``, True
+    (a tqdm bar on stderr) or None.
     """
     from concurrent.futures import ThreadPoolExecutor
+
+    from ftdo_jax.progress import compiling, progress_callback
 
     n_dev = len(devices)
     chunk, n_chunks = chunk_plan(n, chunk, n_dev, block)
     me = jax.process_index()
     mine = [d for d in devices if d.process_index == me]
     placed = {d.id: jax.device_put(args, d) for d in mine}
+    progress = progress_callback(progress, n)  # None, True (a tqdm bar) or a callable
     if store is None or not all(store.has(c) for c in range(n_chunks)):
         # compile for each device one after the other: concurrent first calls would
         # compile in parallel and add their (large) compile-time memory to the peak
-        for d in mine:
-            jax.block_until_ready(block_fn(
-                jax.device_put(np.arange(block, dtype=np.uint32), d), *placed[d.id]))
+        with compiling("the study's block program"):
+            for d in mine:
+                jax.block_until_ready(block_fn(
+                    jax.device_put(np.arange(block, dtype=np.uint32), d), *placed[d.id]))
 
     def run_on(d, starts):
         return {u: jax.tree_util.tree_map(np.asarray, block_fn(
@@ -430,7 +435,8 @@ def run_study(spec: StudySpec, *, out_dir=None, progress=None, devices=None, dty
       spec: the study.
       out_dir: if given, finished chunks go to ``out_dir`` and chunks already
         there are reused (resume); the fingerprint must match.
-      progress: ``(n_samples_done_increment) -> None`` called after each chunk.
+      progress: ``(n_samples_done_increment) -> None`` called after each chunk,
+        or True for a tqdm bar on stderr.
       devices: devices to shard over (default all).
       dtype: float dtype (default JAX's default float).
 
