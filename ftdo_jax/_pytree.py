@@ -36,6 +36,7 @@ def as_arrays(obj, dtype=None):
     """
     import jax.numpy as jnp
 
+    check_dtype(dtype)
     if not dataclasses.is_dataclass(obj):
         return obj
     kw = {}
@@ -51,3 +52,17 @@ def as_arrays(obj, dtype=None):
             a = a.astype(dtype) if dtype is not None else a.astype(jnp.result_type(float))
         kw[f.name] = a
     return dataclasses.replace(obj, **kw)
+
+
+def check_dtype(dtype) -> None:
+    """Refuse a 64-bit dtype while JAX's x64 mode is off (it would silently run in 32 bits)."""
+    import numpy as np
+
+    from ftdo_jax.errors import ConfigError
+
+    if dtype is None or jax.config.jax_enable_x64:
+        return
+    if np.dtype(dtype).itemsize == 8 and np.dtype(dtype).kind in "fc":
+        raise ConfigError("dtype", str(np.dtype(dtype)), 'needs 64-bit JAX: call '
+                          'jax.config.update("jax_enable_x64", True) before any JAX array '
+                          "is made, or ask for float32")

@@ -55,6 +55,65 @@ class Gains:
               for f in dataclasses.fields(self) if f.name not in ("m", "n")}
         return dataclasses.replace(self, **kw)
 
+    @classmethod
+    def stack(cls, gains_list) -> "Gains":
+        """One batched ``Gains`` from a list: every leaf gets a leading axis.
+
+        Within one field, scalars and per-joint vectors are broadcast to a
+        common shape first, so ``Gains.stack([Gains(), Gains(k1=20.0)])`` has
+        ``k1`` of shape (2,) and ``kappa4`` of shape (2, 2). ``m`` and ``n``
+        are static and must agree. Use it with ``jax.vmap(..., in_axes=0)``.
+
+        Example:
+          >>> batch = Gains.stack([Gains(), Gains(k1=20.0)])
+          >>> batch.k1.shape, batch.kappa4.shape
+          ((2,), (2, 2))
+        """
+        import jax.numpy as jnp
+
+        gains_list = list(gains_list)
+        if not gains_list:
+            raise ConfigError("gains", gains_list, "Gains.stack needs at least one Gains")
+        first = gains_list[0]
+        for g in gains_list:
+            if not isinstance(g, type(first)):
+                raise ConfigError("gains", type(g).__name__,
+                                  f"Gains.stack needs {type(first).__name__} objects only")
+            for name in getattr(first, "__pytree_static__", ()):
+                if getattr(g, name) != getattr(first, name):
+                    raise ConfigError(f"gains.{name}", getattr(g, name),
+                                      f"is static and must equal {getattr(first, name)} "
+                                      "in every stacked Gains")
+        kw = {}
+        for f in dataclasses.fields(first):
+            if f.name in getattr(first, "__pytree_static__", ()):
+                continue
+            vals = np.broadcast_arrays(*[np.asarray(getattr(g, f.name), float)
+                                         for g in gains_list])
+            kw[f.name] = jnp.stack([jnp.asarray(v) for v in vals])
+        return dataclasses.replace(first, **kw)
+
+    def broadcast(self, batch: int) -> "Gains":
+        """These gains repeated ``batch`` times along a new leading axis.
+
+        Example:
+          >>> Gains().broadcast(3).kappa4.shape
+          (3, 2)
+        """
+        import jax.numpy as jnp
+
+        if isinstance(batch, bool) or not isinstance(batch, (int, np.integer)) or batch < 1:
+            raise ConfigError("batch", batch, "must be an integer >= 1")
+        kw = {}
+        for f in dataclasses.fields(self):
+            if f.name in getattr(self, "__pytree_static__", ()):
+                continue
+            v = jnp.asarray(getattr(self, f.name))
+            if not jnp.issubdtype(v.dtype, jnp.floating):
+                v = v.astype(jnp.result_type(float))
+            kw[f.name] = jnp.broadcast_to(v, (int(batch),) + v.shape)
+        return dataclasses.replace(self, **kw)
+
 
 def per_joint(value, n_joints: int):
     """A gain for ``n_joints`` joints: scalars unchanged (they broadcast),

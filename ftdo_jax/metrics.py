@@ -9,12 +9,27 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
 DEFAULT_TOL = 1e-3  # rad
 
+#: Start of the steady-state window of ``chattering_ss`` [s]: min T5 = T3 + T4
+#: (eqs. 29, 37) of the paper's gains. Pass ``t_ss`` = T5 of other gains.
+DEFAULT_T_SS = 1.745
+
+#: Units of the fields of :class:`Metrics`.
+UNITS = {
+    "convergence_time": "s", "rmse": "rad", "iae": "rad s", "ise": "rad^2 s",
+    "peak_torque": "N m", "chattering": "N m/s", "chattering_ss": "N m/s",
+    "observer_rms": "rad/s^2",
+}
+
 
 class Metrics(NamedTuple):
-    """Scalar metrics of one rollout.
+    """Scalar metrics of one rollout (or arrays of them, for a batch).
+
+    ``str(m)`` gives one line per metric with its unit; ``m.to_dict()`` gives
+    plain Python floats (lists for a batch).
 
     Attributes:
       convergence_time: the last sample time at which max_j |e1_j| > tol [s];
@@ -23,9 +38,14 @@ class Metrics(NamedTuple):
       iae: ∫ Σ_j |e1_j| dt [rad s].
       ise: ∫ ‖e1‖² dt [rad² s].
       peak_torque: max over samples and joints of |τ| [N m].
-      chattering: Σ_k Σ_j |τ_{k+1} − τ_k| / t_final, mean |Δτ| per second [N m/s].
+      chattering: Σ_k Σ_j |τ_{k+1} − τ_k| / t_final, mean |Δτ| per second over
+        the whole run [N m/s]; it includes the initial transient, so it
+        depends on the horizon.
       observer_rms: √(mean over samples with t ≥ t_obs, and joints, of
         (ω̂ − ω)²) [rad/s²].
+      chattering_ss: the same sum over the steady state only, the steps
+        whose start t_k ≥ t_ss, divided by their duration [N m/s]; 0 when
+        the run ends before t_ss.
     """
 
     convergence_time: float
@@ -35,6 +55,22 @@ class Metrics(NamedTuple):
     peak_torque: float
     chattering: float
     observer_rms: float
+    chattering_ss: float
+
+    def to_dict(self) -> dict:
+        """The metrics as a dict of Python floats (nested lists for a batch)."""
+        out = {}
+        for k, v in self._asdict().items():
+            a = np.asarray(v, dtype=float)
+            out[k] = float(a) if a.ndim == 0 else a.tolist()
+        return out
+
+    def __str__(self) -> str:
+        lines = []
+        for k, v in self.to_dict().items():
+            val = f"{v:.6g}" if isinstance(v, float) else str(np.round(np.asarray(v), 6).tolist())
+            lines.append(f"{k:<17} {val:>12} {UNITS[k]}")
+        return "\n".join(lines)
 
 
 def convergence_time(t, e1, tol=DEFAULT_TOL):
@@ -46,13 +82,23 @@ def convergence_time(t, e1, tol=DEFAULT_TOL):
     return jnp.where(last == t.shape[0] - 1, jnp.inf, tc)
 
 
-def trajectory_metrics(traj, tol=DEFAULT_TOL, t_obs=0.0) -> Metrics:
+def trajectory_metrics(traj, tol=DEFAULT_TOL, t_obs=0.0, t_ss=DEFAULT_T_SS) -> Metrics:
     """The :class:`Metrics` of a :class:`~ftdo_jax.simulate.Trajectory`.
 
     Args:
       traj: a trajectory (time-leading arrays).
       tol: convergence tolerance on max_j |e1_j| [rad].
       t_obs: observer error is measured on samples with t ≥ t_obs (e.g. T4).
+      t_ss: steady-state chattering is measured on the steps that start at
+        t ≥ t_ss (e.g. T5; default :data:`DEFAULT_T_SS`, the paper gains' T5).
+
+    Example:
+      >>> import jax.numpy as jnp
+      >>> from ftdo_jax import Gains, TwoLinkArm, simulate, trajectory_metrics
+      >>> traj = simulate(TwoLinkArm(), Gains(), jnp.array([0.2, 0.2]), t_final=0.2)
+      >>> m = trajectory_metrics(traj)
+      >>> sorted(m.to_dict())[:2]
+      ['chattering', 'chattering_ss']
     """
     t = traj.t
     h = t[1] - t[0]
@@ -62,9 +108,12 @@ def trajectory_metrics(traj, tol=DEFAULT_TOL, t_obs=0.0) -> Metrics:
     ise = h * jnp.sum(e1[rect] ** 2)
     rmse = jnp.sqrt(jnp.mean(e1**2))
     peak = jnp.max(jnp.abs(traj.tau))
-    chat = jnp.sum(jnp.abs(jnp.diff(traj.tau, axis=0))) / (t[-1] - t[0])
+    dtau = jnp.sum(jnp.abs(jnp.diff(traj.tau, axis=0)), axis=-1)  # (N,), step k -> k+1
+    chat = jnp.sum(dtau) / (t[-1] - t[0])
+    in_ss = t[:-1] >= t_ss
+    chat_ss = jnp.sum(jnp.where(in_ss, dtau, 0.0)) / (jnp.maximum(jnp.sum(in_ss), 1) * h)
     mask = (t >= t_obs)[:, None]
     err2 = jnp.where(mask, (traj.omega_hat - traj.omega) ** 2, 0.0)
     count = jnp.maximum(jnp.sum(mask) * traj.omega.shape[-1], 1)
     obs = jnp.sqrt(jnp.sum(err2) / count)
-    return Metrics(convergence_time(t, e1, tol), rmse, iae, ise, peak, chat, obs)
+    return Metrics(convergence_time(t, e1, tol), rmse, iae, ise, peak, chat, obs, chat_ss)

@@ -15,6 +15,7 @@ rounding, ~1e-12 relative in float64):
     peak_torque      = max_{k≤N, j} |τ|
     chattering       = Σ_{1≤k≤N} Σ_j |τ_k − τ_{k−1}| / t_N
     observer_rms     = √(Σ_{t_k ≥ t_obs} Σ_j (ω̂ − ω)² / max(count, 1))
+    chattering_ss    = Σ_{t_{k−1} ≥ t_ss} Σ_j |τ_k − τ_{k−1}| / (h · max(count_ss, 1))
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
-from ftdo_jax.metrics import Metrics
+from ftdo_jax.metrics import DEFAULT_T_SS, Metrics
 
 
 class Accumulator(NamedTuple):
@@ -38,6 +39,9 @@ class Accumulator(NamedTuple):
       chatter: Σ_j |τ_k − τ_{k−1}| summed so far.
       prev_tau: τ of the previous sample.
       obs_sum, obs_count: Σ (ω̂ − ω)² and the number of terms with t_k ≥ t_obs.
+      ss_chatter, ss_count: Σ_j |τ_k − τ_{k−1}| summed over the steps that
+        start at t_{k−1} ≥ t_ss, and their number.
+      prev_in_ss: whether the previous sample's time was ≥ t_ss.
     """
 
     last_over: Any
@@ -49,17 +53,21 @@ class Accumulator(NamedTuple):
     prev_tau: Any
     obs_sum: Any
     obs_count: Any
+    ss_chatter: Any
+    ss_count: Any
+    prev_in_ss: Any
 
 
 def init_accumulator(n_joints: int, dtype) -> Accumulator:
     """Empty sums for a rollout with ``n_joints`` joints."""
     z = jnp.zeros((), dtype)
+    zi = jnp.zeros((), jnp.int32)
     return Accumulator(jnp.asarray(-1, jnp.int32), z, z, z, z, z, jnp.zeros(n_joints, dtype),
-                       z, jnp.zeros((), jnp.int32))
+                       z, zi, z, zi, jnp.asarray(False))
 
 
 def accumulate(acc: Accumulator, k, t, e1, tau, omega, omega_hat, *, tol, t_obs,
-               last=False) -> Accumulator:
+               last=False, t_ss=DEFAULT_T_SS) -> Accumulator:
     """Add sample k (time t) to ``acc``.
 
     Args:
@@ -67,6 +75,8 @@ def accumulate(acc: Accumulator, k, t, e1, tau, omega, omega_hat, *, tol, t_obs,
       k: () int sample index; t: () its time.
       e1: (n,) tracking error q − q_d; tau, omega, omega_hat: (n,).
       tol: convergence tolerance [rad]; t_obs: observer-error window start [s].
+      t_ss: start of the steady-state chattering window [s] (default
+        :data:`~ftdo_jax.metrics.DEFAULT_T_SS`).
       last: True for the final sample N (a bool or a traced () bool): it
         enters rmse, peak, chattering, convergence and observer error, not
         iae/ise.
@@ -77,6 +87,7 @@ def accumulate(acc: Accumulator, k, t, e1, tau, omega, omega_hat, *, tol, t_obs,
     first = k == 0
     dtau = jnp.where(first, 0.0, jnp.sum(jnp.abs(tau - acc.prev_tau)))
     in_obs = t >= t_obs
+    ss_step = jnp.logical_and(jnp.logical_not(first), acc.prev_in_ss)
     return Accumulator(
         last_over=jnp.where(over, jnp.asarray(k, jnp.int32), acc.last_over),
         sum_abs=jnp.where(last, acc.sum_abs, acc.sum_abs + a_abs),
@@ -87,6 +98,9 @@ def accumulate(acc: Accumulator, k, t, e1, tau, omega, omega_hat, *, tol, t_obs,
         prev_tau=tau,
         obs_sum=acc.obs_sum + jnp.where(in_obs, jnp.sum((omega_hat - omega) ** 2), 0.0),
         obs_count=acc.obs_count + jnp.where(in_obs, e1.shape[-1], 0).astype(jnp.int32),
+        ss_chatter=acc.ss_chatter + jnp.where(ss_step, dtau, 0.0),
+        ss_count=acc.ss_count + ss_step.astype(jnp.int32),
+        prev_in_ss=jnp.asarray(t >= t_ss),
     )
 
 
@@ -103,4 +117,5 @@ def finalize(acc: Accumulator, *, n_samples: int, h: float, n_joints: int) -> Me
     return Metrics(
         convergence_time=tc, rmse=rmse, iae=h * acc.sum_abs, ise=h * acc.sum_sq,
         peak_torque=acc.peak, chattering=acc.chatter / t_last, observer_rms=obs,
+        chattering_ss=acc.ss_chatter / (jnp.maximum(acc.ss_count, 1).astype(dtype) * h),
     )
