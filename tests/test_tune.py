@@ -128,7 +128,8 @@ def test_online_terms_equal_trajectory_metrics(train):
         tr = simulate_scenario(one, BASE, t_final=CFG.t_final, dt=CFG.dt, eps=CFG.eps)
         m = trajectory_metrics(tr)
         tau2 = CFG.dt * np.sum(np.asarray(tr.tau[:-1]) ** 2)  # rectangle rule, as for ise
-        rows.append([float(m.ise), tau2, float(m.chattering), float(m.peak_torque)])
+        rows.append([float(m.ise), tau2, float(m.chattering), float(m.peak_torque),
+                     float(m.convergence_time)])
     rows = np.asarray(rows)
     ise, tau2, chat = rows[:, :3].mean(axis=0)
     peak = rows[:, 3].max()
@@ -136,6 +137,18 @@ def test_online_terms_equal_trajectory_metrics(train):
                                [ise, tau2, chat, peak], rtol=1e-9)
     cost = ise + CFG.lambda_tau * tau2 + CFG.lambda_chattering * chat
     assert float(b.cost) == pytest.approx(cost, rel=1e-9)
+    assert float(b.t_conv) == pytest.approx(rows[:, 4].max(), abs=1e-12)
+    assert float(b.median_ise) == pytest.approx(np.median(rows[:, 0]), rel=1e-9)
+
+
+def test_cvar_is_the_mean_of_the_worst_tail():
+    from ftdo_jax.tune.objective import combine
+
+    per = jnp.asarray([3.0, 1.0, 7.0, 2.0, 5.0, 4.0, 6.0, 0.0, 9.0, 8.0])
+    assert float(combine(per, CFG)) == pytest.approx(per.mean())
+    cvar = dataclasses.replace(CFG, risk="cvar", cvar_level=0.8)
+    assert float(combine(per, cvar)) == pytest.approx(8.5)  # the worst 2 of 10
+    assert float(combine(per[:4], dataclasses.replace(CFG, risk="cvar"))) == 7.0  # at least one
 
 
 def test_gradient_matches_central_differences(train):
@@ -199,7 +212,8 @@ def test_incumbent_selection():
     from ftdo_jax.tune.optimise import Incumbent
 
     def bd(v, peak=100.0):
-        return Breakdown(*(jnp.asarray(x) for x in (v, v, 0.0, 0.0, 0.0, 0.0, peak, 1.7, 0.5, 0)))
+        return Breakdown(*(jnp.asarray(x) for x in (v, v, 0.0, 0.0, 0.0, 0.0, peak, 1.7, 0.5, 0,
+                                                   0.3, 0.0)))
 
     best, latest = Incumbent("best"), Incumbent("latest")
     for inc in (best, latest):

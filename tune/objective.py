@@ -68,6 +68,14 @@ class ObjectiveConfig:
       checkpoint_chunk: K steps per ``jax.checkpoint`` chunk; 0 = no
         checkpointing (plain scan); "auto" = the divisor of N nearest √N.
       controller: the controller's registered name.
+      lambda_peak: weight λ_p of the smooth peak torque τ̂_peak in the cost
+        [rad² s / (N m)].
+      risk: how the per-scenario costs of a batch combine: "mean", or "cvar"
+        (the mean of the worst (1 − cvar_level) fraction, at least one).
+      cvar_level: the CVaR level in (0, 1).
+      tol: convergence tolerance on max_j |e1_j| [rad] (the convergence time).
+      conv_temperature: τ_c of the smooth convergence time [s].
+      conv_sharpness: s of the smooth convergence time (in log |e1| units).
     """
 
     t_final: float = 5.0
@@ -83,15 +91,21 @@ class ObjectiveConfig:
     peak_temperature: float = 0.25
     checkpoint_chunk: Any = "auto"
     controller: str = "bfttc_ftdo"
+    lambda_peak: float = 0.0
+    risk: str = "mean"
+    cvar_level: float = 0.9
+    tol: float = 1e-3
+    conv_temperature: float = 0.01
+    conv_sharpness: float = 0.1
 
     def __post_init__(self):
         for name in ("t_final", "dt", "T_target", "tau_max", "penalty_sharpness",
-                     "peak_temperature"):
+                     "peak_temperature", "tol", "conv_temperature", "conv_sharpness"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
                     or v <= 0:
                 raise ConfigError(f"objective.{name}", v, "must be a finite number > 0")
-        for name in ("lambda_tau", "lambda_chattering", "penalty_weight"):
+        for name in ("lambda_tau", "lambda_chattering", "penalty_weight", "lambda_peak"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
                     or v < 0:
@@ -99,6 +113,11 @@ class ObjectiveConfig:
         if not (isinstance(self.eps, (int, float)) and self.eps > 0 and math.isfinite(self.eps)):
             raise ConfigError("objective.eps", self.eps, "must be > 0: gradients through exact "
                               "signed powers are unsound (NOTES.md); e.g. 1e-4")
+        if self.risk not in ("mean", "cvar"):
+            raise ConfigError("objective.risk", self.risk, "allowed: mean, cvar")
+        a = self.cvar_level
+        if isinstance(a, bool) or not isinstance(a, (int, float)) or not 0 < a < 1:
+            raise ConfigError("objective.cvar_level", a, "must lie in (0, 1)")
         c = self.stability_margin
         if isinstance(c, bool) or not isinstance(c, (int, float)) or not 0 < c <= 1:
             raise ConfigError("objective.stability_margin", c, "must lie in (0, 1]")
@@ -150,6 +169,11 @@ class RolloutTerms(NamedTuple):
       chattering: Σ|Δτ| / t_final [N m/s].
       peak: max |τ| [N m].
       soft_peak: T·logsumexp(|τ|/T) ≥ peak [N m].
+      t_conv: the convergence time, the last sample time at which
+        max_j |e1_j| > tol (as :func:`ftdo_jax.metrics.convergence_time`) [s].
+      soft_conv: a smooth t_conv, τ_c·logsumexp_k(t_k/τ_c + log σ(z_k)),
+        z_k = log(max_j |e1_j(t_k)| / tol) / s: a soft max of the sample times
+        at which the error is outside the tolerance [s].
     """
 
     ise: Any
@@ -157,6 +181,8 @@ class RolloutTerms(NamedTuple):
     chattering: Any
     peak: Any
     soft_peak: Any
+    t_conv: Any = 0.0
+    soft_conv: Any = 0.0
 
 
 class _Acc(NamedTuple):
@@ -166,12 +192,22 @@ class _Acc(NamedTuple):
     peak: Any
     lse: Any
     tau_prev: Any
+    t_conv: Any = 0.0
+    lse_conv: Any = -jnp.inf
 
 
-def _accumulate(acc: _Acc, e1, tau, dt, temp, weight=1.0) -> _Acc:
+def _accumulate(acc: _Acc, e1, tau, dt, temp, weight=1.0, t=None, conv=None) -> _Acc:
     """Add the sample (e1, τ) at one instant; ``weight`` = 1 for samples 0 … N−1
-    (the rectangle rule), 0 for the last sample N (peak and chattering only)."""
+    (the rectangle rule), 0 for the last sample N (peak and chattering only).
+    ``t`` and ``conv`` = (tol, τ_c, s) add the sample to the convergence times."""
     a = jnp.abs(tau)
+    t_conv, lse_conv = acc.t_conv, acc.lse_conv
+    if conv is not None:
+        tol, tc, sharp = conv
+        err = jnp.max(jnp.abs(e1))
+        t_conv = jnp.where(err > tol, t, t_conv)
+        z = (jnp.log(jnp.maximum(err, jnp.finfo(err.dtype).tiny)) - math.log(tol)) / sharp
+        lse_conv = jnp.logaddexp(lse_conv, t / tc + jax.nn.log_sigmoid(z))
     return _Acc(
         ise=acc.ise + weight * dt * jnp.sum(e1**2),
         tau2=acc.tau2 + weight * dt * jnp.sum(tau**2),
@@ -179,6 +215,8 @@ def _accumulate(acc: _Acc, e1, tau, dt, temp, weight=1.0) -> _Acc:
         peak=jnp.maximum(acc.peak, jnp.max(a)),
         lse=jnp.logaddexp(acc.lse, jax.nn.logsumexp(a / temp)),
         tau_prev=tau,
+        t_conv=t_conv,
+        lse_conv=lse_conv,
     )
 
 
@@ -218,23 +256,27 @@ def rollout_terms(gains, scenario, cfg: ObjectiveConfig, model=None, reference=N
     args = LoopArgs(scenario.plant, model, wgains, reference, scenario.disturbance)
     y0 = LoopState(scenario.q0, scenario.dq0, ctrl.init(wgains, scenario.q0, scenario.dq0))
     dt, temp = float(cfg.dt), float(cfg.peak_temperature)
+    conv = (float(cfg.tol), float(cfg.conv_temperature), float(cfg.conv_sharpness))
 
     _, out0 = f(jnp.zeros((), dtype), y0, args)
     zero = jnp.zeros((), dtype)
-    acc0 = _Acc(zero, zero, zero, zero, jnp.asarray(-jnp.inf, dtype), out0.tau)
+    ninf = jnp.asarray(-jnp.inf, dtype)
+    acc0 = _Acc(zero, zero, zero, zero, ninf, out0.tau, zero, ninf)
 
     def step(carry, k):
         y, acc = carry
         t = k.astype(dtype) * dt
         y_next, out = rk4_step(f, t, y, dt, args)
-        acc = _accumulate(acc, y.q - out.q_ref, out.tau, dt, temp)
+        acc = _accumulate(acc, y.q - out.q_ref, out.tau, dt, temp, t=t, conv=conv)
         return (y_next, acc), None
 
     y_fin, acc = _scan_steps(step, (y0, acc0), cfg.n_steps, cfg.chunk)
     t_fin = jnp.asarray(cfg.n_steps * dt, dtype)
     _, out_fin = f(t_fin, y_fin, args)
-    acc = _accumulate(acc, y_fin.q - out_fin.q_ref, out_fin.tau, dt, temp, weight=0.0)
-    return RolloutTerms(acc.ise, acc.tau2, acc.abs_dtau / t_fin, acc.peak, temp * acc.lse)
+    acc = _accumulate(acc, y_fin.q - out_fin.q_ref, out_fin.tau, dt, temp, weight=0.0,
+                      t=t_fin, conv=conv)
+    return RolloutTerms(acc.ise, acc.tau2, acc.abs_dtau / t_fin, acc.peak, temp * acc.lse,
+                        acc.t_conv, conv[1] * acc.lse_conv)
 
 
 def batch_terms(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=None
@@ -243,9 +285,23 @@ def batch_terms(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=No
     return jax.vmap(lambda s: rollout_terms(gains, s, cfg, model, reference))(scenarios)
 
 
-def per_scenario_cost(terms: RolloutTerms, cfg: ObjectiveConfig):
-    """∫‖e1‖² + λ_τ ∫‖τ‖² + λ_c · chattering, per scenario."""
-    return terms.ise + cfg.lambda_tau * terms.tau2 + cfg.lambda_chattering * terms.chattering
+def per_scenario_cost(terms: RolloutTerms, cfg: ObjectiveConfig, lambda_tau=None):
+    """∫‖e1‖² + λ_τ ∫‖τ‖² + λ_c · chattering + λ_p · τ̂_peak, per scenario
+    (``lambda_tau`` overrides cfg's, and may be traced: the Pareto tuner)."""
+    lam = cfg.lambda_tau if lambda_tau is None else lambda_tau
+    cost = terms.ise + lam * terms.tau2 + cfg.lambda_chattering * terms.chattering
+    if cfg.lambda_peak:
+        cost = cost + cfg.lambda_peak * terms.soft_peak
+    return cost
+
+
+def combine(per, cfg: ObjectiveConfig):
+    """The batch cost of per-scenario costs ``per`` (B,): their mean, or with
+    ``risk = "cvar"`` the mean of the ⌈(1 − level)·B⌉ largest (CVaR at the level)."""
+    if cfg.risk == "mean":
+        return jnp.mean(per)
+    k = max(1, math.ceil((1.0 - cfg.cvar_level) * per.shape[0] - 1e-9))
+    return jnp.mean(lax.top_k(per, k)[0])
 
 
 def hinge(x, sharpness):
@@ -283,6 +339,8 @@ class Breakdown(NamedTuple):
       T5: the fixed-time bound [s].
       rate_dt: ρ(g)·dt / 2.785 (RK4 stable below 1).
       n_bad: number of scenarios with a non-finite cost.
+      t_conv: max over the batch of the convergence time [s].
+      median_ise: median over the batch of ∫‖e1‖² dt.
     """
 
     objective: Any
@@ -295,6 +353,8 @@ class Breakdown(NamedTuple):
     T5: Any
     rate_dt: Any
     n_bad: Any
+    t_conv: Any = 0.0
+    median_ise: Any = 0.0
 
 
 def constraint_values(gains, cfg: ObjectiveConfig):
@@ -304,10 +364,12 @@ def constraint_values(gains, cfg: ObjectiveConfig):
     return t5, rate
 
 
-def breakdown(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=None) -> Breakdown:
-    """The objective on a batch of scenarios, with its parts."""
+def breakdown(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=None,
+              lambda_tau=None) -> Breakdown:
+    """The objective on a batch of scenarios, with its parts (``lambda_tau``, if
+    given, overrides ``cfg.lambda_tau`` and may be traced)."""
     terms = batch_terms(gains, scenarios, cfg, model, reference)
-    per = per_scenario_cost(terms, cfg)
+    per = per_scenario_cost(terms, cfg, lambda_tau)
     t5, rate = constraint_values(gains, cfg)
     k = cfg.penalty_sharpness
     pen = cfg.penalty_weight * (
@@ -315,10 +377,11 @@ def breakdown(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=None
         + jnp.mean(hinge(terms.soft_peak / cfg.tau_max - 1.0, k))
         + hinge(rate / cfg.stability_margin - 1.0, k)
     )
-    cost = jnp.mean(per)
+    cost = combine(per, cfg)
     return Breakdown(cost + pen, cost, pen, jnp.mean(terms.ise), jnp.mean(terms.tau2),
                      jnp.mean(terms.chattering), jnp.max(terms.peak), t5, rate,
-                     jnp.sum(~jnp.isfinite(per)))
+                     jnp.sum(~jnp.isfinite(per)), jnp.max(terms.t_conv),
+                     jnp.median(terms.ise))
 
 
 def objective(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=None):
