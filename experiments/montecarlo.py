@@ -240,7 +240,7 @@ def run(args) -> int:
 
 
 _METRIC_KEYS = ("convergence_time", "rmse", "iae", "ise", "peak_torque", "chattering",
-                "observer_rms", "diverged", "t_diverged")
+                "chattering_ss", "observer_rms", "diverged", "t_diverged")
 
 
 def make_plots(results: dict, out: Path, *, t5, t_final):

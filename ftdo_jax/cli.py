@@ -24,6 +24,7 @@ PLUGINS = (
     "ftdo_jax.experiments.bench",
     "ftdo_jax.experiments.planar_example",
     "ftdo_jax.tune.cli",
+    "ftdo_jax.experiments.replot",
 )
 
 
@@ -159,7 +160,7 @@ def _run_simulate(args) -> int:
     from ftdo_jax.bounds import fixed_time_bounds
     from ftdo_jax.errors import ConfigError
     from ftdo_jax.gains import Gains
-    from ftdo_jax.metrics import trajectory_metrics
+    from ftdo_jax.metrics import DEFAULT_T_SS, trajectory_metrics
     from ftdo_jax.simulate import simulate
 
     s = resolve_loop(args)
@@ -180,7 +181,8 @@ def _run_simulate(args) -> int:
         )
     bounds = fixed_time_bounds(s.gains) if isinstance(s.gains, Gains) else None
     t_obs = float(bounds.T4) if bounds is not None else 0.0
-    m = {k: float(v) for k, v in trajectory_metrics(traj, tol=args.tol, t_obs=t_obs)._asdict().items()}
+    t_ss = float(bounds.T5) if bounds is not None else DEFAULT_T_SS
+    m = trajectory_metrics(traj, tol=args.tol, t_obs=t_obs, t_ss=t_ss).to_dict()
     report = {"controller": s.controller, "t_final": s.t_final, "dt": s.dt, "eps": s.eps,
               "dtype": args.dtype, "metrics": m, "diverged": bool(traj.diverged)}
     if bounds is not None:
@@ -210,8 +212,7 @@ def _run_simulate(args) -> int:
 def _print_report(r: dict) -> None:
     print(f"controller {r['controller']}, t_final {r['t_final']} s, dt {r['dt']} s, "
           f"eps {r['eps']}, {r['dtype']}")
-    units = {"convergence_time": "s", "rmse": "rad", "iae": "rad s", "ise": "rad^2 s",
-             "peak_torque": "N m", "chattering": "N m/s", "observer_rms": "rad/s^2"}
+    from ftdo_jax.metrics import UNITS as units
     for k, v in r["metrics"].items():
         print(f"  {k:<17} {v:12.6g} {units.get(k, '')}")
     if "bounds" in r:
@@ -270,6 +271,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Fixed-time control of robot arms with a disturbance observer "
                     "(Zhang et al., Processes 12, 93, 2024), in JAX.",
     )
+    from ftdo_jax import __version__
+
+    parser.add_argument("--version", action="version", version=f"ftdo {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     common = common_parser()
     _register_simulate(sub, common)

@@ -19,7 +19,8 @@ from pathlib import Path
 
 from ftdo_jax.errors import ConfigError
 
-#: The default configuration (``tune/default.toml`` is the same, as a file to copy).
+#: The default configuration (:func:`default_config_file`, installed with the
+#: package as ``ftdo_jax/tune/default.toml``, is the same, as a file to copy).
 DEFAULTS: dict = {
     "tune": {
         "steps": 40,
@@ -72,18 +73,30 @@ BASELINES = ("cma", "random")
 
 
 def _register_sections():
+    import ftdo_jax.scenarios  # noqa: F401  (registers the [scenarios] table)
     from ftdo_jax.config import register_section
 
     register_section("tune", tuple(DEFAULTS["tune"]) + ("budget",))
     register_section("objective", tuple(DEFAULTS["objective"]))
 
 
+def default_config_file():
+    """The packaged ``default.toml`` (package data of ``ftdo_jax.tune``), found
+    through ``importlib.resources``, so it works from an installed wheel."""
+    from importlib.resources import files
+
+    return files("ftdo_jax.tune") / "default.toml"
+
+
 def load_config(path=None) -> dict:
-    """DEFAULTS, updated table by table from ``path`` (validated by ``load_toml``)."""
+    """DEFAULTS, updated table by table from ``path`` (validated by ``load_toml``);
+    with no ``path``, from :func:`default_config_file`."""
     from ftdo_jax.config import load_toml
 
     _register_sections()
     cfg = copy.deepcopy(DEFAULTS)
+    if not path and default_config_file().is_file():
+        path = str(default_config_file())
     if path:
         data = load_toml(path)
         for table, values in data.items():
@@ -140,7 +153,7 @@ def register(sub, common) -> None:
                     "budget of rollouts, scored on held-out scenarios.")
     p.add_argument("--config", metavar="FILE.toml", help="settings ([tune], [objective], "
                    "[scenarios], [gains] = starting gains, [arm] = nominal arm); "
-                   "default: tune/default.toml")
+                   f"default: {default_config_file()}")
     p.add_argument("--steps", type=int, help="gradient steps (default 40; or --budget / batch)")
     p.add_argument("--budget", type=int, metavar="ROLLOUTS",
                    help="training rollouts per tuner (default steps x train_size)")
