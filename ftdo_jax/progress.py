@@ -21,6 +21,42 @@ import threading
 COMPILE_NOTICE_DELAY = 1.0
 
 
+class CompileNotice:
+    """One line on stderr if :meth:`stop` is not called within ``delay`` seconds.
+
+    ``start()`` before the first call of a jitted function, ``stop()`` when its
+    first result is in (e.g. from a progress callback): a compile that takes
+    longer than ``delay`` is announced, a quick call says nothing.
+    """
+
+    def __init__(self, what: str = "", *, delay: float = COMPILE_NOTICE_DELAY, stream=None):
+        self.text = "ftdo: compiling" + (f" {what}" if what else "") + " (once per shape)…"
+        self.delay = delay
+        self.stream = stream
+        self._timer = None
+
+    def _say(self) -> None:
+        out = sys.stderr if self.stream is None else self.stream
+        try:
+            from tqdm import tqdm
+
+            tqdm.write(self.text, file=out)  # keeps an open progress bar intact
+        except ImportError:  # pragma: no cover
+            print(self.text, file=out, flush=True)
+
+    def start(self) -> "CompileNotice":
+        self.stop()
+        self._timer = threading.Timer(self.delay, self._say)
+        self._timer.daemon = True
+        self._timer.start()
+        return self
+
+    def stop(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+
+
 @contextlib.contextmanager
 def compiling(what: str = "", *, delay: float = COMPILE_NOTICE_DELAY, stream=None):
     """Print one line on stderr if the enclosed call takes more than ``delay`` s.
@@ -30,19 +66,11 @@ def compiling(what: str = "", *, delay: float = COMPILE_NOTICE_DELAY, stream=Non
       delay: seconds to wait before the note; calls that return sooner say nothing.
       stream: where to write (default ``sys.stderr``).
     """
-    out = sys.stderr if stream is None else stream
-    text = "ftdo: compiling" + (f" {what}" if what else "") + " (once per shape)…"
-
-    def say():
-        print(text, file=out, flush=True)
-
-    timer = threading.Timer(delay, say)
-    timer.daemon = True
-    timer.start()
+    note = CompileNotice(what, delay=delay, stream=stream).start()
     try:
         yield
     finally:
-        timer.cancel()
+        note.stop()
 
 
 class _Bar:

@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 from ftdo_jax.errors import ConfigError
+from ftdo_jax.progress import CompileNotice, compiling
 
 #: The default configuration (:func:`default_config_file`, installed with the
 #: package as ``ftdo_jax/tune/default.toml``, is the same, as a file to copy).
@@ -267,9 +268,10 @@ def run(args) -> int:
     # the paper's (starting) gains
     from ftdo_jax.tune.optimise import evaluate_theta
 
-    paper_train = evaluate_theta(theta0, fixed_train, heldout._args[0], nominal, None,
-                                 param=param, cfg=obj_cfg)
-    results = {"paper": describe("paper", theta0, 0, 0.0, paper_train)}
+    with compiling("the objective, on the starting gains"):
+        paper_train = evaluate_theta(theta0, fixed_train, heldout._args[0], nominal, None,
+                                     param=param, cfg=obj_cfg)
+        results = {"paper": describe("paper", theta0, 0, 0.0, paper_train)}
     curves = {}
     histories = {}
 
@@ -284,8 +286,10 @@ def run(args) -> int:
             heldout_set, base_mn, param, obj_cfg, model=nominal)
         label = "gradient" if len(pairs) == 1 else f"gradient m/n={m}/{n}"
         bar = _tqdm(show, total=pair_cfg.steps, desc=label)
+        note = CompileNotice("the tuner's update step").start()
 
-        def grad_progress(step, value, gnorm, bar=bar):
+        def grad_progress(step, value, gnorm, bar=bar, note=note):
+            note.stop()
             bar.set_postfix(cost=f"{value:.5g}", grad=f"{gnorm:.3g}")
             bar.update(1)
 
@@ -299,6 +303,7 @@ def run(args) -> int:
             print(f"ftdo: {exc} (m/n = {m}/{n})", file=sys.stderr)
             return 1
         bar.close()
+        note.stop()
         hist += [{**h, "m": m, "n": n} for h in res.history]
         curve += [(offset + r, c) for r, c in res.curve]
         offset += res.rollouts
@@ -316,8 +321,10 @@ def run(args) -> int:
 
     for name in t["baselines"]:
         bar = _tqdm(show, total=budget, desc=name)
+        note = CompileNotice(f"the {name} candidates' rollout").start()
 
-        def base_progress(i, value, rollouts, bar=bar):
+        def base_progress(i, value, rollouts, bar=bar, note=note):
+            note.stop()
             bar.set_postfix(best=f"{value:.5g}")
             bar.update(rollouts - bar.n)
 
@@ -331,6 +338,7 @@ def run(args) -> int:
                            spread=_num(t["random_spread"], "tune.random_spread"),
                            round_size=_int(t["random_round"], "tune.random_round"), **kw)
         bar.close()
+        note.stop()
         histories[name] = r.history
         curves[name] = [(0, results["paper"]["heldout"]["cost"])] + r.curve
         results[name] = describe(name, r.theta, r.rollouts, r.wall_s, r.train)
