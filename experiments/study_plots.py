@@ -98,28 +98,48 @@ def heatmap_figure(q1, q2, grids: dict, path, *, t5: float | None = None, t_fina
                    title: str = ""):
     """Convergence time over a grid of initial angles, one panel per controller.
 
-    ``grids[c]`` has shape (len(q2), len(q1)); +inf (not converged) and
-    diverged cells are drawn at ``t_final`` in the colour map's "over" colour.
-    The colour bar marks T5.
+    ``grids[c]`` has shape (len(q2), len(q1)). The colour scale spans the
+    finite values of all panels (so that small differences show); +inf (not
+    converged) and diverged cells are drawn in the colour map's "over" colour
+    (red). Where the grid crosses T5, the level T5 is drawn as a white
+    contour; otherwise each panel's title says on which side of T5 all its
+    cells lie.
     """
     plt = _plt()
     k = len(grids)
     fig, axes = plt.subplots(1, k, figsize=(5.2 * k + 1, 4.4), squeeze=False)
     finite = np.concatenate([g[np.isfinite(g)].ravel() for g in grids.values()] or [np.zeros(1)])
-    vmax = max(float(finite.max()) if finite.size else 1.0, t5 or 0.0) * 1.02
+    if finite.size == 0:
+        finite = np.array([0.0, float(t_final)])
+    vmin, vmax = float(finite.min()), float(finite.max())
+    if vmax - vmin < 1e-12:
+        vmin, vmax = vmin - 0.5e-3, vmax + 0.5e-3
     cmap = plt.get_cmap("viridis").with_extremes(over="tab:red")
     im = None
     for ax, (name, g) in zip(axes[0], grids.items(), strict=False):
-        shown = np.where(np.isfinite(g), g, vmax * 10)
-        im = ax.pcolormesh(q1, q2, shown, cmap=cmap, vmin=0, vmax=vmax, shading="nearest")
+        fin = np.isfinite(g)
+        shown = np.where(fin, g, vmax * 10 + 1)
+        im = ax.pcolormesh(q1, q2, shown, cmap=cmap, vmin=vmin, vmax=vmax, shading="nearest")
+        note = ""
+        if t5 is not None:
+            if (shown > t5).any() and (shown < t5).any() and min(g.shape) > 1:
+                cs = ax.contour(q1, q2, np.minimum(shown, 10 * max(t5, vmax)), levels=[t5],
+                                colors="w", linewidths=1.8)
+                ax.clabel(cs, fmt={t5: "T5"}, fontsize=8)
+                note = f", white: T5 = {t5:.3g} s"
+            elif (shown <= t5).all():
+                note = f", all < T5 = {t5:.3g} s"
+            else:
+                note = f", all > T5 = {t5:.3g} s"
         ax.set_xlabel("q1(0) [rad]")
         ax.set_ylabel("q2(0) [rad]")
-        fin = np.isfinite(g)
-        ax.set_title(f"{name}: max {np.max(g[fin]) if fin.any() else float('nan'):.3g} s"
-                     + (f", {int((~fin).sum())} not converged" if (~fin).any() else ""), fontsize=9)
+        ax.set_title(f"{name}: {np.min(g[fin]) if fin.any() else float('nan'):.3g} … "
+                     f"{np.max(g[fin]) if fin.any() else float('nan'):.3g} s"
+                     + (f", {int((~fin).sum())} not converged" if (~fin).any() else "") + note,
+                     fontsize=9)
     cb = fig.colorbar(im, ax=axes[0].tolist(), extend="max")
     label = "convergence time [s]; red: not converged or diverged"
-    if t5 is not None:
+    if t5 is not None and vmin <= t5 <= vmax:
         cb.ax.axhline(t5, color="k", linewidth=2.5)
         cb.ax.axhline(t5, color="w", linewidth=1)
         label += f"\nblack/white line: the bound T5 = {t5:.3g} s"
