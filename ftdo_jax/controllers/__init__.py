@@ -19,6 +19,10 @@ from ftdo_jax.controllers.nstsmc import NSTSMC, NSTSMCGains  # noqa: E402, F401
 
 register_controller(NSTSMC)
 
+from ftdo_jax.controllers.nstsmc_rate import NSTSMC_RATE, NSTSMCRateGains  # noqa: E402, F401
+
+register_controller(NSTSMC_RATE)
+
 
 def get_controller(name: str) -> Controller:
     """The controller called ``name``; ConfigError for an unknown one."""
