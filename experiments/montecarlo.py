@@ -99,6 +99,7 @@ def add_study_options(p):
 
 def resolve_controllers(args, table: dict, t_final: float):
     """One resolved loop (``cli.resolve_loop``) per ``--controller``."""
+    from ftdo_jax import validate
     from ftdo_jax.cli import resolve_loop
     from ftdo_jax.errors import ConfigError
 
@@ -107,6 +108,8 @@ def resolve_controllers(args, table: dict, t_final: float):
         names = [names]
     if not isinstance(names, list) or not names:
         raise ConfigError("controllers", names, "must be a list of controller names")
+    for name in names:
+        validate.string("controller", name)
     loops = {}
     for name in dict.fromkeys(names):
         ns = argparse.Namespace(**{**vars(args), "controller": name, "t_final": t_final})
@@ -129,27 +132,92 @@ def _bounds(loops):
     return None
 
 
+def _given(args, k):
+    """The value of option ``k`` as the user gave it (None: not given)."""
+    if k == "dtype":
+        return getattr(args, "dtype_given", getattr(args, "dtype", None))
+    if k == "plots":
+        return None if getattr(args, "plots", True) else False
+    return getattr(args, k, None)
+
+
 def _load_resume(args):
+    """Restore the settings of the study in ``--resume DIR`` from its run.json.
+
+    An option given together with ``--resume`` must equal the stored one (it
+    cannot change the study); ``--no-plots`` is honoured.
+    """
+    from ftdo_jax import validate
     from ftdo_jax.errors import ConfigError
 
     path = Path(args.resume) / "run.json"
     if not path.is_file():
         raise ConfigError("resume", args.resume, "has no run.json (not a montecarlo output dir)")
-    saved = json.loads(path.read_text())
+    saved = validate.read_json("resume", path)
+    if not isinstance(saved, dict) or not set(saved) <= set(RESUMED) or "n" not in saved:
+        raise ConfigError("resume", str(path), "is corrupt (not the run.json of ftdo "
+                          "montecarlo); allowed: a study folder written by ftdo montecarlo")
+    for k in RESUMED:
+        given, stored = _given(args, k), saved.get(k)
+        if given is None or k == "plots":
+            continue
+        same = (os.path.realpath(given) == os.path.realpath(stored) if k in ("config", "gains")
+                and isinstance(stored, str) else given == stored)
+        if not same:
+            raise ConfigError(k.replace("_", "-"), given, f"conflicts with --resume {args.resume}, "
+                              f"whose study has {k} = {stored!r}; omit the option (a resumed "
+                              "study keeps its settings) or start a new study with --out")
+    if args.out is not None and os.path.realpath(args.out) != os.path.realpath(args.resume):
+        raise ConfigError("out", args.out, f"conflicts with --resume {args.resume}: a resumed "
+                          "study writes to its own folder; omit --out")
+    plots = args.plots
     for k in RESUMED:
         setattr(args, k, saved.get(k))
+    args.plots = bool(saved.get("plots", True)) and plots
+    if args.dtype is None:
+        args.dtype = "float64"
+    for name in ("config", "gains"):
+        if getattr(args, name, None) is not None:
+            validate.input_file(name, getattr(args, name))
     args.out = args.resume
     return args
+
+
+def _settings(args, cfg):
+    """n, seed, t_final, chunk, block, tol and out from options, [montecarlo] and defaults."""
+    from ftdo_jax import validate
+
+    table = dict(cfg.get("montecarlo", {}))
+    sim = cfg.get("simulation", {})
+    n = validate.integer("n", _pick(args, "n", table, DEFAULTS["n"]), lo=1, hi=validate.MAX_SAMPLES)
+    seed = validate.integer("seed", _pick(args, "seed", table, DEFAULTS["seed"]), lo=0,
+                            hi=validate.MAX_SEED)
+    t_final = validate.number("t_final", _pick(args, "t_final", table,
+                                               sim.get("t_final", DEFAULTS["t_final"])),
+                              lo=0, lo_open=True)
+    chunk = validate.integer("chunk", _pick(args, "chunk", table, DEFAULTS["chunk"]), lo=1)
+    block = _pick(args, "block", table, DEFAULTS["block"])
+    if block is not None:
+        block = validate.integer("block", block, lo=1)
+    tol = validate.tol(_pick(args, "tol", table, DEFAULTS["tol"]))
+    out = _pick(args, "out", table, DEFAULTS["out"])
+    validate.string("montecarlo.out" if getattr(args, "out", None) is None else "out", out)
+    validate.output_dir("out", out, create_parents=out == DEFAULTS["out"])
+    if "controllers" in table:
+        c = table["controllers"]
+        if not isinstance(c, list) or not c:
+            validate.string("montecarlo.controllers", c)
+    return table, n, seed, t_final, chunk, block, tol, Path(out)
 
 
 def run(args) -> int:
     import numpy as np
     from tqdm import tqdm
 
+    from ftdo_jax import validate
     from ftdo_jax.config import load_toml
-    from ftdo_jax.errors import ConfigError
     from ftdo_jax.scenarios import ScenarioConfig
-    from ftdo_jax.study import LoopSpec, StudySpec, run_study, summarize
+    from ftdo_jax.study import ChunkStore, LoopSpec, StudySpec, run_study, summarize
 
     if getattr(args, "distributed", False):
         import jax
@@ -157,23 +225,9 @@ def run(args) -> int:
         jax.distributed.initialize()  # before anything touches a device
     if args.resume:
         args = _load_resume(args)
+    # ---- everything is checked before the first byte is written
     cfg = load_toml(args.config) if args.config else {}
-    table = dict(cfg.get("montecarlo", {}))
-    n = _pick(args, "n", table, DEFAULTS["n"])
-    seed = _pick(args, "seed", table, DEFAULTS["seed"])
-    t_final = _pick(args, "t_final", table, cfg.get("simulation", {}).get("t_final",
-                                                                         DEFAULTS["t_final"]))
-    chunk = _pick(args, "chunk", table, DEFAULTS["chunk"])
-    block = _pick(args, "block", table, DEFAULTS["block"])
-    tol = _pick(args, "tol", table, DEFAULTS["tol"])
-    out = Path(_pick(args, "out", table, DEFAULTS["out"]))
-    for name, v in (("n", n), ("seed", seed), ("chunk", chunk)):
-        if isinstance(v, bool) or not isinstance(v, int) or v < (1 if name == "chunk" else 0):
-            raise ConfigError(name, v, "must be an integer >= " + ("1" if name == "chunk" else "0"))
-    if block is not None and (isinstance(block, bool) or not isinstance(block, int) or block < 1):
-        raise ConfigError("block", block, "must be an integer >= 1")
-    if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not tol > 0:
-        raise ConfigError("tol", tol, "must be a number > 0")
+    table, n, seed, t_final, chunk, block, tol, out = _settings(args, cfg)
     scen = dict(cfg.get("scenarios", {}))
     if args.family:
         scen["families"] = list(args.family)
@@ -183,15 +237,8 @@ def run(args) -> int:
     loops = resolve_controllers(args, table, float(t_final))
     bounds = _bounds(loops)
     t_obs = bounds["T4"] if bounds else 0.0
-
-    out.mkdir(parents=True, exist_ok=True)
-    run_json = {k: getattr(args, k, None) for k in RESUMED}
-    (out / "run.json").write_text(json.dumps(run_json, indent=2))
     dtype = np.float64 if args.dtype == "float64" else np.float32
-
-    import jax
-
-    results, t_start = {}, time.perf_counter()
+    specs = {}
     for name, s in loops.items():
         spec = StudySpec(
             loop=LoopSpec(controller=name, t_final=s.t_final, dt=s.dt, eps=s.eps, tol=float(tol),
@@ -199,6 +246,21 @@ def run(args) -> int:
             scenarios=scenarios, n=n, seed=seed, chunk=chunk, block=block, gains=s.gains,
             model=s.arm, reference=s.reference,
         )
+        specs[name] = validate.study_spec(spec, dtype, n_runs=len(loops))
+        # a folder holding another study is refused here, before anything is written
+        ChunkStore.check(out / "chunks" / name, specs[name].fingerprint(dtype))
+
+    validate.ready()
+    out.mkdir(parents=True, exist_ok=True)
+    run_json = {k: getattr(args, k, None) for k in RESUMED}
+    from ftdo_jax.study import _atomic_write
+
+    _atomic_write(out / "run.json", json.dumps(run_json, indent=2).encode())
+
+    import jax
+
+    results, t_start = {}, time.perf_counter()
+    for name, spec in specs.items():
         with tqdm(total=n, unit="sample", desc=name, file=sys.stderr, dynamic_ncols=True,
                   smoothing=0.3) as bar:
             results[name] = run_study(spec, out_dir=out / "chunks" / name, progress=bar.update,
@@ -230,11 +292,11 @@ def run(args) -> int:
             else:
                 arrays.setdefault(f"scenario__{k}", v)
     if jax.process_index() == 0:
-        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        (out / "summary.json").write_text(validate.dumps(summary, indent=2))
         np.savez(out / "samples.npz", **arrays)
         if args.plots:
             summary["plots"] = make_plots(results, out, t5=t5, t_final=float(t_final))
-            (out / "summary.json").write_text(json.dumps(summary, indent=2))
+            (out / "summary.json").write_text(validate.dumps(summary, indent=2))
     print_summary(summary, out)
     return 0
 

@@ -18,7 +18,6 @@ Run ``ftdo planar-example [--out DIR]``. It writes
 
 from __future__ import annotations
 
-import json
 import math
 import os
 
@@ -277,17 +276,28 @@ def register(sub, common) -> None:
 
 
 def run(args) -> int:
+    from ftdo_jax import validate
     from ftdo_jax.cli import resolve_loop
     from ftdo_jax.config import load_toml
     from ftdo_jax.errors import ConfigError
     from ftdo_jax.plotting import plot_trajectory
 
-    if args.n_starts < 1:
-        raise ConfigError("n_starts", args.n_starts, "must be >= 1")
+    # ---- everything is checked before anything runs or is written
+    validate.integer("n_starts", args.n_starts, lo=1, hi=4096)
+    validate.output_dir("out", args.out, create_parents=args.out == OUT)
     s = resolve_loop(args, t_final_default=T_FINAL)
     if not (args.config and "reference" in load_toml(args.config)):
         s = type(s)({**s, "reference": None})  # the example's reference unless a config sets one
     dtype = np.float64 if args.dtype == "float64" else np.float32
+    validate.check_resources(n_steps=s.n_steps, n_samples=args.n_starts,
+                             n_joints=s.arm.n_joints, itemsize=np.dtype(dtype).itemsize,
+                             stored_samples=s.n_steps + 1, name="t_final", value=s.t_final)
+    from ftdo_jax.planar import PlanarArm
+
+    if not isinstance(s.arm, PlanarArm):
+        raise ConfigError("arm", args.arm, "ftdo planar-example draws a planar chain; allowed: "
+                          "planar:N or a FILE.toml with kind = 'planar'")
+    validate.ready()
     res = run_example(s, n_starts=args.n_starts, dtype=dtype)
     os.makedirs(args.out, exist_ok=True)
     summary = res["summary"]
@@ -306,7 +316,7 @@ def run(args) -> int:
     summary["two_link_check"] = two_link_check()
     path = os.path.join(args.out, "planar_summary.json")
     with open(path, "w") as fh:
-        json.dump(summary, fh, indent=2)
+        fh.write(validate.dumps(summary, indent=2))
     files.append(path)
     _print_summary(summary)
     for f in files:

@@ -14,7 +14,6 @@ the picture of "fixed time, independent of the initial state".
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
@@ -47,13 +46,19 @@ def grid_axis(spec, name):
     """``numpy.linspace`` of a (low, high, n) triple; ConfigError if malformed."""
     import numpy as np
 
+    from ftdo_jax import validate
     from ftdo_jax.errors import ConfigError
 
     lo, hi, n = spec
     if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
         raise ConfigError(name, list(spec), "low must be <= high, both finite")
-    if n != int(n) or n < 1:
+    if not math.isfinite(n) or n != int(n) or n < 1:
         raise ConfigError(name, list(spec), "the number of points must be an integer >= 1")
+    if n > validate.MAX_SAMPLES:
+        raise ConfigError(name, list(spec), f"at most {validate.MAX_SAMPLES} points")
+    if n > 1 and lo == hi:
+        raise ConfigError(name, list(spec), "low == high with more than one point repeats one "
+                          "cell; allowed: low < high, or N = 1")
     return np.linspace(lo, hi, int(n))
 
 
@@ -88,16 +93,43 @@ def run(args) -> int:
     from ftdo_jax.experiments.montecarlo import _bounds, resolve_controllers
     from tqdm import tqdm
 
+    from ftdo_jax import validate
     from ftdo_jax.study import LoopSpec, run_batch
 
+    # ---- everything is checked before anything runs or is written
     q1, q2 = grid_axis(args.q1, "q1"), grid_axis(args.q2, "q2")
-    t_final = args.t_final if args.t_final is not None else T_FINAL
+    validate.numbers("dq0", list(args.dq0), shapes=[(2,)], what="two finite numbers")
+    out = Path(args.out if args.out is not None else OUT)
+    validate.output_dir("out", out, create_parents=args.out is None)
+    t_final = validate.number("t_final", args.t_final if args.t_final is not None else T_FINAL,
+                              lo=0, lo_open=True)
+    cells = q1.size * q2.size
+    # the grid's scenarios are built in memory: ~60 numbers per cell
+    validate.check_memory("q1/q2", [list(args.q1), list(args.q2)], 3.0 * cells * 60 * 8,
+                          f"a grid of {cells:.3g} cells")
+    if cells > validate.MAX_SAMPLES:
+        from ftdo_jax.errors import ConfigError
+
+        raise ConfigError("q1/q2", [list(args.q1), list(args.q2)],
+                          f"{cells:.3g} cells; allowed: at most {validate.MAX_SAMPLES}")
     loops = resolve_controllers(args, {}, float(t_final))
+    for s in loops.values():
+        if s.arm.n_joints != 2:
+            from ftdo_jax.errors import ConfigError
+
+            raise ConfigError("arm", f"{s.arm.n_joints} joints", "ftdo sweep grids q1 and q2: "
+                              "allowed: a two-joint arm")
+        validate.check_resources(n_steps=s.n_steps, n_samples=cells, n_runs=len(loops),
+                                 name="q1/q2", value=[list(args.q1), list(args.q2)])
+    if args.chunk is not None:
+        validate.integer("chunk", args.chunk, lo=1)
+    if args.block is not None:
+        validate.integer("block", args.block, lo=1)
     bounds = _bounds(loops)
     t5 = bounds["T5"] if bounds else None
-    tol = args.tol if args.tol is not None else 1e-3
+    tol = validate.tol(args.tol if args.tol is not None else 1e-3)
     dtype = np.float64 if args.dtype == "float64" else np.float32
-    out = Path(args.out or OUT)
+    validate.ready()
     out.mkdir(parents=True, exist_ok=True)
     grids, report, arrays = {}, {"q1": list(args.q1), "q2": list(args.q2), "dq0": args.dq0,
                                  "t_final": float(t_final), "tol": tol, "bounds": bounds,
@@ -128,7 +160,7 @@ def run(args) -> int:
                                          t_final=float(t_final),
                                          title=f"Convergence time over q(0), q̇(0) = {args.dq0}")
                           ).name
-    (out / "sweep.json").write_text(json.dumps(report, indent=2))
+    (out / "sweep.json").write_text(validate.dumps(report, indent=2))
     np.savez(out / "sweep.npz", **arrays)
     for name, c in report["controllers"].items():
         mx = c["max_convergence_time"]

@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
-import json
 import os
 import sys
 import warnings
@@ -43,11 +42,21 @@ def setup_dtype(dtype: str) -> None:
     jax.config.update("jax_enable_x64", dtype == "float64")
 
 
+class Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line on stderr (exit status 2)."""
+
+    def error(self, message):
+        print(f"ftdo: error: {' '.join(message.split())} (see {self.prog} --help)",
+              file=sys.stderr)
+        sys.exit(2)
+
+
 def common_parser() -> argparse.ArgumentParser:
     """Options shared by the subcommands that run the closed loop."""
-    p = argparse.ArgumentParser(add_help=False)
-    p.add_argument("--dtype", choices=("float64", "float32"), default="float64",
-                   help="floating-point precision (default float64)")
+    p = Parser(add_help=False)
+    p.add_argument("--dtype", choices=("float64", "float32"), default=None,
+                   help="floating-point precision (default: [simulation] dtype of --config, "
+                        "else float64)")
     return p
 
 
@@ -73,7 +82,14 @@ class LoopSettings(dict):
 
 
 def resolve_loop(args, *, t_final_default: float = 5.0) -> LoopSettings:
-    """Merge defaults, ``--config`` and command-line options into pytrees."""
+    """Merge defaults, ``--config`` and command-line options into pytrees, checked.
+
+    Everything is validated here, before anything runs: types and finiteness,
+    per-joint shapes against the arm's joint count (defaults are put on the
+    arm's joints; values the user gives must fit exactly), a whole number of
+    RK4 steps within the step limit, and RK4 stability of the gains.
+    """
+    from ftdo_jax import validate
     from ftdo_jax.config import (
         arm_from_spec,
         disturbance_from_table,
@@ -91,33 +107,43 @@ def resolve_loop(args, *, t_final_default: float = 5.0) -> LoopSettings:
     pick = lambda name, default: (  # noqa: E731
         getattr(args, name) if getattr(args, name, None) is not None else sim.get(name, default)
     )
-    controller = get_controller(pick("controller", "bfttc_ftdo"))
+    controller = get_controller(validate.string("controller", pick("controller", "bfttc_ftdo")))
     arm_spec = getattr(args, "arm", None)
+    if arm_spec is not None and not str(arm_spec).strip():
+        raise ConfigError("arm", arm_spec, "must name an arm: two_link, planar:N or FILE.toml")
     if arm_spec and arm_spec.endswith(".toml"):
         arm_table = load_toml_arm(arm_spec)
         arm = arm_from_spec(arm_table.pop("kind", "two_link"), arm_table)
     else:
         arm = arm_from_spec(arm_spec or "two_link", cfg.get("arm"))
+    n = arm.n_joints
     base = controller.gains_type()
-    gains = gains_from_dict(cfg.get("gains", {}), base) if "gains" in cfg else base
+    if n != 2 and hasattr(base, "for_joints"):
+        base = base.for_joints(n)  # the defaults follow the arm; given values must fit it
     if getattr(args, "gains", None):
         gains = load_gains_file(args.gains, base)
-    if hasattr(arm, "n_joints") and arm.n_joints != 2 and hasattr(gains, "for_joints"):
-        gains = gains.for_joints(arm.n_joints)
-    reference = reference_from_table(cfg.get("reference")) if "reference" in cfg else None
-    if hasattr(arm, "n_joints") and arm.n_joints != 2:
-        from ftdo_jax.reference import SinusoidReference
-
-        reference = (reference or SinusoidReference()).for_joints(arm.n_joints)
+    elif "gains" in cfg:
+        if not cfg["gains"]:
+            validate.warn("[gains] is empty: running the controller's default gains")
+        gains = gains_from_dict(cfg["gains"], base)
+    else:
+        gains = base
+    gains = validate.gains_for(controller, gains, n)
+    if "reference" in cfg:
+        reference = validate.reference(reference_from_table(cfg["reference"]), n)
+    else:
+        reference = None if n == 2 else validate.reference(None, n)
     t_final = pick("t_final", t_final_default)
     dt = pick("dt", 1e-3)
-    eps = pick("eps", DEFAULT_EPS)
-    for name, v in (("t_final", t_final), ("dt", dt), ("eps", eps)):
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise ConfigError(name, v, "must be a number")
+    eps = validate.eps(pick("eps", DEFAULT_EPS))
+    n_steps = validate.steps(t_final, dt)
+    dtype = getattr(args, "dtype", None) or "float64"
+    validate.check_float32_steps(n_steps, dtype, t_final)
+    validate.stable_dt(gains, float(dt), eps)
+    validate.horizon(float(t_final), gains)
     return LoopSettings(
         controller=controller.name, arm=arm, gains=gains, t_final=float(t_final),
-        dt=float(dt), eps=float(eps),
+        dt=float(dt), eps=float(eps), n_steps=n_steps,
         reference=reference,
         disturbance=disturbance_from_table(cfg.get("disturbance")) if "disturbance" in cfg else None,
         sim=sim,
@@ -157,21 +183,34 @@ def _register_simulate(sub, common):
 def _run_simulate(args) -> int:
     import numpy as np
 
+    from ftdo_jax import validate
     from ftdo_jax.bounds import fixed_time_bounds
-    from ftdo_jax.errors import ConfigError
     from ftdo_jax.gains import Gains
-    from ftdo_jax.metrics import DEFAULT_T_SS, trajectory_metrics
+    from ftdo_jax.metrics import trajectory_metrics
     from ftdo_jax.simulate import simulate
 
     s = resolve_loop(args)
     n = s.arm.n_joints
     q0 = args.q0 if args.q0 is not None else s.sim.get("q0", [0.2] * n)
     dq0 = args.dq0 if args.dq0 is not None else s.sim.get("dq0", [0.0] * n)
-    for name, v in (("q0", q0), ("dq0", dq0)):
-        if not isinstance(v, list) or len(v) != n:
-            raise ConfigError(name, v, f"must have one value per joint ({n})")
+    q0, dq0 = validate.vector("q0", q0, n), validate.vector("dq0", dq0, n)
     save_every = args.save_every if args.save_every is not None else s.sim.get("save_every", 1)
+    save_every = validate.integer("save_every", save_every, lo=1)
+    if s.n_steps % save_every:
+        from ftdo_jax.errors import ConfigError
+
+        raise ConfigError("save_every", save_every,
+                          f"must be a positive integer dividing the {s.n_steps} steps")
+    tol = validate.tol(args.tol)
     dtype = np.float64 if args.dtype == "float64" else np.float32
+    validate.check_resources(n_steps=s.n_steps, n_joints=n, itemsize=np.dtype(dtype).itemsize,
+                             stored_samples=s.n_steps // save_every + 1, value=s.t_final)
+    plot_path = None
+    if args.plot is not None:
+        plot_path = args.plot or (os.path.splitext(args.out)[0] + ".png" if args.out
+                                  else "simulate.png")
+        validate.output_file("plot", plot_path, suffixes=PLOT_SUFFIXES)
+    validate.ready()
     with warnings.catch_warnings():  # divergence is reported below
         warnings.simplefilter("ignore", RuntimeWarning)
         traj = simulate(
@@ -181,10 +220,9 @@ def _run_simulate(args) -> int:
         )
     bounds = fixed_time_bounds(s.gains) if isinstance(s.gains, Gains) else None
     t_obs = float(bounds.T4) if bounds is not None else 0.0
-    t_ss = float(bounds.T5) if bounds is not None else DEFAULT_T_SS
-    m = trajectory_metrics(traj, tol=args.tol, t_obs=t_obs, t_ss=t_ss).to_dict()
+    m = {k: float(v) for k, v in trajectory_metrics(traj, tol=tol, t_obs=t_obs)._asdict().items()}
     report = {"controller": s.controller, "t_final": s.t_final, "dt": s.dt, "eps": s.eps,
-              "dtype": args.dtype, "metrics": m, "diverged": bool(traj.diverged)}
+              "dtype": args.dtype, "tol": tol, "metrics": m, "diverged": bool(traj.diverged)}
     if bounds is not None:
         report["bounds"] = {k: float(v) for k, v in bounds._asdict().items()}
     if bool(traj.diverged):
@@ -192,15 +230,14 @@ def _run_simulate(args) -> int:
     if args.out:
         np.savez(args.out, **{k: np.asarray(getattr(traj, k)) for k in
                               ("t", "q", "dq", "q_ref", "tau", "omega", "omega_hat")})
-    if args.plot is not None:
-        path = args.plot or (os.path.splitext(args.out)[0] + ".png" if args.out else "simulate.png")
+    if plot_path is not None:
         from ftdo_jax.plotting import plot_trajectory
 
-        plot_trajectory(traj, path, title=f"{s.controller}, q0 = {q0}",
+        plot_trajectory(traj, plot_path, title=f"{s.controller}, q0 = {list(q0)}",
                         t5=float(bounds.T5) if bounds is not None else None)
-        report["plot"] = path
+        report["plot"] = plot_path
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(validate.dumps(report, indent=2))
     else:
         _print_report(report)
     if bool(traj.diverged):
@@ -218,9 +255,11 @@ def _print_report(r: dict) -> None:
     if "bounds" in r:
         b = r["bounds"]
         conv = r["metrics"]["convergence_time"]
-        verdict = "within" if conv <= b["T5"] else "NOT within"
+        verdict = ("converged within T5" if conv <= b["T5"] else
+                   "did not converge (|e1| <= tol) by the end" if conv == float("inf")
+                   else "converged, but NOT within T5")
         print(f"  bounds: T3 {b['T3']:.4g} s, T4 {b['T4']:.4g} s, T5 {b['T5']:.4g} s "
-              f"-> converged {verdict} T5")
+              f"-> {verdict}")
     if "plot" in r:
         print(f"  plot: {r['plot']}")
     if r.get("diverged"):
@@ -242,19 +281,24 @@ def _register_bounds(sub, common):
 
 
 def _run_bounds(args) -> int:
+    from ftdo_jax import validate
     from ftdo_jax.bounds import fixed_time_bounds
     from ftdo_jax.config import load_gains_file, load_toml
     from ftdo_jax.gains import Gains, gains_from_dict, validate_gains
 
+    theta = validate.number("theta", args.theta, lo=0, hi=1, lo_open=True)
     gains = Gains()
     if args.config:
-        gains = gains_from_dict(load_toml(args.config).get("gains", {}))
+        table = load_toml(args.config).get("gains")
+        if not table:
+            validate.warn(f"{args.config} sets no [gains]: the bounds of the paper's gains")
+        gains = gains_from_dict(table or {})
     if args.gains:
         gains = load_gains_file(args.gains)
     validate_gains(gains)
-    b = {k: float(v) for k, v in fixed_time_bounds(gains, args.theta)._asdict().items()}
+    b = {k: float(v) for k, v in fixed_time_bounds(gains, theta)._asdict().items()}
     if args.json:
-        print(json.dumps(b, indent=2))
+        print(validate.dumps(b, indent=2))
     else:
         eqs = {"T1": "(18)", "T2": "(25)", "T3": "(29)", "T4": "(37)", "T5": "T3 + T4"}
         for k, v in b.items():
@@ -266,7 +310,7 @@ def _run_bounds(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="ftdo",
         description="Fixed-time control of robot arms with a disturbance observer "
                     "(Zhang et al., Processes 12, 93, 2024), in JAX.",
@@ -297,17 +341,116 @@ def main(argv=None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    from ftdo_jax import validate
     from ftdo_jax.errors import ConfigError
 
-    try:
-        setup_dtype(getattr(args, "dtype", "float64"))
-        return int(args.func(args) or 0)
-    except ConfigError as exc:
-        print(f"ftdo: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("ftdo: interrupted", file=sys.stderr)
-        return 130
+    def show(message, category, *a, **k):
+        if issubclass(category, validate.InputWarning):
+            validate.show_warning(message)
+        else:
+            print(f"ftdo: warning: {' '.join(str(message).split())}", file=sys.stderr)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("default", validate.InputWarning)
+        warnings.showwarning = show
+        validate.hold_warnings()  # printed once the input is known to be valid
+        try:
+            check_args(args, _subparser(parser, args.command))
+            setup_dtype(getattr(args, "dtype", None) or "float64")
+            rc = int(args.func(args) or 0)
+            validate.ready()
+            return rc
+        except ConfigError as exc:
+            validate.drop_warnings()
+            print(f"ftdo: error: {exc}", file=sys.stderr)
+            return 2
+        except OSError as exc:  # an output that could not be written
+            where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+            print(f"ftdo: error: {where}{exc.strerror or exc}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print("ftdo: interrupted", file=sys.stderr)
+            return 130
+
+
+def _subparser(parser, command):
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return action.choices.get(command)
+    return None
+
+
+#: Plot files the figures can be written as.
+PLOT_SUFFIXES = (".png", ".pdf", ".svg")
+
+
+def check_args(args, subparser=None) -> None:
+    """Check every option of a parsed command line before anything runs.
+
+    Options are recognised by their destination (``t_final``, ``dt``, ``out``
+    …), so every subcommand gets the same checks: finite numbers in range,
+    integer counts, readable input files and writable outputs (``--out``
+    with a metavar ``FILE.ext`` is a file with that suffix, otherwise a
+    directory; a command's default folder may have missing parents). Also
+    resolves ``--dtype`` from the config's ``[simulation] dtype`` (the option
+    wins), keeping the given value in ``args.dtype_given``.
+    """
+    from ftdo_jax import validate
+
+    v = vars(args)
+    actions = {a.dest: a for a in subparser._actions} if subparser is not None else {}
+    for name in ("config", "gains"):
+        if v.get(name) is not None:
+            validate.input_file(name, v[name])
+    if v.get("arm") is not None and str(v["arm"]).endswith(".toml"):
+        validate.input_file("arm", v["arm"])
+    if "dtype" in v:
+        args.dtype_given = v["dtype"]
+        if v["dtype"] is None:
+            args.dtype = "float64"
+            if v.get("config"):
+                from ftdo_jax.config import load_toml
+
+                sim = load_toml(v["config"]).get("simulation", {})
+                args.dtype = sim.get("dtype", "float64")
+    checks = {
+        "t_final": dict(lo=0, lo_open=True), "dt": dict(lo=0, lo_open=True),
+        "eps": dict(lo=0), "theta": dict(lo=0, hi=1, lo_open=True),
+        "model_error": dict(lo=0, hi=100, hi_open=True),
+    }
+    for name, kw in checks.items():
+        if v.get(name) is not None:
+            validate.number(name, v[name], **kw)
+    if v.get("tol") is not None:
+        validate.number("tol", v["tol"], lo=0)  # a warning for 0 comes with the run
+    counts = {"n": (1, validate.MAX_SAMPLES), "seed": (0, validate.MAX_SEED),
+              "chunk": (1, None), "block": (1, None), "save_every": (1, None),
+              "n_starts": (1, 4096), "steps": (1, None), "budget": (1, None)}
+    for name, (lo, hi) in counts.items():
+        if v.get(name) is not None:
+            validate.integer(name, v[name], lo=lo, hi=hi)
+    for name in ("q0", "dq0"):
+        if v.get(name) is not None:
+            validate.numbers(name, list(v[name]), shapes=[(None,)],
+                             what="finite numbers, one per joint")
+    if v.get("resume") is not None:
+        if not os.path.isdir(v["resume"]):
+            from ftdo_jax.errors import ConfigError
+
+            raise ConfigError("resume", v["resume"], "is not a directory (a study's --out)")
+        validate.output_dir("resume", v["resume"])
+    for name in ("out", "plot"):
+        if v.get(name) is None or (name == "plot" and v[name] == ""):
+            continue
+        action = actions.get(name)
+        metavar = str(getattr(action, "metavar", "") or "")
+        default = getattr(action, "default", None)
+        parents = v[name] == default
+        if name == "plot" or "." in metavar:
+            suffixes = PLOT_SUFFIXES if name == "plot" else (os.path.splitext(metavar)[1],)
+            validate.output_file(name, v[name], suffixes=suffixes, create_parents=parents)
+        else:
+            validate.output_dir(name, v[name], create_parents=parents)
 
 
 if __name__ == "__main__":

@@ -16,11 +16,11 @@ and keys raise :class:`~ftdo_jax.errors.ConfigError`.
 from __future__ import annotations
 
 import dataclasses
-import json
 import tomllib
 from pathlib import Path
 from typing import Callable
 
+from ftdo_jax import validate
 from ftdo_jax.arm import TwoLinkArm
 from ftdo_jax.disturbance import ConstantForce, MultiSineForce, NoForce, SinusoidForce
 from ftdo_jax.errors import ConfigError
@@ -60,13 +60,12 @@ def register_arm_kind(prefix: str, builder: Callable) -> None:
 
 
 def load_toml(path) -> dict:
-    """Read and check a config file: known tables and keys only."""
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError("config", str(path), "file not found")
+    """Read and check a config file: known tables and keys only, and the
+    ``[simulation]`` values' types."""
+    text = validate.read_text("config", path)
     try:
-        data = tomllib.loads(p.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
         raise ConfigError("config", str(path), f"is not valid TOML ({exc})") from None
     for section, table in data.items():
         if section not in SECTIONS:
@@ -79,7 +78,29 @@ def load_toml(path) -> dict:
                 if k not in keys:
                     raise ConfigError(f"{section}.{k}", table[k],
                                       f"unknown key; allowed: {', '.join(keys)}")
+    if "simulation" in data:
+        check_simulation_table(data["simulation"])
     return data
+
+
+def check_simulation_table(sim: dict) -> dict:
+    """Types and ranges of a ``[simulation]`` table (the joint count is checked later)."""
+    for k, v in sim.items():
+        name = f"simulation.{k}"
+        if k == "controller":
+            validate.string(name, v)
+        elif k in ("t_final", "dt"):
+            validate.number(name, v, lo=0, lo_open=True)
+        elif k == "eps":
+            validate.number(name, v, lo=0)
+        elif k in ("q0", "dq0"):
+            validate.numbers(name, v, shapes=[(None,)], what="a list of finite numbers, one "
+                             "per joint")
+        elif k == "save_every":
+            validate.integer(name, v, lo=1)
+        elif k == "dtype":
+            validate.string(name, v, validate.DTYPES)
+    return sim
 
 
 def _dataclass_from_table(cls, table: dict, prefix: str):
@@ -89,34 +110,54 @@ def _dataclass_from_table(cls, table: dict, prefix: str):
         if k not in fields:
             allowed = ", ".join(sorted(fields)) or "(none)"
             raise ConfigError(f"{prefix}.{k}", v, f"unknown key; allowed: {allowed}")
-        if isinstance(v, list):
-            v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
-        elif isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise ConfigError(f"{prefix}.{k}", v, "must be a number or a list of numbers")
-        kw[k] = v
+        a = validate.numbers(f"{prefix}.{k}", v, what="a finite number or a list of finite numbers")
+        kw[k] = v if a.ndim == 0 else _tuples(a.tolist())
     return cls(**kw)
 
 
+def _tuples(v):
+    return tuple(_tuples(x) for x in v) if isinstance(v, list) else float(v)
+
+
 def arm_from_spec(spec: str = "two_link", table: dict | None = None):
-    """An arm from a CLI spec (``two_link``, or a registered kind) and a table."""
+    """An arm from a CLI spec (``two_link``, or a registered kind) and a table.
+
+    The arm is checked (:func:`ftdo_jax.validate.arm`): physical values, and
+    at most :data:`~ftdo_jax.validate.MAX_JOINTS` joints.
+    """
     table = dict(table or {})
+    if spec is not None and (not isinstance(spec, str) or not spec.strip()):
+        raise ConfigError("arm", spec, f"must name an arm; allowed: {', '.join(['two_link', *ARM_KINDS])}")
     spec = table.pop("kind", spec) if spec in (None, "two_link") else spec
     if spec in (None, "two_link"):
-        return _dataclass_from_table(TwoLinkArm, table, "arm")
+        return validate.arm(_dataclass_from_table(TwoLinkArm, table, "arm"))
+    if not isinstance(spec, str):
+        raise ConfigError("arm.kind", spec, f"must be a string; allowed: {', '.join(['two_link', *ARM_KINDS])}")
     for prefix, builder in ARM_KINDS.items():
-        if str(spec).startswith(prefix):
-            return builder(str(spec), table)
+        if spec.startswith(prefix):
+            _check_size(spec)
+            return validate.arm(builder(spec, table))
     kinds = ", ".join(["two_link", *ARM_KINDS])
     raise ConfigError("arm", spec, f"unknown arm; allowed: {kinds}")
+
+
+def _check_size(spec: str) -> None:
+    """Refuse ``planar:N`` beyond the joint limit before building it."""
+    head, _, count = spec.partition(":")
+    if count.strip().isdigit() and int(count) > validate.MAX_JOINTS:
+        n = int(count)
+        raise ConfigError("arm", spec, f"{n} joints: the Christoffel symbols alone take "
+                          f"{8.0 * n**3 / 2**30:.3g} GiB per sample-step (n^3 values); allowed: "
+                          f"at most {validate.MAX_JOINTS} joints")
 
 
 def disturbance_from_table(table: dict | None):
     """A force from a ``[disturbance]`` table (default: the paper's)."""
     table = dict(table or {})
     kind = table.pop("kind", "sinusoid")
-    if kind not in DISTURBANCES:
+    if not isinstance(kind, str) or kind not in DISTURBANCES:
         raise ConfigError("disturbance.kind", kind, f"unknown; allowed: {', '.join(DISTURBANCES)}")
-    return _dataclass_from_table(DISTURBANCES[kind], table, "disturbance")
+    return validate.disturbance(_dataclass_from_table(DISTURBANCES[kind], table, "disturbance"))
 
 
 def reference_from_table(table: dict | None):
@@ -125,20 +166,28 @@ def reference_from_table(table: dict | None):
 
 
 def load_gains_file(path, base=None):
-    """Gains from a JSON file (``ftdo tune``'s gains.json) or a TOML ``[gains]`` table."""
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError("gains", str(path), "file not found")
-    text = p.read_text()
-    try:
-        if p.suffix == ".json":
-            d = json.loads(text)
-            d = d.get("gains", d)
-        else:
+    """Gains from a JSON file (``ftdo tune``'s gains.json) or a TOML ``[gains]`` table.
+
+    The file must hold a table of gains (``{"gains": {...}}`` or the table
+    itself) that sets at least one gain; a list, a string, a binary file, NaN
+    or an empty table are refused.
+    """
+    p = Path(str(path))
+    if p.suffix.lower() == ".json":
+        d = validate.read_json("gains", path)
+    else:
+        text = validate.read_text("gains", path)
+        try:
             d = tomllib.loads(text)
-            d = d.get("gains", d)
-    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError("gains", str(path), f"is not valid JSON/TOML ({exc})") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError("gains", str(path), f"is not valid TOML ({exc}); allowed: a .json "
+                              "file or a TOML file with a [gains] table") from None
+    if isinstance(d, dict) and "gains" in d:
+        d = d["gains"]
     if not isinstance(d, dict):
-        raise ConfigError("gains", str(path), "must hold a table of gains")
+        raise ConfigError("gains", str(path), f"holds a {type(d).__name__}; allowed: a table of "
+                          'gains, e.g. {"gains": {"k1": 15.0}}')
+    if not d:
+        raise ConfigError("gains", str(path), "sets no gains (an empty table); allowed: at "
+                          "least one of the gains' fields (omit --gains for the defaults)")
     return gains_from_dict(d, base if base is not None else Gains())

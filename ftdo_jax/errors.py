@@ -1,10 +1,32 @@
 """Errors raised on bad input.
 
-Every message names the field, the value received and what is allowed, so the
-CLI can print it as one line and exit with status 2.
+Every message names the field, the value received and what is allowed, on one
+line, so the CLI can print it and exit with status 2.
 """
 
 from __future__ import annotations
+
+#: Longest shown representation of a value (longer ones are cut with "...").
+MAX_VALUE_CHARS = 120
+
+
+def show_value(value) -> str:
+    """A one-line, bounded ``repr`` of ``value`` (arrays as lists)."""
+    try:
+        import numpy as np
+
+        if isinstance(value, np.ndarray):
+            value = value.tolist()
+        elif isinstance(value, np.generic):
+            value = value.item()
+    except ImportError:  # pragma: no cover
+        pass
+    if isinstance(value, (bytes, bytearray)):
+        value = bytes(value[:40])
+    text = " ".join(repr(value).split())
+    if len(text) > MAX_VALUE_CHARS:
+        text = text[: MAX_VALUE_CHARS - 3] + "..."
+    return text
 
 
 class ConfigError(ValueError):
@@ -14,7 +36,7 @@ class ConfigError(ValueError):
         self.field = field
         self.value = value
         self.allowed = allowed
-        super().__init__(f"{field} = {value!r}: {allowed}")
+        super().__init__(f"{field} = {show_value(value)}: {' '.join(str(allowed).split())}")
 
 
 class DivergedError(RuntimeError):

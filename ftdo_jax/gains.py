@@ -143,26 +143,47 @@ def _concrete(v):
         return None
 
 
+#: Gains that enter the bounds T1 … T5 as scalars (eqs. 18, 29, 37): one value
+#: for every joint, never per joint.
+SCALAR = ("alpha", "beta", "alpha1", "beta1")
+
+
 def validate_gains(gains: Gains, n_joints: int | None = None) -> Gains:
     """Check the constraints the proofs need; raise ConfigError naming the field.
 
+    k0, k1 and κ1 … κ4 are scalars or one finite value > 0 per joint; α, β,
+    α1 and β1 are finite scalars (the bounds take them as such) with α, β > 0,
+    α1 ∈ (0, 1), β1 > 1; m < n are positive odd integers.
     Values that are traced (inside jit/vmap/grad) are not checked.
     """
+    if not isinstance(gains, Gains):
+        raise ConfigError("gains", type(gains).__name__, "must be Gains")
     for name in ("m", "n"):
         v = getattr(gains, name)
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0 or v % 2 == 0:
             raise ConfigError(f"gains.{name}", v, "must be a positive odd integer")
     if gains.m >= gains.n:
         raise ConfigError("gains.m", gains.m, f"must be smaller than gains.n = {gains.n}")
-    for name in POSITIVE:
-        a = _concrete(getattr(gains, name))
+    for name in POSITIVE + ("alpha1", "beta1"):
+        v = getattr(gains, name)
+        a = _concrete(v)
         if a is None:
-            continue
-        if not np.all(np.isfinite(a)) or np.any(a <= 0):
-            raise ConfigError(f"gains.{name}", getattr(gains, name), "must be > 0")
+            if _is_tracer(v):
+                continue
+            raise ConfigError(f"gains.{name}", v, "must be a number or a list of numbers")
+        if name in SCALAR and a.ndim != 0:
+            raise ConfigError(f"gains.{name}", a.tolist(), "must be a single number (the "
+                              "bounds T1 … T5 take it as a scalar), not one per joint")
+        if a.ndim > 1 or a.size == 0:
+            raise ConfigError(f"gains.{name}", a.tolist(),
+                              "must be a number or a flat, non-empty list (one value per joint)")
+        if not np.all(np.isfinite(a)):
+            raise ConfigError(f"gains.{name}", v, "must be finite (no NaN or inf)")
+        if name in POSITIVE and np.any(a <= 0):
+            raise ConfigError(f"gains.{name}", v, "must be > 0")
         if n_joints is not None and a.ndim > 0 and a.shape != (n_joints,):
             raise ConfigError(
-                f"gains.{name}", getattr(gains, name),
+                f"gains.{name}", v,
                 f"must be a scalar or have one value per joint ({n_joints})",
             )
     a1 = _concrete(gains.alpha1)
@@ -174,21 +195,39 @@ def validate_gains(gains: Gains, n_joints: int | None = None) -> Gains:
     return gains
 
 
+def _is_tracer(v) -> bool:
+    import jax
+
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(v))
+
+
 def gains_from_dict(d: dict, base=None, prefix: str = "gains"):
     """Build gains of the type of ``base`` (default ``Gains()``) from a mapping.
 
-    Unknown keys raise ConfigError naming the key and the allowed ones.
+    Values are numbers or flat, non-empty lists of numbers (m and n integers);
+    unknown keys, strings, booleans, nested or empty lists raise ConfigError
+    naming the key.
     """
     base = Gains() if base is None else base
+    if not isinstance(d, dict):
+        raise ConfigError(prefix, d, "must be a table of gains (name = value)")
     fields = {f.name: f for f in dataclasses.fields(base)}
     kw = {}
     for k, v in d.items():
         if k not in fields:
             raise ConfigError(f"{prefix}.{k}", v, f"unknown key; allowed: {', '.join(fields)}")
-        if k in ("m", "n"):
+        default = getattr(base, k)
+        if k in ("m", "n") or (isinstance(default, int) and not isinstance(default, bool)):
             if isinstance(v, float) and v.is_integer():
                 v = int(v)
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise ConfigError(f"{prefix}.{k}", v, "must be a positive odd integer"
+                                  if k in ("m", "n") else "must be an integer")
         elif isinstance(v, list):
+            if not v or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                for x in v):
+                raise ConfigError(f"{prefix}.{k}", v, "must be a number or a flat, non-empty "
+                                  "list of numbers (one per joint)")
             v = tuple(float(x) for x in v)
         elif isinstance(v, (int, float)) and not isinstance(v, bool):
             v = float(v)

@@ -49,7 +49,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ftdo_jax._pytree import as_arrays, pytree_dataclass
 from ftdo_jax.arm import TwoLinkArm
@@ -455,8 +454,9 @@ def draw_scenarios(key, n: int, config: ScenarioConfig | None = None, nominal_ar
     Returns:
       A :class:`Scenario` whose every leaf has a leading axis of length n.
     """
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
-        raise ConfigError("n", n, "must be an integer >= 0")
+    from ftdo_jax.validate import draw_inputs
+
+    draw_inputs(n, config, nominal_arm, start, dtype)  # ConfigError for bad input
     config = ScenarioConfig() if config is None else config
     idx = start + jnp.arange(int(n), dtype=jnp.uint32)
     return draw_from_indices(key, idx, config, nominal_arm, dtype)
@@ -608,7 +608,14 @@ def simulate_scenario(scenario: Scenario, gains=None, *, controller="bfttc_ftdo"
     from ftdo_jax.simulate import _is_concrete, max_stable_dt, simulate
 
     ctrl = get_controller(controller)
-    gains = ctrl.gains_type() if gains is None else gains
+    n = scenario.q0.shape[-1]
+    if model is None and not isinstance(scenario.plant, TwoLinkArm):
+        raise ConfigError("model", None, f"the scenario's plant is a {type(scenario.plant).__name__}"
+                          f" with {n} joints; pass model=, the nominal arm of the draw")
+    if gains is None:
+        gains = ctrl.gains_type()
+        if n != 2 and hasattr(gains, "for_joints"):
+            gains = gains.for_joints(n)  # the default gains on the scenario's joints
     model = TwoLinkArm() if model is None else model
     eps = DEFAULT_EPS if eps is None else eps
     if kw.get("check_dt", True) and isinstance(gains, Gains) and _is_concrete(gains):

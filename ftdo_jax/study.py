@@ -223,47 +223,209 @@ def _gather_units(local: dict, n_units: int) -> list:
 
 
 class ChunkStore:
-    """Finished chunks of one study as ``DIR/chunk_XXXXX.npz``, written atomically.
+    """Finished chunks of one study as ``DIR/chunk_XXXXX.npz``, written atomically
+    and verified before use.
 
-    ``DIR/study.json`` holds the study's fingerprint; opening a store whose
-    fingerprint differs raises ConfigError (a resume must not mix studies).
+    ``DIR/study.json`` holds the study's fingerprint and its SHA-256; every
+    chunk file carries that hash, its index, first sample and sample count
+    (``__fingerprint__``, ``__chunk__``, ``__start__``, ``__count__``). A
+    chunk is used only if it opens, carries this study's hash and the
+    expected index, start and count, and has the study's keys with one row
+    per sample; any other chunk (corrupt, truncated, from another study, with
+    other keys, of another chunking) is recomputed, with a one-line note
+    naming its path, and never merged. A chunk path that is a directory, a
+    corrupt ``study.json`` or one of a different study that has finished
+    chunks raise ConfigError naming the path.
+
+    Opening a store writes nothing: ``study.json`` is written with the first
+    chunk, so a run that stops before finishing a chunk leaves no fingerprint
+    behind (and a ``study.json`` without any chunk is replaced).
+
+    Args:
+      directory: the chunk folder.
+      fingerprint: :meth:`StudySpec.fingerprint` (JSON-able).
+      plan: ``(n, chunk)`` as :func:`chunk_plan` resolves them (samples, samples
+        per chunk); None: chunk counts are not checked.
     """
 
-    def __init__(self, directory, fingerprint: dict):
+    MANIFEST = "study.json"
+    META = ("__fingerprint__", "__chunk__", "__start__", "__count__")
+
+    def __init__(self, directory, fingerprint: dict, plan: tuple | None = None, *,
+                 quiet: bool = False):
         self.dir = Path(directory)
-        self.dir.mkdir(parents=True, exist_ok=True)
-        manifest = self.dir / "study.json"
-        fp = json.loads(json.dumps(fingerprint))
-        if manifest.is_file():
-            old = json.loads(manifest.read_text())
-            if old != fp:
-                diff = sorted(k for k in set(old) | set(fp) if old.get(k) != fp.get(k))
-                raise ConfigError("resume", str(self.dir),
-                                  f"holds a different study (differs in: {', '.join(diff)})")
-        elif jax.process_index() == 0:
-            _atomic_write(manifest, json.dumps(fp, indent=2).encode())
+        self.quiet = quiet
+        self.fingerprint = json.loads(json.dumps(fingerprint))
+        self.hash = fingerprint_hash(self.fingerprint)
+        self.plan = plan
+        self._write_manifest = True
+        self._keys = None
+        self._valid = set()
+        self._check_manifest()
+        self._scan()
+
+    @classmethod
+    def check(cls, directory, fingerprint: dict) -> None:
+        """Raise ConfigError if ``directory`` cannot hold this study (reads only)."""
+        cls(directory, fingerprint, quiet=True)
+
+    # ------------------------------------------------------------ reading
+
+    def _check_manifest(self) -> None:
+        if self.dir.exists() and not self.dir.is_dir():
+            raise ConfigError("out", str(self.dir), "exists and is not a directory (a study's "
+                              "chunk folder)")
+        manifest = self.dir / self.MANIFEST
+        if not (manifest.exists() or manifest.is_symlink()):
+            return
+        if not manifest.is_file():
+            raise ConfigError("study", str(manifest), "is not a file; remove it to start over")
+        try:
+            old = json.loads(manifest.read_text(), parse_constant=float)
+        except (OSError, UnicodeDecodeError, ValueError) as exc:
+            raise ConfigError("study", str(manifest), f"is corrupt ({' '.join(str(exc).split())})"
+                              "; remove it (and the chunks beside it) to start over") from None
+        if not isinstance(old, dict):
+            raise ConfigError("study", str(manifest), "is corrupt (not a JSON object); remove it "
+                              "(and the chunks beside it) to start over")
+        old_fp = old.get("study") if "sha256" in old else old
+        if old_fp == self.fingerprint:
+            self._write_manifest = "sha256" not in old  # an older format: rewrite it
+            return
+        if not any(self._chunk_paths()):
+            # a run that stopped before its first chunk: nothing to lose
+            return
+        if not isinstance(old_fp, dict):
+            raise ConfigError("study", str(manifest), "is corrupt (no fingerprint); remove it "
+                              "(and the chunks beside it) to start over")
+        diff = sorted(k for k in set(old_fp) | set(self.fingerprint)
+                      if old_fp.get(k) != self.fingerprint.get(k))
+        raise ConfigError("resume", str(self.dir),
+                          f"holds a different study (differs in: {', '.join(diff)}); use another "
+                          "--out, or --resume with the study's own settings")
+
+    def _chunk_paths(self):
+        if not self.dir.is_dir():
+            return []
+        return sorted(p for p in self.dir.glob("chunk_*.npz"))
+
+    def _expected(self, i: int):
+        if self.plan is None:
+            return None
+        n, chunk = self.plan
+        if i * chunk >= n:
+            return None
+        return i * chunk, min(chunk, n - i * chunk)
+
+    def _scan(self) -> None:
+        bad = []
+        for p in self._chunk_paths():
+            if p.is_dir():
+                raise ConfigError("chunk", str(p), "is a directory, not a chunk file; remove or "
+                                  "rename it")
+            stem = p.name[len("chunk_"):-len(".npz")]
+            if not stem.isdigit():
+                continue
+            why = self._verify(int(stem), p)[1]
+            if why is None:
+                self._valid.add(int(stem))
+            else:
+                bad.append((p, why))
+        if bad and not self.quiet and jax.process_index() == 0:
+            import sys
+
+            p, why = bad[0]
+            more = f" (and {len(bad) - 1} more chunk(s) in {self.dir})" if len(bad) > 1 else ""
+            print(f"ftdo: note: {p}: {why}{more}; recomputing", file=sys.stderr)
+
+    def _verify(self, i: int, path: Path):
+        """(arrays, None) for a usable chunk, or (None, why not)."""
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except Exception as exc:  # noqa: BLE001 - any unreadable file is unusable
+            return None, f"unreadable ({type(exc).__name__}: {' '.join(str(exc).split())[:80]})"
+        meta = {k: arrays.pop(k, None) for k in self.META}
+        if meta["__fingerprint__"] is None:
+            return None, "carries no study fingerprint (written by another version or program)"
+        if str(meta["__fingerprint__"]) != self.hash:
+            return None, "belongs to a different study (fingerprint mismatch)"
+        try:
+            index, start, count = (int(meta[k]) for k in ("__chunk__", "__start__", "__count__"))
+        except (TypeError, ValueError):
+            return None, "has no chunk index, start and count"
+        if index != i:
+            return None, f"holds chunk {index}, not chunk {i}"
+        want = self._expected(i)
+        if self.plan is not None and want is None:
+            return None, f"is beyond the study's {self.plan[0]} samples"
+        if want is not None and (start, count) != want:
+            return None, (f"holds samples {start}..{start + count - 1}, expected "
+                          f"{want[0]}..{want[0] + want[1] - 1} (another chunking)")
+        required = set(METRIC_NAMES) | {"diverged", "t_diverged"}
+        if not required <= set(arrays):
+            return None, f"lacks the keys {sorted(required - set(arrays))}"
+        if self._keys is not None and set(arrays) != self._keys:
+            return None, "has other keys than the study's other chunks"
+        for k, v in arrays.items():
+            if v.ndim < 1 or v.shape[0] != count:
+                return None, f"key {k!r} has {v.shape[0] if v.ndim else 0} rows, expected {count}"
+        if self._keys is None:
+            self._keys = set(arrays)
+        return arrays, None
 
     def path(self, i: int) -> Path:
         return self.dir / f"chunk_{i:05d}.npz"
 
     def has(self, i: int) -> bool:
-        return self.path(i).is_file()
+        return i in self._valid
 
     def load(self, i: int) -> dict:
-        with np.load(self.path(i)) as z:
-            return {k: z[k] for k in z.files}
+        arrays, why = self._verify(i, self.path(i))
+        if arrays is None:
+            raise ConfigError("chunk", str(self.path(i)), f"changed while the study ran: {why}")
+        return arrays
+
+    # ------------------------------------------------------------ writing
 
     def save(self, i: int, arrays: dict) -> None:
         if jax.process_index() != 0:
             return
         import io
 
+        if set(arrays) & set(self.META):
+            raise ConfigError("chunk", sorted(set(arrays) & set(self.META)), "reserved key")
+        count = int(next(iter(arrays.values())).shape[0]) if arrays else 0
+        want = self._expected(i)
+        start = want[0] if want is not None else -1
+        self.dir.mkdir(parents=True, exist_ok=True)
+        if self._write_manifest:
+            doc = {"sha256": self.hash, "study": self.fingerprint}
+            _atomic_write(self.dir / self.MANIFEST, json.dumps(doc, indent=2).encode())
+            self._write_manifest = False
         buf = io.BytesIO()
-        np.savez(buf, **arrays)
+        np.savez(buf, **arrays, __fingerprint__=np.array(self.hash), __chunk__=np.array(i),
+                 __start__=np.array(start), __count__=np.array(count))
         _atomic_write(self.path(i), buf.getvalue())
+        self._valid.add(i)
+        if self._keys is None:
+            self._keys = set(arrays)
+
+
+def fingerprint_hash(fingerprint: dict) -> str:
+    """SHA-256 of the canonical JSON of a study's fingerprint."""
+    import hashlib
+
+    text = json.dumps(fingerprint, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and ``os.replace``
+    (a reader sees the old file or the new one, never a part)."""
+    path = Path(path)
+    if path.is_dir():
+        raise ConfigError("out", str(path), "is a directory; cannot write a file there")
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as fh:
@@ -405,15 +567,18 @@ class StudySpec:
     def fingerprint(self, dtype=None) -> dict:
         """What makes two studies the same (JSON-able)."""
         ctrl = get_controller(self.loop.controller)
-        gains = ctrl.gains_type() if self.gains is None else self.gains
         model = TwoLinkArm() if self.model is None else self.model
+        n_joints = getattr(model, "n_joints", 2)
+        gains = ctrl.gains_type() if self.gains is None else self.gains
+        if self.gains is None and n_joints != 2 and hasattr(gains, "for_joints"):
+            gains = gains.for_joints(n_joints)
         return {
             "loop": dataclasses.asdict(self.loop), "scenarios": self.scenarios.to_dict(),
             "n": int(self.n), "seed": int(self.seed), "chunk": int(self.chunk),
             "block": int(self.block or default_block()),
             "dtype": str(np.dtype(jnp.result_type(float) if dtype is None else dtype)),
             "gains": _tree_json(gains), "model": _tree_json(model),
-            "reference": _tree_json(as_reference(self.reference)),
+            "reference": _tree_json(as_reference(self.reference, n_joints)),
         }
 
 
@@ -443,6 +608,10 @@ def run_study(spec: StudySpec, *, out_dir=None, progress=None, devices=None, dty
     Returns:
       A :class:`StudyResult`.
     """
+    from ftdo_jax.validate import study_spec
+
+    # ConfigError for bad input; the default gains, model and reference follow the arm's joints
+    spec = study_spec(spec, dtype)
     ctrl = get_controller(spec.loop.controller)
     dtype = jnp.result_type(float) if dtype is None else dtype
     gains = as_arrays(ctrl.gains_type() if spec.gains is None else spec.gains, dtype)
@@ -454,7 +623,9 @@ def run_study(spec: StudySpec, *, out_dir=None, progress=None, devices=None, dty
     same = not (spec.scenarios.has("model_error") or spec.scenarios.has("payload"))
     loop = dataclasses.replace(spec.loop, model_is_plant=spec.loop.model_is_plant or same)
     fn = make_block_fn(DrawSource(spec.scenarios), loop)
-    store = ChunkStore(out_dir, spec.fingerprint(dtype)) if out_dir is not None else None
+    store = ChunkStore(out_dir, spec.fingerprint(dtype),
+                       plan=(spec.n, chunk_plan(spec.n, spec.chunk, len(devices), block)[0])
+                       ) if out_dir is not None else None
     key = jax.random.PRNGKey(spec.seed)
     return run_chunks(fn, ((key, model), gains, model, reference), spec.n, spec.chunk, devices,
                       block, store=store, progress=progress)

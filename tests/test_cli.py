@@ -53,7 +53,7 @@ def test_bad_config_one_line_exit_2(tmp_path, capsys, text, message):
     (("--q0", "0.1", "0.2", "0.3"), "q0 = [0.1, 0.2, 0.3]: must have one value per joint (2)"),
     (("--controller", "pid"), "controller = 'pid': unknown; allowed: bfttc_ftdo"),
     (("--dt", "0.01"), "use dt <= 0.00221"),
-    (("--eps=-1",), "eps = -1.0: must be a number >= 0"),
+    (("--eps=-1",), "eps = -1.0: must be a finite number >= 0"),
     (("--config", "/nonexistent.toml"), "config = '/nonexistent.toml': file not found"),
 ])
 def test_bad_options_one_line_exit_2(capsys, argv, message):

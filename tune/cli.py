@@ -186,7 +186,52 @@ def _settings(args) -> dict:
     if budget is None:
         budget = steps * b
     t.update(steps=steps, budget=budget, baselines=parse_baselines(t["baselines"]))
+    check_settings(cfg)
     return cfg
+
+
+def check_settings(cfg: dict) -> None:
+    """Types, ranges, RK4 stability and memory of a tuning run, before anything runs.
+
+    Flags must be booleans (``tune_exponents = "yes"`` is refused), ranges
+    pairs of finite numbers, the objective's horizon a whole number of steps,
+    its step within RK4's stability limit for the starting gains (as
+    ``ftdo simulate`` checks it), the starting gains one value per joint of the
+    nominal arm, and the gradient's estimated memory within the limit.
+    """
+    from ftdo_jax import validate
+    from ftdo_jax.config import arm_from_spec
+    from ftdo_jax.gains import Gains, gains_from_dict, validate_gains
+    from ftdo_jax.scenarios import ScenarioConfig
+
+    t, o = cfg["tune"], cfg["objective"]
+    for k in ("fresh_batches", "tune_exponents"):
+        validate.boolean(f"tune.{k}", t[k])
+    for k in ("alpha1_range", "beta1_range"):
+        validate.numbers(f"tune.{k}", t[k], shapes=[(2,)], what="a pair [low, high] of finite numbers")
+    validate.integer("tune.seed", t["seed"], lo=0, hi=validate.MAX_SEED)
+    for k in ("train_size", "heldout_size", "eval_every_rollouts", "random_round"):
+        validate.integer(f"tune.{k}", t[k], lo=1)
+    validate.integer("tune.cma_popsize", t["cma_popsize"], lo=2)
+    validate.integer("tune.warmup_steps", t["warmup_steps"], lo=0)
+    for k in ("learning_rate", "cma_sigma0", "random_spread", "clip_norm", "final_lr_fraction"):
+        validate.number(f"tune.{k}", t[k], lo=0, lo_open=True)
+    validate.string("tune.schedule", t["schedule"], ("cosine", "constant"))
+    n_steps = validate.steps(o["t_final"], o["dt"], t_name="objective.t_final",
+                             dt_name="objective.dt")
+    eps = validate.number("objective.eps", o["eps"], lo=0, lo_open=True)
+    nominal = arm_from_spec("two_link", cfg.get("arm"))
+    nj = nominal.n_joints
+    base = Gains().for_joints(nj) if nj != 2 else Gains()
+    base = validate_gains(gains_from_dict(cfg["gains"], base) if "gains" in cfg else base, nj)
+    validate.stable_dt(base, float(o["dt"]), eps, name="objective.dt")
+    validate.scenario_config(ScenarioConfig.from_dict(cfg["scenarios"]), nj)
+    k = o.get("checkpoint_chunk", "auto")
+    kept = (n_steps if k == 0 else 2 * int(math.sqrt(n_steps)) + 1 if k == "auto"
+            else n_steps // max(int(k), 1) + int(k)) if not isinstance(k, bool) else n_steps
+    batch = max(t["train_size"], t["heldout_size"], t["cma_popsize"] * t["train_size"])
+    validate.check_memory("tune.train_size", t["train_size"], 4.0 * batch * kept * 40 * nj * 8,
+                          f"the gradient through {batch} rollouts of {n_steps} steps")
 
 
 def _tqdm(enabled, **kw):
