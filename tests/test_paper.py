@@ -32,9 +32,12 @@ def test_writes_every_figure_and_the_metrics(reproduced):
     assert set(report["bounds"]) == {"T1", "T2", "T3", "T4", "T5"}
     assert report["paper"] == {"bfttc_ftdo_convergence_s": 0.43, "nstsmc_convergence_s": 2.5,
                                "speedup_percent": 82.8, "min_T5_s": 1.74}
-    assert set(report["ours"]) == set(report["paper"])
+    assert set(report["ours"]) == {"bfttc_ftdo_convergence_s", "min_T5_s", "static", "rate"}
+    for reading in ("static", "rate"):
+        assert set(report["ours"][reading]) == {"nstsmc_convergence_s", "speedup_percent",
+                                                "nstsmc_convergence_by_tol_s"}
     names = [f"{c}_q0={q[0]:g}" for c in ("bfttc_ftdo", "bfttc") for q in paper.CASE1_Q0]
-    for name in [*names, "nstsmc_q0=0.2"]:
+    for name in [*names, "nstsmc_q0=0.2", "nstsmc_rate_q0=0.2", "nstsmc_rate_network_q0=0.2"]:
         run = report["runs"][name]
         for k in RUN_KEYS:
             assert k in run, (name, k)
@@ -42,8 +45,12 @@ def test_writes_every_figure_and_the_metrics(reproduced):
     assert report["settings"]["t_final"] == T_SHORT and report["settings"]["tol"] == 1e-3
     ours = report["ours"]
     assert ours["min_T5_s"] == pytest.approx(1.745, abs=1e-3)
-    assert ours["speedup_percent"] == pytest.approx(
-        100 * (1 - ours["bfttc_ftdo_convergence_s"] / ours["nstsmc_convergence_s"]))
+    static = ours["static"]
+    assert static["speedup_percent"] == pytest.approx(
+        100 * (1 - ours["bfttc_ftdo_convergence_s"] / static["nstsmc_convergence_s"]))
+    # both readings in the comparison table, T5 to three decimals
+    table = (out / "metrics.md").read_text()
+    assert "ours, NSTSMC static | ours, NSTSMC rate (47)" in table and "| 1.745 |" in table
 
 
 def test_bfttc_ftdo_faster_than_nstsmc_and_within_min_T5(reproduced):
@@ -55,6 +62,17 @@ def test_bfttc_ftdo_faster_than_nstsmc_and_within_min_T5(reproduced):
         t_ours = report["runs"][f"bfttc_ftdo_q0={q0[0]:g}"]["convergence_time"]
         assert t_ours is not None and 0 < t_ours < t5, q0
         assert t_ours < t_nstsmc, q0
+
+
+def test_rate_reading_enters_a_band_but_not_the_static_tolerance(reproduced):
+    """eq. (47) as a torque-rate law: within 0.1 rad after about 1.1 s, never
+    within 1e-3 rad on the short horizon (null = never); the literal reading,
+    the network alone, stays outside 0.1 rad."""
+    _, _, report = reproduced
+    rate = report["runs"]["nstsmc_rate_q0=0.2"]
+    assert rate["convergence_time"] is None
+    assert 0.5 < rate["convergence_time_by_tol"]["0.1"] < 2.0
+    assert report["runs"]["nstsmc_rate_network_q0=0.2"]["convergence_time_by_tol"]["0.1"] is None
 
 
 def test_observer_improves_steady_tracking(reproduced):
