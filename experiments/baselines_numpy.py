@@ -2,7 +2,7 @@
 
 The benchmark's baselines, and an independent check of the JAX core: the same
 B-FTTC + FTDO loop on the paper's case (eqs. (8), (13)–(21), (30)–(31), (38),
-(42)–(45), NOTES.md errata and defaults), written from the equations the way
+(42)–(45), docs/paper-notes.md errata and defaults), written from the equations the way
 a user porting the paper's MATLAB would write it:
 
 * ``rollout_numpy``: fixed-step RK4, vectorised over a batch with NumPy
@@ -25,7 +25,7 @@ import numpy as np
 
 @dataclass(frozen=True)
 class PaperCase:
-    """The paper's case: Table 1 arm, gains of section 5, defaults of NOTES.md."""
+    """The paper's case: Table 1 arm, gains of section 5, defaults of docs/paper-notes.md."""
 
     m1: float = 2.00
     m2: float = 0.85

@@ -410,7 +410,7 @@ def reproduce(out, *, t_final=T_FINAL, dt=DT, eps=EPS, save_every=SAVE_EVERY, to
     report["settings"] = {
         "t_final": t_final, "dt": dt, "eps": eps, "save_every": save_every, "tol": tol,
         "dtype": dtype, "case1_q0": [list(q) for q in CASE1_Q0], "case2_q0": list(CASE2_Q0),
-        "reference": "q_d(t) = [sin t, cos t] rad (not stated in the paper; NOTES.md)",
+        "reference": "q_d(t) = [sin t, cos t] rad (not stated in the paper; docs/paper-notes.md)",
         "disturbance": "f(t) = [0.2 sin t, 0.2 cos t] N at the end effector",
         "nstsmc": "static reconstruction of eq. (47), ftdo_jax/controllers/nstsmc.py",
         "nstsmc_rate": "eq. (47) as a torque-rate law, ftdo_jax/controllers/nstsmc_rate.py",

@@ -13,7 +13,7 @@ Run ``ftdo planar-example [--out DIR]``. It writes
 - ``planar_arm.png``: the arm drawn at a few instants, and the tip's path;
 - ``planar_starts.png``: max_j |e1_j| from several initial states, with T5;
 - ``planar_energy.png``: energy of the unforced arm released from rest (RK4);
-- ``planar_summary.json``: the numbers quoted in docs/sections/planar.md.
+- ``planar_summary.json``: the numbers quoted in docs/planar.md.
 """
 
 from __future__ import annotations

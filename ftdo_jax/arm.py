@@ -21,7 +21,7 @@ from ftdo_jax._pytree import pytree_dataclass
 
 @pytree_dataclass
 class TwoLinkArm:
-    """Physical parameters of the two-link arm (Table 1 and NOTES.md "Gaps").
+    """Physical parameters of the two-link arm (Table 1 and docs/paper-notes.md, "Where the paper is silent").
 
     Every field is a differentiable leaf (a float or a batched array).
 
@@ -111,7 +111,7 @@ def two_link_coriolis_entries(arm: TwoLinkArm, q, dq):
 
 
 def two_link_gravity_entries(arm: TwoLinkArm, q):
-    """(G1, G2) of eq. (44), corrected (NOTES.md erratum 1): the first term is
+    """(G1, G2) of eq. (44), corrected (docs/paper-notes.md, erratum 1): the first term is
     (m1 r1 + m2 l1) g cos q1, not (m1 r2 + m2 l1) g cos q1."""
     c1 = jnp.cos(q[0])
     c12 = jnp.cos(q[0] + q[1])
@@ -146,7 +146,7 @@ def _(arm: TwoLinkArm, q, dq):
 
 @gravity_vector.register
 def _(arm: TwoLinkArm, q):
-    """Eq. (44), corrected (NOTES.md erratum 1)."""
+    """Eq. (44), corrected (docs/paper-notes.md, erratum 1)."""
     return jnp.stack(two_link_gravity_entries(arm, q))
 
 
@@ -158,7 +158,7 @@ def _(arm: TwoLinkArm, q):
 
 @potential_energy.register
 def _(arm: TwoLinkArm, q):
-    """V = g (m1 r1 sin q1 + m2 (l1 sin q1 + r2 sin(q1 + q2))) (NOTES.md erratum 1)."""
+    """V = g (m1 r1 sin q1 + m2 (l1 sin q1 + r2 sin(q1 + q2))) (docs/paper-notes.md, erratum 1)."""
     return arm.g * (
         arm.m1 * arm.r1 * jnp.sin(q[0])
         + arm.m2 * (arm.l1 * jnp.sin(q[0]) + arm.r2 * jnp.sin(q[0] + q[1]))

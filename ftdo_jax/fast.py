@@ -325,7 +325,7 @@ def make_fast_rollout(controller: str = "bfttc_ftdo", eps: float = DEFAULT_EPS, 
     def run(arm, model, gains, reference, disturbance, q0, dq0):
         q = (q0[:, 0], q0[:, 1])
         dq = (dq0[:, 0], dq0[:, 1])
-        gamma = dq if observer else ()  # Γ(0) = q̇(0), NOTES.md "Gaps"
+        gamma = dq if observer else ()  # Γ(0) = q̇(0), docs/paper-notes.md, "Where the paper is silent"
         args = {"plant": arm, "model": model, "gains": gain_components(gains, "gains" in batched)}
 
         def sig(t):

@@ -5,8 +5,8 @@ Its state is Γ (shape (n,)); with E = v − Γ (eq. 30),
     Γ̇ = M⁻¹(τ − C v − G) + ω̂,
     ω̂ = κ1 E + κ2 sig^{α1}(E) + κ3 sig^{β1}(E) + κ4 tanh(E)      (eq. 31)
 
-so that Ė = ω − ω̂ (eq. 32). κ_i are diagonal (NOTES.md erratum 4), stored as
-one value per joint. Γ(0) = q̇(0) (NOTES.md "Gaps"), so E(0) = 0, ω̂(0) = 0.
+so that Ė = ω − ω̂ (eq. 32). κ_i are diagonal (docs/paper-notes.md, erratum 4), stored as
+one value per joint. Γ(0) = q̇(0) (docs/paper-notes.md, "Where the paper is silent"), so E(0) = 0, ω̂(0) = 0.
 """
 
 from __future__ import annotations
@@ -34,5 +34,5 @@ def observer_rate(model, q, dq, tau, omega_hat):
 
 
 def observer_init(dq0):
-    """Γ(0) = q̇(0), so that E(0) = 0 (NOTES.md "Gaps")."""
+    """Γ(0) = q̇(0), so that E(0) = 0 (docs/paper-notes.md, "Where the paper is silent")."""
     return jnp.asarray(dq0)

@@ -14,7 +14,7 @@ the kinetic and potential energy by automatic differentiation:
 where θ_i = q_1 + … + q_i is the absolute angle of link i (measured from the
 horizontal, as in eqs. 42–45), p_ci = p_{i−1} + r_i (cos θ_i, sin θ_i) its centre
 of mass and p_i = p_{i−1} + l_i (cos θ_i, sin θ_i) its far joint (p_0 = 0, the
-tip is p_n). For n = 2 these are eqs. (42)–(45) with erratum 1 of NOTES.md.
+tip is p_n). For n = 2 these are eqs. (42)–(45) with erratum 1 of docs/paper-notes.md.
 
 The generic functions of :mod:`ftdo_jax.arm` (``mass_matrix``,
 ``coriolis_matrix``, ``gravity_vector``, ``jacobian``, ``potential_energy``)
@@ -51,7 +51,7 @@ LINK_FIELDS = ("mass", "length", "com", "inertia")
 
 #: The wrist link added beyond the paper's two links by :func:`default_planar_arm`:
 #: mass [kg], length [m]; its centre of mass is at mid-length and its inertia
-#: follows Table 1's convention I = m (l/2)² (NOTES.md "Gaps").
+#: follows Table 1's convention I = m (l/2)² (docs/paper-notes.md, "Where the paper is silent").
 WRIST_LINK = (0.30, 0.10)
 
 

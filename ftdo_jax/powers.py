@@ -1,13 +1,13 @@
 """Signed fractional powers, exact and singularity-free.
 
 The paper writes ``x^p`` for vectors in eqs. (15), (21), (31) and (38); as
-NOTES.md erratum 3 says, every one of them is the elementwise signed power
+docs/paper-notes.md, erratum 3 says, every one of them is the elementwise signed power
 
     sig^p(x) = sign(x) |x|^p.
 
 For 0 < p < 2 the derivative (and for 1 < p < 2 the second derivative) is
 unbounded at x = 0, which makes reverse-mode gradients through a rollout blow
-up (NOTES.md, "The singularity of α̇_v"). With ``eps > 0`` the function is
+up (docs/paper-notes.md, "The singularity of α̇_v"). With ``eps > 0`` the function is
 replaced on |x| < eps by the C¹ polynomial ``a·x + b·x|x|`` whose value and
 slope match sig^p at |x| = eps:
 
@@ -31,7 +31,7 @@ from typing import Sequence
 import jax.numpy as jnp
 import numpy as np
 
-#: Default regularisation radius. NOTES.md measured gradients matching finite
+#: Default regularisation radius. docs/paper-notes.md measured gradients matching finite
 #: differences to better than 1e-6 relative for eps in [1e-5, 1e-3].
 DEFAULT_EPS = 1e-4
 
@@ -81,13 +81,13 @@ def sig_powers(x, ps: Sequence, eps: float = DEFAULT_EPS) -> tuple:
 
 
 def sig(x, p, eps: float = DEFAULT_EPS):
-    """Signed power ``sig^p(x) = sign(x)|x|^p``, elementwise (NOTES.md erratum 3).
+    """Signed power ``sig^p(x) = sign(x)|x|^p``, elementwise (docs/paper-notes.md, erratum 3).
 
     Args:
       x: array of any shape.
       p: exponent > 0 (Python float or traced scalar).
       eps: regularisation radius (static); 0 is the exact paper form, > 0 the
-        C¹ singularity-free variant of NOTES.md.
+        C¹ singularity-free variant of docs/paper-notes.md.
 
     Returns:
       Array of the shape of ``x``.

@@ -17,7 +17,7 @@ from ftdo_jax._pytree import pytree_dataclass
 class SinusoidReference:
     """q_d(t) = offset + amplitude · sin(frequency · t + phase), per joint.
 
-    The default is NOTES.md's q_d(t) = [sin t, cos t] rad (not stated in the
+    The default is docs/paper-notes.md's q_d(t) = [sin t, cos t] rad (not stated in the
     paper).
     """
 

@@ -25,7 +25,7 @@ STATES = [(rng.uniform(-np.pi, np.pi, 2), rng.uniform(-3, 3, 2)) for _ in range(
 
 def test_table1_defaults():
     assert (ARM.m1, ARM.m2, ARM.l1, ARM.l2) == (2.0, 0.85, 0.35, 0.31)
-    assert ARM.I1 == pytest.approx(ARM.m1 * ARM.r1**2)  # NOTES.md: r_i = l_i / 2
+    assert ARM.I1 == pytest.approx(ARM.m1 * ARM.r1**2)  # docs/paper-notes.md: r_i = l_i / 2
     assert ARM.I2 == pytest.approx(ARM.m2 * ARM.r2**2)
 
 

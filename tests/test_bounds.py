@@ -9,7 +9,7 @@ from ftdo_jax import ConfigError, Gains, fixed_time_bounds
 
 def test_paper_numbers():
     b = fixed_time_bounds(Gains())
-    assert float(b.T1) == pytest.approx(0.5105, abs=5e-4)  # NOTES.md: 0.51 s
+    assert float(b.T1) == pytest.approx(0.5105, abs=5e-4)  # docs/paper-notes.md: 0.51 s
     assert float(b.T2) == pytest.approx(float(b.T1))
     assert float(b.T3) == pytest.approx(0.886, abs=5e-4)
     assert float(b.T4) == pytest.approx(0.859, abs=5e-4)

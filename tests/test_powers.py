@@ -17,7 +17,7 @@ def test_exact_form_matches_definition(p):
 
 
 def test_odd_root_for_odd_m_n():
-    """With m, n odd, sig^{m/n} is the real odd root (NOTES.md erratum 3)."""
+    """With m, n odd, sig^{m/n} is the real odd root (docs/paper-notes.md, erratum 3)."""
     x = jnp.array([-8.0, -1.0, 0.0, 27.0])
     np.testing.assert_allclose(sig(x, 1 / 3, eps=0.0), np.cbrt(np.asarray(x)), atol=1e-14)
 

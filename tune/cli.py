@@ -425,7 +425,7 @@ def _print_table(results: dict) -> None:
 
 
 def markdown_table(results: dict) -> str:
-    """The comparison as a Markdown table (what docs/sections/tuning.md shows)."""
+    """The comparison as a Markdown table (what docs/tuning.md shows)."""
     lines = ["| gains | training cost | held-out cost | held-out peak |τ| [N m] | T5 bound [s] "
              "| RK4 ρ·dt/2.785 | rollouts | wall [s] |",
              "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]

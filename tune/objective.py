@@ -56,7 +56,7 @@ class ObjectiveConfig:
       t_final: horizon of every rollout [s].
       dt: RK4 step [s].
       eps: signed-power regularisation; must be > 0 for sound gradients
-        (NOTES.md, "The singularity of α̇_v").
+        (docs/paper-notes.md, "The singularity of α̇_v").
       lambda_tau: weight λ_τ of ∫‖τ‖² dt [1/(N² m² s) · rad² s].
       lambda_chattering: weight λ_c of the chattering [rad² s / (N m/s)].
       T_target: the constraint T5(g) ≤ T_target [s].
@@ -112,7 +112,7 @@ class ObjectiveConfig:
                 raise ConfigError(f"objective.{name}", v, "must be a finite number >= 0")
         if not (isinstance(self.eps, (int, float)) and self.eps > 0 and math.isfinite(self.eps)):
             raise ConfigError("objective.eps", self.eps, "must be > 0: gradients through exact "
-                              "signed powers are unsound (NOTES.md); e.g. 1e-4")
+                              "signed powers are unsound (docs/paper-notes.md); e.g. 1e-4")
         if self.risk not in ("mean", "cvar"):
             raise ConfigError("objective.risk", self.risk, "allowed: mean, cvar")
         a = self.cvar_level

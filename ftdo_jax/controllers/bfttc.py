@@ -6,7 +6,7 @@
     τ = M[−k1 e2 − α sig^{2−m/n}(e2) − β sig^{m/n}(e2) + α̇_v − ω̂] + C v + G
                                                               (21), (38)
 
-with ω̂ = 0 in eq. (21) and the FTDO's estimate in eq. (38) (NOTES.md
+with ω̂ = 0 in eq. (21) and the FTDO's estimate in eq. (38) (docs/paper-notes.md
 erratum 2: the text's −ω̃ must be −ω̂). α̇_v is the exact derivative of eq.
 (15) along the motion, by forward-mode autodiff of α_v(t, q) with tangent
 (1, q̇), so it goes through the same signed powers and ``eps``.

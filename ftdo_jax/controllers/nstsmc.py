@@ -2,7 +2,7 @@
 (NSTSMC), the comparison controller of the paper's Case 2 (ref. [21], eq. (47)).
 
 Ref. [21] could not be identified and eq. (47) is garbled in the text
-(NOTES.md, "The comparison controller"). This module is a documented
+(docs/paper-notes.md, "The comparison controller"). This module is a documented
 reconstruction of the family eq. (47) belongs to. With e = q − q_d and
 ė = q̇ − q̇_d (the s1, ṡ1 of eq. (47)) it uses, per joint (all gains diagonal):
 
@@ -22,7 +22,7 @@ Where each line comes from:
   ``−M (k4 s2 + k5 sgn^{2l−1}(s2))``; the network output ``Ŵᵀ Z``; the
   values k2 = 0.001, k3 = 0.15, k4 = 50, a = 0.9, b = 0.5, g = 0.6, h = 0.2,
   and Γ1 = Γ2 = 10·I₁₆ (one 16-node network per joint).
-- **Reconstruction choices** (NOTES.md reads the two terms as those of the
+- **Reconstruction choices** (docs/paper-notes.md reads the two terms as those of the
   fast non-singular terminal surface (S), with 1 < a/b = 1.8 < 2 and
   g/h = 3 > a/b):
   * (S) itself: it is the surface whose equivalent control is exactly the two
@@ -206,7 +206,7 @@ def _law(t, q, dq, W, gains, model, reference, eps):
 
 NSTSMC = Controller(
     "nstsmc", NSTSMCGains, _init, _law,
-    "adaptive NSTSMC with an RBF network, ref. [21] eq. (47), reconstructed (NOTES.md)",
+    "adaptive NSTSMC with an RBF network, ref. [21] eq. (47), reconstructed (docs/paper-notes.md)",
     validate_nstsmc_gains,
 )
 

@@ -21,7 +21,7 @@ Terms, and where each comes from (e = q − q_d, all gains diagonal, per joint):
   with q̈ = y + F, F = −M⁻¹(C q̇ + G) + ω, eq. (47) gives
   s̈1 = v_eq + v_r + M⁻¹ Ŵᵀ Z + Φ,  Φ = Ḟ + k1 F.              (:func:`filtered_error`)
 - **s2 = s1 + k2 sig^{g/h}(s1) + k3 sig^{a/b}(ṡ1)**, the fast non-singular
-  terminal surface of NOTES.md, one derivative higher than in the static
+  terminal surface of docs/paper-notes.md, one derivative higher than in the static
   reading (:mod:`ftdo_jax.controllers.nstsmc`): the two M k3⁻¹ terms of (47)
   are its equivalent control v_eq, so that
   ṡ2 = D (−k4 s2 − k5 sig^{ρ}(s2) + M⁻¹ Ŵᵀ Z + Φ),  D = k3 (a/b)|ṡ1|^{a/b−1},
