@@ -95,10 +95,10 @@ def trajectory_metrics(traj, tol=DEFAULT_TOL, t_obs=0.0, t_ss=DEFAULT_T_SS) -> M
     Example:
       >>> import jax.numpy as jnp
       >>> from ftdo_jax import Gains, TwoLinkArm, simulate, trajectory_metrics
-      >>> traj = simulate(TwoLinkArm(), Gains(), jnp.array([0.2, 0.2]), t_final=0.2)
+      >>> traj = simulate(TwoLinkArm(), Gains(), jnp.array([0.2, 0.2]), t_final=0.3)
       >>> m = trajectory_metrics(traj)
-      >>> sorted(m.to_dict())[:2]
-      ['chattering', 'chattering_ss']
+      >>> m.to_dict()["peak_torque"] > 0
+      True
     """
     t = traj.t
     h = t[1] - t[0]
