@@ -23,6 +23,7 @@ PLUGINS = (
     "ftdo_jax.experiments.bench",
     "ftdo_jax.experiments.planar_example",
     "ftdo_jax.tune.cli",
+    "ftdo_jax.tune.worst_case",
     "ftdo_jax.experiments.replot",
 )
 
@@ -446,11 +447,19 @@ def check_args(args, subparser=None) -> None:
         metavar = str(getattr(action, "metavar", "") or "")
         default = getattr(action, "default", None)
         parents = v[name] == default
-        if name == "plot" or "." in metavar:
-            suffixes = PLOT_SUFFIXES if name == "plot" else (os.path.splitext(metavar)[1],)
+        if name == "plot" or metavar.upper().startswith("FILE"):
+            ext = os.path.splitext(metavar)[1]
+            suffixes = PLOT_SUFFIXES if name == "plot" else (ext,) if ext else None
             validate.output_file(name, v[name], suffixes=suffixes, create_parents=parents)
-        else:
+        elif metavar.upper().startswith("DIR"):
             validate.output_dir(name, v[name], create_parents=parents)
+    if v.get("t_final") is not None and v.get("dt") is not None:
+        n_steps = validate.steps(v["t_final"], v["dt"])
+        if v.get("save_every") is not None and n_steps % v["save_every"]:
+            from ftdo_jax.errors import ConfigError
+
+            raise ConfigError("save_every", v["save_every"],
+                              f"must be a positive integer dividing the {n_steps} steps")
 
 
 if __name__ == "__main__":
