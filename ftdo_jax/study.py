@@ -59,6 +59,7 @@ from ftdo_jax.scenarios import (
     scenario_parameters,
     wrap_for_scenario,
 )
+from ftdo_jax.soa import shared, soa_call, spread, tree_batched, tree_shared, tree_unbatch
 
 METRIC_NAMES = Metrics._fields
 
@@ -96,58 +97,72 @@ class LoopSpec:
         return int(round(self.t_final / self.dt))
 
 
-def sample_metrics(scenario: Scenario, gains, model, reference, spec: LoopSpec):
-    """Metrics of one scenario, with no per-step outputs.
+def batch_metrics(scenarios: Scenario, gains, model, reference, spec: LoopSpec) -> dict:
+    """Metrics of a batch of scenarios (leading axis B), with no per-step outputs.
 
-    The step is ``rk4_step`` of ``make_vector_field`` (the same closed loop as
-    ``simulate``), and divergence is handled as ``integrate.rollout`` does: a
-    non-finite or out-of-bound step freezes the state at its last good value
-    and records the time. The metrics equal ``trajectory_metrics`` of
-    ``simulate_scenario`` on the same scenario.
+    Every sample runs the closed loop of ``simulate``: ``rk4_step`` of
+    ``make_vector_field``, with divergence handled as ``integrate.rollout``
+    does (a non-finite or out-of-bound step freezes the state at its last good
+    value and records the time), and the online metrics of
+    :mod:`ftdo_jax.online`. The per-sample functions (vector field, metrics,
+    divergence check) are written for one sample and evaluated struct of
+    arrays, one (B,) array per entry (:func:`ftdo_jax.soa.soa_call`). The
+    metrics equal ``trajectory_metrics`` of ``simulate_scenario`` on each
+    scenario to rounding.
+
+    Steps k = 0 … N − 1 advance the state; the extra iteration k = N only
+    records the final sample (its step is discarded).
 
     Returns:
-      ``(Metrics, diverged (), t_diverged ())``.
+      A dict of (B,) arrays: the :class:`~ftdo_jax.metrics.Metrics` fields,
+      ``diverged`` and ``t_diverged``.
     """
-    ctrl, wgains = wrap_for_scenario(spec.controller, gains, scenario, spec.dt)
-    f = make_vector_field(ctrl, spec.eps, model_is_plant=spec.model_is_plant)
-    args = LoopArgs(scenario.plant, model, wgains, reference, scenario.disturbance)
-    q0, dq0 = scenario.q0, scenario.dq0
-    dtype = q0.dtype
-    n = q0.shape[-1]
+    b = int(scenarios.q0.shape[0])
+    n = int(scenarios.q0.shape[-1])
+    dtype = scenarios.q0.dtype
     dt, n_steps = spec.dt, spec.n_steps
-    acc_kw = dict(tol=spec.tol, t_obs=spec.t_obs)
+    proto = jax.tree_util.tree_map(lambda x: x[0], scenarios)
+    ctrl, _ = wrap_for_scenario(spec.controller, gains, proto, dt)
+    f = make_vector_field(ctrl, spec.eps, model_is_plant=spec.model_is_plant)
 
-    def step(carry, k):
-        y, div, t_div, acc, metrics = carry
-        t = k.astype(dtype) * dt
-        y_new, out = rk4_step(f, t, y, dt, args)
-        last = k == n_steps
-        acc = accumulate(acc, k, t, y.q - out.q_ref, out.tau, out.omega, out.omega_hat,
-                         last=last, **acc_kw)
-        done = finalize(acc, n_samples=n_steps + 1, h=dt, n_joints=n)
-        metrics = jax.tree_util.tree_map(lambda a, b: jnp.where(last, a, b), done, metrics)
+    def loop_args(s):
+        _, wgains = wrap_for_scenario(spec.controller, gains, s, dt)
+        return LoopArgs(s.plant, model, wgains, reference, s.disturbance)
+
+    def loop_init(s, args):
+        return LoopState(s.q0, s.dq0, ctrl.init(args.gains, s.q0, s.dq0))
+
+    def record(acc, k, t, last, y, out):
+        return accumulate(acc, k, t, y.q - out.q_ref, out.tau, out.omega, out.omega_hat,
+                          last=last, tol=spec.tol, t_obs=spec.t_obs)
+
+    def freeze(y, y_new, div, t_div, t, last):
         ok = (_finite(y_new) & jnp.all(jnp.abs(y_new.q) <= spec.q_bound)) | last
         t_div = jnp.where((~ok) & (~div), t + dt, t_div)
         div = div | (~ok)
-        y = jax.tree_util.tree_map(lambda a, b: jnp.where(div | last, a, b), y, y_new)
-        return (y, div, t_div, acc, metrics), None
+        y = jax.tree_util.tree_map(lambda u, v: jnp.where(div | last, u, v), y, y_new)
+        return y, div, t_div
 
-    # Steps k = 0 … N − 1 advance the state; the extra iteration k = N only
-    # records the final sample and the metrics (its step is discarded), so all
-    # the arithmetic of a sample is in one compiled loop body.
-    y0 = LoopState(q0, dq0, ctrl.init(wgains, q0, dq0))
-    acc0 = init_accumulator(n, dtype)
-    m0 = jax.tree_util.tree_map(jnp.zeros_like, finalize(acc0, n_samples=n_steps + 1, h=dt,
-                                                         n_joints=n))
-    carry0 = (y0, jnp.array(False), jnp.array(jnp.inf, dtype), acc0, m0)
-    (_, div, t_div, _, metrics), _ = lax.scan(step, carry0, jnp.arange(n_steps + 1))
-    return metrics, div, t_div
+    def vector_field(t, y, args):
+        return soa_call(f, t, y, args, spread=True)
 
+    def step(carry, k):
+        y, div, t_div, acc = carry
+        t = k.astype(dtype) * dt
+        last = k == n_steps
+        y_new, out = rk4_step(vector_field, t, y, dt, args)
+        acc = soa_call(record, acc, k, t, last, y, out, spread=True)
+        y, div, t_div = soa_call(freeze, y, y_new, div, t_div, t, last, spread=True)
+        return (y, div, t_div, acc), None
 
-def batch_metrics(scenarios: Scenario, gains, model, reference, spec: LoopSpec) -> dict:
-    """``sample_metrics`` vmapped over a batch; a dict of (B,) arrays."""
-    m, div, t_div = jax.vmap(lambda s: sample_metrics(s, gains, model, reference, spec))(scenarios)
-    return {**m._asdict(), "diverged": div, "t_diverged": t_div}
+    scen = tree_batched(scenarios)
+    args = soa_call(loop_args, scen)
+    y0 = soa_call(loop_init, scen, args, spread=True)
+    carry0 = spread((y0, shared(jnp.asarray(False)), shared(jnp.asarray(jnp.inf, dtype)),
+                     tree_shared(init_accumulator(n, dtype))), b)
+    (_, div, t_div, acc), _ = lax.scan(step, carry0, jnp.arange(n_steps + 1))
+    metrics = soa_call(lambda a: finalize(a, n_samples=n_steps + 1, h=dt, n_joints=n), acc)
+    return tree_unbatch({**metrics._asdict(), "diverged": div, "t_diverged": t_div}, b)
 
 
 # --------------------------------------------------------------------------- sharding
