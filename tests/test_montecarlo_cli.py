@@ -106,3 +106,95 @@ def test_kill_mid_study_then_resume_gives_the_uninterrupted_result(tmp_path):
     a, b = np.load(out / "samples.npz"), np.load(full / "samples.npz")
     for k in b.files:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+# --------------------------------------------------------------------------- the chunk store
+
+
+def _digest(samples):
+    import hashlib
+
+    h = hashlib.sha256()
+    for k in sorted(samples):
+        h.update(k.encode())
+        h.update(np.ascontiguousarray(samples[k]).tobytes())
+    return h.hexdigest()
+
+
+def _tree(path):
+    return {str(p): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+def test_chunk_store_uses_only_verified_chunks_of_its_own_study(tmp_path, capsys):
+    import dataclasses
+    import shutil
+
+    from ftdo_jax.errors import ConfigError
+    from ftdo_jax.scenarios import ScenarioConfig
+    from ftdo_jax.study import LoopSpec, StudySpec, run_study
+
+    spec = StudySpec(loop=LoopSpec(t_final=0.05), n=12, seed=1, chunk=4, block=2,
+                     scenarios=ScenarioConfig(families=("sinusoid", "initial_state")))
+    a, b = tmp_path / "a", tmp_path / "b"
+    base = run_study(spec, out_dir=a)
+    run_study(dataclasses.replace(spec, seed=2), out_dir=b)  # another study, same program
+    assert sorted(p.name for p in a.iterdir()) == [
+        "chunk_00000.npz", "chunk_00001.npz", "chunk_00002.npz", "study.json"]
+    capsys.readouterr()
+
+    shutil.copy(b / "chunk_00001.npz", a / "chunk_00001.npz")    # a foreign chunk
+    data = (a / "chunk_00002.npz").read_bytes()
+    (a / "chunk_00002.npz").write_bytes(data[: len(data) // 2])  # a truncated one
+    np.savez(a / "chunk_00000.npz", x=np.zeros(4))                # a valid npz, other keys
+    again = run_study(spec, out_dir=a)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("ftdo: note: ") and "recomputing" in err[0], err
+    assert again.n_computed == 12  # nothing foreign was merged
+    assert _digest(again.samples) == _digest(base.samples)
+    assert run_study(spec, out_dir=a).n_computed == 0  # the recomputed chunks verify
+
+    # a different study is refused and nothing in the folder changes
+    before = _tree(a)
+    with pytest.raises(ConfigError, match="different study"):
+        run_study(dataclasses.replace(spec, seed=7), out_dir=a)
+    assert _tree(a) == before
+
+    # a run stopped before its first chunk leaves no fingerprint that blocks another study
+    c = tmp_path / "c"
+
+    def stop(count):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_study(dataclasses.replace(spec, seed=2), out_dir=c, progress=stop)
+    assert (c / "study.json").is_file() and len(list(c.glob("chunk_*.npz"))) == 1
+    for p in c.glob("chunk_*.npz"):
+        p.unlink()  # as if it had crashed before the chunk was written
+    assert run_study(spec, out_dir=c).n_computed == 12
+
+    # a chunk path that is a directory is refused, with its path
+    (c / "chunk_00000.npz").unlink()
+    (c / "chunk_00000.npz").mkdir()
+    with pytest.raises(ConfigError, match="chunk_00000.npz.*directory"):
+        run_study(spec, out_dir=c)
+
+
+def test_refused_different_study_rewrites_nothing_then_resumes(tmp_path, capsys):
+    out = tmp_path / "mc"
+    def argv(seed):
+        return ["montecarlo", "--n", "4", "--t-final", "0.05", "--chunk", "4", "--block", "2",
+                "--seed", str(seed), "--family", "sinusoid", "--no-plots", "--out", str(out)]
+
+    assert main(argv(1)) == 0
+    capsys.readouterr()
+    before = _tree(out)
+    assert main(argv(5)) == 2
+    err = capsys.readouterr().err
+    assert "different study" in err and len(err.strip().splitlines()) == 1
+    assert _tree(out) == before
+    assert main(["montecarlo", "--resume", str(out), "--seed", "5"]) == 2
+    assert "conflicts" in capsys.readouterr().err
+    assert _tree(out) == before
+    assert main(["montecarlo", "--resume", str(out), "--seed", "1"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["controllers"]["bfttc_ftdo"]["n_computed"] == 0
