@@ -173,14 +173,23 @@ def _load_resume(args):
     plots = args.plots
     for k in RESUMED:
         setattr(args, k, saved.get(k))
-    args.plots = bool(saved.get("plots", True)) and plots
-    if args.dtype is None:
-        args.dtype = "float64"
-    for name in ("config", "gains"):
-        if getattr(args, name, None) is not None:
-            validate.input_file(name, getattr(args, name))
+    try:
+        args.plots = validate.boolean("plots", saved.get("plots", True)) and plots
+        args.dtype = validate.dtype_name("dtype", args.dtype)
+        for name in ("config", "gains"):
+            if getattr(args, name, None) is not None:
+                validate.input_file(name, getattr(args, name))
+    except ConfigError as exc:
+        raise _restored(exc, path) from None
     args.out = args.resume
     return args
+
+
+def _restored(exc, path):
+    """``exc`` with the run.json it came from named."""
+    from ftdo_jax.errors import ConfigError
+
+    return ConfigError(f"{exc.field} (restored from {path})", exc.value, exc.allowed)
 
 
 def _settings(args, cfg):
@@ -210,21 +219,15 @@ def _settings(args, cfg):
     return table, n, seed, t_final, chunk, block, tol, Path(out)
 
 
-def run(args) -> int:
+def _prepare(args):
+    """Every setting of the study, checked (nothing is written)."""
     import numpy as np
-    from tqdm import tqdm
 
     from ftdo_jax import validate
     from ftdo_jax.config import load_toml
     from ftdo_jax.scenarios import ScenarioConfig
-    from ftdo_jax.study import ChunkStore, LoopSpec, StudySpec, run_study, summarize
+    from ftdo_jax.study import ChunkStore, LoopSpec, StudySpec
 
-    if getattr(args, "distributed", False):
-        import jax
-
-        jax.distributed.initialize()  # before anything touches a device
-    if args.resume:
-        args = _load_resume(args)
     # ---- everything is checked before the first byte is written
     cfg = load_toml(args.config) if args.config else {}
     table, n, seed, t_final, chunk, block, tol, out = _settings(args, cfg)
@@ -249,6 +252,31 @@ def run(args) -> int:
         specs[name] = validate.study_spec(spec, dtype, n_runs=len(loops))
         # a folder holding another study is refused here, before anything is written
         ChunkStore.check(out / "chunks" / name, specs[name].fingerprint(dtype))
+
+    return specs, loops, bounds, scenarios, dtype, (n, seed, t_final, chunk, block, tol, out)
+
+
+def run(args) -> int:
+    import numpy as np
+    from tqdm import tqdm
+
+    from ftdo_jax import validate
+    from ftdo_jax.errors import ConfigError
+    from ftdo_jax.study import run_study, summarize
+
+    if getattr(args, "distributed", False):
+        import jax
+
+        jax.distributed.initialize()  # before anything touches a device
+    if args.resume:
+        args = _load_resume(args)
+    try:
+        prep = _prepare(args)
+    except ConfigError as exc:
+        if not args.resume:
+            raise
+        raise _restored(exc, Path(args.resume) / "run.json") from None
+    specs, loops, bounds, scenarios, dtype, (n, seed, t_final, chunk, block, tol, out) = prep
 
     validate.ready()
     out.mkdir(parents=True, exist_ok=True)

@@ -124,7 +124,7 @@ def run(args) -> int:
     if args.chunk is not None:
         validate.integer("chunk", args.chunk, lo=1)
     if args.block is not None:
-        validate.integer("block", args.block, lo=1)
+        validate.check_block(validate.integer("block", args.block, lo=1), 2)
     bounds = _bounds(loops)
     t5 = bounds["T5"] if bounds else None
     tol = validate.tol(args.tol if args.tol is not None else 1e-3)

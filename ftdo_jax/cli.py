@@ -341,6 +341,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
+        print("ftdo: error: a command is required (see ftdo --help)", file=sys.stderr)
         return 2
     from ftdo_jax import validate
     from ftdo_jax.errors import ConfigError
@@ -427,6 +428,9 @@ def check_args(args, subparser=None) -> None:
     counts = {"n": (1, validate.MAX_SAMPLES), "seed": (0, validate.MAX_SEED),
               "chunk": (1, None), "block": (1, None), "save_every": (1, None),
               "n_starts": (1, 4096), "steps": (1, None), "budget": (1, None)}
+    if v.get("budget_seconds") is not None:
+        validate.number("budget_seconds", v["budget_seconds"], lo=0, lo_open=True)
+    counts.update(pareto=(1, 4096), validate_n=(0, validate.MAX_SAMPLES))
     for name, (lo, hi) in counts.items():
         if v.get(name) is not None:
             validate.integer(name, v[name], lo=lo, hi=hi)

@@ -65,8 +65,8 @@ def load_toml(path) -> dict:
     text = validate.read_text("config", path)
     try:
         data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("config", str(path), f"is not valid TOML ({exc})") from None
+    except (tomllib.TOMLDecodeError, RecursionError) as exc:
+        raise ConfigError("config", str(path), f"is not valid TOML ({str(exc)[:120]})") from None
     for section, table in data.items():
         if section not in SECTIONS:
             raise ConfigError(section, table, f"unknown table; allowed: {', '.join(SECTIONS)}")
@@ -179,8 +179,8 @@ def load_gains_file(path, base=None):
         text = validate.read_text("gains", path)
         try:
             d = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError("gains", str(path), f"is not valid TOML ({exc}); allowed: a .json "
+        except (tomllib.TOMLDecodeError, RecursionError) as exc:
+            raise ConfigError("gains", str(path), f"is not valid TOML ({str(exc)[:120]}); allowed: a .json "
                               "file or a TOML file with a [gains] table") from None
     if isinstance(d, dict) and "gains" in d:
         d = d["gains"]

@@ -257,9 +257,17 @@ def input_file(name: str, path) -> Path:
     return p
 
 
+#: Largest settings file read (config, gains, run.json).
+MAX_INPUT_BYTES = 16 * 2**20
+
+
 def read_text(name: str, path) -> str:
-    """The text of a UTF-8 file (a binary file is refused)."""
+    """The text of a UTF-8 file (a binary file, or one over 16 MiB, is refused)."""
     p = input_file(name, path)
+    size = p.stat().st_size
+    if size > MAX_INPUT_BYTES:
+        raise ConfigError(name, str(path), f"is {size / 2**20:.0f} MiB; allowed: a settings file "
+                          f"of at most {MAX_INPUT_BYTES // 2**20} MiB")
     data = p.read_bytes()
     if b"\x00" in data:
         raise ConfigError(name, str(path), "is a binary file; allowed: a UTF-8 text file")
@@ -274,8 +282,8 @@ def read_json(name: str, path):
     text = read_text(name, path)
     try:
         return json.loads(text, parse_constant=_no_constant)
-    except (json.JSONDecodeError, ValueError) as exc:
-        raise ConfigError(name, str(path), f"is not valid JSON ({_one_line(exc)})") from None
+    except (json.JSONDecodeError, ValueError, RecursionError) as exc:
+        raise ConfigError(name, str(path), f"is not valid JSON ({_one_line(exc)[:120]})") from None
 
 
 def _no_constant(c):
@@ -311,6 +319,16 @@ def _check_parent(name, path, p: Path, create_parents: bool):
         raise ConfigError(name, str(path), f"{anc} is not writable")
 
 
+def _check_name_lengths(name, path) -> None:
+    text = os.fsencode(str(path))
+    if len(text) > 4000:
+        raise ConfigError(name, str(path), "path too long; allowed: at most 4000 bytes")
+    for part in Path(str(path)).parts:
+        if len(os.fsencode(part)) > 255:
+            raise ConfigError(name, str(path), f"the name {part[:20]}... has "
+                              f"{len(os.fsencode(part))} bytes; allowed: at most 255 per name")
+
+
 def output_dir(name: str, path, *, create_parents: bool = False) -> Path:
     """A directory to write into: existing and writable, or creatable.
 
@@ -319,6 +337,7 @@ def output_dir(name: str, path, *, create_parents: bool = False) -> Path:
     """
     if path is None or not str(path).strip():
         raise ConfigError(name, path, "must name a directory")
+    _check_name_lengths(name, path)
     p = Path(str(path))
     if p.exists():
         if not p.is_dir():
@@ -335,6 +354,7 @@ def output_file(name: str, path, *, suffixes=None, create_parents: bool = False)
     """A file to write: not a directory, with one of ``suffixes``, in a writable folder."""
     if path is None or not str(path).strip():
         raise ConfigError(name, path, "must name a file")
+    _check_name_lengths(name, path)
     p = Path(str(path))
     if p.is_dir() or str(path).endswith(os.sep):
         raise ConfigError(name, str(path), "is a directory; allowed: a file path"
@@ -634,7 +654,20 @@ def scenario_config(cfg, n: int):
         if len(v) not in (1, n):
             raise ConfigError(f"scenarios.{f}", list(v),
                               f"must have one value per joint ({n}) or one value")
+    if cfg.multisine_components > MAX_MULTISINE:
+        raise ConfigError("scenarios.multisine_components", cfg.multisine_components,
+                          f"allowed: at most {MAX_MULTISINE} components per axis")
     return cfg
+
+
+#: Components per axis of the multisine family.
+MAX_MULTISINE = 256
+
+
+def check_block(block: int, n_joints: int, name="block") -> None:
+    """Samples vmapped together on a device: their rollout state must fit in memory."""
+    check_memory(name, block, 3.0 * block * 4096 * max(n_joints, 1) ** 2,
+                 f"a block of {block} samples in flight")
 
 
 # --------------------------------------------------------------------------- entry points
@@ -693,6 +726,8 @@ def study_spec(spec, dtype=None, *, n_runs: int = 1):
     stable_dt(gains, loop.dt, eps_value)
     ref = reference(spec.reference, nj)
     scenario_config(spec.scenarios, nj)
+    if spec.block is not None:
+        check_block(spec.block, nj)
     check_resources(n_steps=n_steps, n_samples=max(n, 1), n_joints=nj, n_runs=n_runs, value=n)
     return dataclasses.replace(spec, gains=gains, model=model, reference=ref)
 

@@ -225,6 +225,13 @@ def check_settings(cfg: dict) -> None:
     base = Gains().for_joints(nj) if nj != 2 else Gains()
     base = validate_gains(gains_from_dict(cfg["gains"], base) if "gains" in cfg else base, nj)
     validate.stable_dt(base, float(o["dt"]), eps, name="objective.dt")
+    for pair in mn_pairs(t["mn_pairs"], base):
+        validate_gains(dataclasses.replace(base, m=pair[0], n=pair[1]), nj)
+    budget = t.get("budget") or t["steps"] * t["train_size"]
+    work = (t["steps"] * t["train_size"] + budget * len(t.get("baselines") or ())) * n_steps
+    if work > validate.MAX_SAMPLE_STEPS:
+        raise ConfigError("steps", t["steps"], f"{work:.3g} sample-steps of training; allowed: at "
+                          f"most {validate.MAX_SAMPLE_STEPS:.0e}")
     validate.scenario_config(ScenarioConfig.from_dict(cfg["scenarios"]), nj)
     k = o.get("checkpoint_chunk", "auto")
     kept = (n_steps if k == 0 else 2 * int(math.sqrt(n_steps)) + 1 if k == "auto"
