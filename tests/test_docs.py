@@ -7,7 +7,8 @@
   later block may plot what an earlier one wrote; each must exit 0. Any other
   command in a runnable block fails the test;
 - a block right after a line ``<!-- not-run: REASON -->`` (long runs, set-up
-  commands, cluster jobs) is not run, but its ``ftdo`` commands must parse;
+  commands, cluster jobs, commands that need files from elsewhere) is not run,
+  but its ``ftdo`` commands must parse: every page must mark such blocks;
 - ```toml blocks must parse; ```text blocks and blocks without a language are
   output listings and are not run.
 """
@@ -130,7 +131,10 @@ def test_toml_blocks_parse():
     for p in PAGES:
         for lang, line, code, _ in blocks(p):
             if lang == "toml":
-                tomllib.loads(code)
+                try:
+                    tomllib.loads(code)
+                except tomllib.TOMLDecodeError as exc:
+                    raise AssertionError(f"{_rel(p)}:{line}: {exc}") from exc
 
 
 def test_every_python_and_bash_block_is_seen():
