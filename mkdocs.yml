@@ -15,6 +15,7 @@ theme:
 nav:
   - Home: index.md
   - Workflows:
+      - Reproducing the paper: reproduce.md
       - Monte Carlo and sweeps: montecarlo.md
       - Gain tuning: tuning.md
       - Performance: performance.md
