@@ -19,17 +19,15 @@ Terms, and where each comes from (e = q − q_d, all gains diagonal, per joint):
 - **s1 = ė + k1 e** (not written in the text): the surface whose second
   derivative, s̈1 = e⃛ + k1 ë, holds exactly the four model terms above:
   with q̈ = y + F, F = −M⁻¹(C q̇ + G) + ω, eq. (47) gives
-  s̈1 = v_eq + v_r + M⁻¹ Ŵᵀ Z + Φ,  Φ = Ḟ + k1 F.              (:func:`filtered_error`)
+  s̈1 = v_eq + v_r + M⁻¹ Ŵᵀ Z + Φ,  Φ = Ḟ + k1 F        (:func:`filtered_error`).
 - **s2 = s1 + k2 sig^{g/h}(s1) + k3 sig^{a/b}(ṡ1)**, the fast non-singular
-  terminal surface of docs/paper-notes.md, one derivative higher than in the static
-  reading (:mod:`ftdo_jax.controllers.nstsmc`): the two M k3⁻¹ terms of (47)
-  are its equivalent control v_eq, so that
-  ṡ2 = D (−k4 s2 − k5 sig^{ρ}(s2) + M⁻¹ Ŵᵀ Z + Φ),  D = k3 (a/b)|ṡ1|^{a/b−1},
-  the reaching law the controller is built from (checked along a rollout in
-  tests/test_nstsmc_rate.py).
+  terminal surface of docs/paper-notes.md, one derivative higher than in the
+  static reading (:mod:`ftdo_jax.controllers.nstsmc`): the two M k3⁻¹ terms
+  of (47) are its equivalent control v_eq (:func:`equivalent_acceleration`
+  of (s1, ṡ1)), and −k4 s2 − k5 sig^{2l−1}(s2) its reaching term v_r.
 - **Ŵᵀ Z** enters τ̇ unscaled (N m/s), as written: one 16-node RBF network
-  per joint with Γ1 = Γ2 = 10·I₁₆, estimating −M Φ, everything of the arm the
-  law does not write out (C, G, ω and their rates).
+  per joint with Γ1 = Γ2 = 10·I₁₆, for the part of −M Φ the law does not
+  write out.
 - **Values from the text**: k1 = diag[100, 5], k2 = diag[0.001, 0.001],
   k3 = diag[0.15, 0.15], k4 = diag[50, 50], a = 0.9, b = 0.5, g = 0.6,
   h = 0.2, Γ = 10·I₁₆, 16 nodes.
@@ -37,24 +35,39 @@ Terms, and where each comes from (e = q − q_d, all gains diagonal, per joint):
 Values and choices the text does not give:
 
 - **ṡ1 needs q̈**, which the controller does not measure: it uses the model's
-  acceleration M⁻¹(τ − C q̇ − G) at its own τ (exact up to ω), so
-  ṡ1 = (M⁻¹(τ − C q̇ − G) − q̈_d) + k1 ė and Φ = Ḟ_m + k1 (F_m + ω) with
-  F_m = −M⁻¹(C q̇ + G) (:func:`model_acceleration`).
+  acceleration q̈_m = M⁻¹(τ − C q̇ − G) at its own τ (exact up to ω), so
+  ṡ1 = (q̈_m − q̈_d) + k1 ė (:func:`model_acceleration`).
+- **What the network is left with** (``compensation``, static): eq. (47)
+  writes no C and no G, so read literally (``"network"``) the network must
+  supply −M Φ whole, gravity times k1 = 100 included. By default
+  (``"model"``) the law also subtracts M Φ_m, Φ_m = Ḟ_m + k1 F_m with
+  F_m = −M⁻¹(C q̇ + G) and Ḟ_m along (q̇, q̈_m) (:func:`model_compensation`),
+  as the static reading knows M, C and G: the network is left with the part
+  due to ω. The sliding variable then obeys
+  ṡ2 = D (−k4 s2 − k5 sig^ρ(s2) + M⁻¹ŴᵀZ + Φ − Φ_law) + ω (1 + k2 (g/h)|s1|^{g/h−1}),
+  D = k3 (a/b)|ṡ1|^{a/b−1}, Φ = Ḟ_m + k1 (F_m + ω), Φ_law = Φ_m (0 for
+  ``"network"``); the last term is the ω that q̈_m misses, outside the
+  reaching term (checked along a rollout in tests/test_nstsmc_rate.py).
 - **k5 = 5, ρ = 2l − 1 = 0.2** (l = 0.6), as in the static reading, so that the
   two readings differ only in the torque-rate layer.
 - **τ(0) = G(q(0))** (``tau0 = "gravity"``): the torque that holds the arm at
   rest at q(0), where eq. (46) starts it (q̇(0) = 0); ``tau0 = "zero"`` starts
   from τ(0) = 0, the arm falling under gravity at first.
 - **Network**: Gaussian nodes on a 4 × 4 grid over [−1.5, 1.5]² in
-  (q_j, q̇_j), width 1, Ŵ(0) = 0, as in the static reading; adaptation
-  Ŵ̇_j = −Γ ((M⁻¹ D s2)_j Z_j + σ Ŵ_j), which cancels the weight-error term of
-  V = ½ s2ᵀ s2 + ½ Σ_j W̃_jᵀ Γ⁻¹ W̃_j along ṡ2 above, with the σ-modification
-  leak σ = 0.01 of the static reading.
+  (q_j, q̇_j), width 1, Ŵ(0) = 0, as in the static reading; the plain update
+  of RBF sliding-mode designs, Ŵ̇_j = −Γ (s2_j Z_j + σ Ŵ_j), with the
+  σ-modification leak σ = 0.01 of the static reading. The update a Lyapunov
+  function V = ½ s2ᵀs2 + ½ Σ W̃ᵀΓ⁻¹W̃ suggests, −Γ (M⁻¹ D s2)_j Z_j, is stiff
+  at the start (s2(0) = −571, D(0) = 10.7 on the paper's case, from
+  s1(0) = 19 and ṡ1(0) = −100).
 
-``omega_hat`` is reported as zeros: the network estimates −M Φ at torque-rate
-level, not the ω of eq. (10). The controller state is
-:class:`RateState` (τ, Ŵ). Every fractional power goes through
+``omega_hat`` is reported as zeros: the network works at torque-rate level,
+not on the ω of eq. (10). The controller state is :class:`RateState`
+(τ − τ(0), Ŵ, q(0)). Every fractional power goes through
 :func:`ftdo_jax.powers.sig` with the loop's ``eps``.
+
+On the paper's case (``ftdo reproduce``) this reading brings both joints
+within 0.1 rad but not within 1e-2 rad: see docs/reproduce.md.
 """
 
 from __future__ import annotations
