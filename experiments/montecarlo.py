@@ -230,6 +230,10 @@ def _prepare(args):
 
     # ---- everything is checked before the first byte is written
     cfg = load_toml(args.config) if args.config else {}
+    validate.unused(cfg, {"simulation": (("q0", "dq0", "save_every"), "the scenarios set the "
+                                         "initial state; only metrics are kept"),
+                          "disturbance": (None, "the scenarios draw the forces")},
+                    "ftdo montecarlo")
     table, n, seed, t_final, chunk, block, tol, out = _settings(args, cfg)
     scen = dict(cfg.get("scenarios", {}))
     if args.family:

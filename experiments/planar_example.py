@@ -286,6 +286,10 @@ def run(args) -> int:
     validate.integer("n_starts", args.n_starts, lo=1, hi=4096)
     validate.output_dir("out", args.out, create_parents=args.out == OUT)
     s = resolve_loop(args, t_final_default=T_FINAL)
+    validate.unused(load_toml(args.config) if args.config else {},
+                    {"simulation": (("q0", "dq0", "save_every"), "the example draws its own "
+                                    "initial states and keeps every sample")},
+                    "ftdo planar-example")
     if not (args.config and "reference" in load_toml(args.config)):
         s = type(s)({**s, "reference": None})  # the example's reference unless a config sets one
     dtype = np.float64 if args.dtype == "float64" else np.float32

@@ -101,8 +101,17 @@ def run(args) -> int:
     validate.numbers("dq0", list(args.dq0), shapes=[(2,)], what="two finite numbers")
     out = Path(args.out if args.out is not None else OUT)
     validate.output_dir("out", out, create_parents=args.out is None)
-    t_final = validate.number("t_final", args.t_final if args.t_final is not None else T_FINAL,
-                              lo=0, lo_open=True)
+    from ftdo_jax.config import load_toml
+
+    cfg = load_toml(args.config) if args.config else {}
+    validate.unused(cfg, {"simulation": (("q0", "dq0", "save_every"), "the grid sets q(0), "
+                                         "--dq0 sets dq(0), only metrics are kept"),
+                          "disturbance": (None, "the sweep applies the paper's force"),
+                          "scenarios": (None, "the sweep is a grid, not random scenarios"),
+                          "montecarlo": (None, "settings of ftdo montecarlo")}, "ftdo sweep")
+    t_final = args.t_final if args.t_final is not None else cfg.get("simulation", {}).get(
+        "t_final", T_FINAL)
+    t_final = validate.number("t_final", t_final, lo=0, lo_open=True)
     cells = q1.size * q2.size
     # the grid's scenarios are built in memory: ~60 numbers per cell
     validate.check_memory("q1/q2", [list(args.q1), list(args.q2)], 3.0 * cells * 60 * 8,

@@ -457,6 +457,15 @@ def check_args(args, subparser=None) -> None:
             validate.output_file(name, v[name], suffixes=suffixes, create_parents=parents)
         elif metavar.upper().startswith("DIR"):
             validate.output_dir(name, v[name], create_parents=parents)
+    if "controller" not in v and "gains" in v and v.get("dt") is not None \
+            and v.get("eps") is not None:
+        # a command that runs B-FTTC + FTDO (ftdo reproduce): RK4 stability of its gains
+        from ftdo_jax.config import load_gains_file
+        from ftdo_jax.gains import Gains, validate_gains
+
+        gains = validate_gains(load_gains_file(v["gains"]) if v["gains"] else Gains(), 2)
+        validate.number("dt", v["dt"], lo=0, lo_open=True)
+        validate.stable_dt(gains, float(v["dt"]), validate.eps(v["eps"]))
     if v.get("t_final") is not None and v.get("dt") is not None:
         n_steps = validate.steps(v["t_final"], v["dt"])
         if v.get("save_every") is not None and n_steps % v["save_every"]:

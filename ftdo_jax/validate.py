@@ -567,8 +567,24 @@ def gains_for(controller, gains, n: int):
                           f"controller {controller.name!r} takes {controller.gains_type.__name__}")
     if isinstance(gains, Gains):
         validate_gains(gains, n)
-    elif controller.validate is not None and not _is_traced(gains):
-        controller.validate(gains)
+    elif not _is_traced(gains):
+        default = controller.gains_type()
+        for f in dataclasses.fields(gains) if dataclasses.is_dataclass(gains) else ():
+            v = getattr(gains, f.name)
+            if not _is_number(getattr(default, f.name)) and _concrete(getattr(default, f.name)) is None:
+                continue  # a setting (a string, a flag), checked by the controller
+            a = _concrete(v)
+            if a is None or isinstance(v, (bool, str)):
+                if isinstance(v, (bool, str)) or not callable(v):
+                    raise ConfigError(f"gains.{f.name}", v, "must be a number or a list of numbers")
+                continue
+            if not np.all(np.isfinite(a)):
+                raise ConfigError(f"gains.{f.name}", a.tolist(), "must be finite (no NaN or inf)")
+            if a.ndim > 1 or (a.ndim == 1 and a.shape != (n,)):
+                raise ConfigError(f"gains.{f.name}", a.tolist(),
+                                  f"must be a scalar or have one value per joint ({n})")
+        if controller.validate is not None:
+            controller.validate(gains)
     return gains
 
 
@@ -668,6 +684,20 @@ def check_block(block: int, n_joints: int, name="block") -> None:
     """Samples vmapped together on a device: their rollout state must fit in memory."""
     check_memory(name, block, 3.0 * block * 4096 * max(n_joints, 1) ** 2,
                  f"a block of {block} samples in flight")
+
+
+def unused(cfg: dict, keys: dict, command: str) -> None:
+    """Warn about config settings ``command`` does not use (``keys``: table ->
+    (key tuple, or None for the whole table, and why))."""
+    for table, (names, why) in keys.items():
+        if table not in cfg:
+            continue
+        if names is None:
+            warn(f"[{table}] is not used by {command} ({why})")
+            continue
+        for k in names:
+            if k in cfg[table]:
+                warn(f"[{table}] {k} is not used by {command} ({why})")
 
 
 # --------------------------------------------------------------------------- entry points
