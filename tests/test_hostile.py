@@ -77,6 +77,12 @@ CONFIGS = {
     "tune_eps0": "[objective]\neps = 0.0\n",
     "tune_schedule": '[tune]\nschedule = "sawtooth"\n',
     "tune_seed_neg": "[tune]\nseed = -4\n",
+    "ctpd_nan": "[simulation]\ncontroller = 'ctpd'\n[gains]\nkp = nan\n",
+    "ctpd_joints": "[simulation]\ncontroller = 'ctpd'\n[gains]\nkp = [1.0, 2.0, 3.0]\n",
+    "tune_mn": "[tune]\nmn_pairs = [[8, 13]]\n",
+    "tune_baselines_int": "[tune]\nbaselines = 5\n",
+    "multisine_huge": "[scenarios]\nfamilies = ['multisine']\nmultisine_components = 100000\n",
+    "mc_out_int": "[montecarlo]\nout = 5\n",
     "unknown_table": "[plant]\nm1 = 3\n",
     "top_level_value": "speed = 3\n",
     "bad_toml": "[simulation\nt_final = 1\n",
@@ -158,6 +164,10 @@ def world(tmp_path_factory):
     _write_study(root / "manifest_corrupt", manifest='{"sha256": "ab', chunk=b"x")
     _write_study(root / "manifest_list", manifest="[1]", chunk=b"x")
     _write_study(root / "chunk_is_dir", chunk_dir=True)
+    _write_study(root / "restored_bad_n", run_json='{"n": "abc"}')
+    _write_study(root / "restored_bad_plots", run_json='{"n": 4, "plots": "yes"}')
+    _write_study(root / "restored_bad_config", run_json='{"n": 4, "config": "/nonexistent.toml"}')
+    (g / "deep.json").write_text("[" * 100000 + "]" * 100000)
     return root
 
 
@@ -416,6 +426,25 @@ CASES = [
     ("planar-dt-unstable", ["planar-example", "--out", E, "--dt", "0.01"], ["dt", "0.01"]),
     ("planar-gains-joints2", ["planar-example", "--out", E, "--gains", "{g}/joints2.json"], ["gains.kappa1", "per joint (3)"]),
     ("planar-cfg-ref-nan", ["planar-example", "--out", E, "--config", "{root}/ref_nan.toml"], ["reference.amplitude", "nan"]),
+    # ---- more, across commands
+    ("sim-ctpd-nan", ["simulate", "--config", "{root}/ctpd_nan.toml"], ["gains.kp", "nan"]),
+    ("sim-ctpd-joints", ["simulate", "--config", "{root}/ctpd_joints.toml"], ["gains.kp", "per joint (2)"]),
+    ("sim-gains-deep", ["simulate", "--gains", "{g}/deep.json"], ["gains", "deep.json", "JSON"]),
+    ("sim-out-long-name", ["simulate", "--out", E + "/" + "a" * 300 + ".npz"], ["out", "255"]),
+    ("repro-dt-unstable", ["reproduce", "--out", E, "--t-final", "0.5", "--dt", "0.01"], ["dt", "0.01", "dt <="]),
+    ("mc-block-huge", ["montecarlo", "--out", E, "--block", "1000000000"], ["block", "GiB"]),
+    ("mc-multisine-huge", ["montecarlo", "--out", E, "--config", "{root}/multisine_huge.toml"], ["multisine_components", "100000"]),
+    ("mc-cfg-out-int", ["montecarlo", "--config", "{root}/mc_out_int.toml"], ["montecarlo.out", "5"]),
+    ("mc-restored-n", ["montecarlo", "--resume", "{root}/restored_bad_n"], ["n (restored from", "run.json", "'abc'"]),
+    ("mc-restored-plots", ["montecarlo", "--resume", "{root}/restored_bad_plots"], ["plots (restored from", "'yes'"]),
+    ("mc-restored-config", ["montecarlo", "--resume", "{root}/restored_bad_config"], ["config (restored from", "not found"]),
+    ("sweep-block-huge", ["sweep", "--out", E, "--block", "100000000"], ["block", "GiB"]),
+    ("tune-mn-pairs", ["tune", "--out", E, "--config", "{root}/tune_mn.toml"], ["gains.m", "8"]),
+    ("tune-baselines-int", ["tune", "--out", E, "--config", "{root}/tune_baselines_int.toml"], ["tune.baselines", "5"]),
+    ("tune-steps-huge", ["tune", "--out", E, "--steps", "1000000000000"], ["steps", "sample-steps"]),
+    ("tune-budget-seconds", ["tune", "--out", E, "--budget-seconds", "nan"], ["budget_seconds", "nan"]),
+    ("no-command", [], ["a command is required"]),
+    ("unknown-command", ["simulat"], ["simulat"]),
     # ---- bench
     ("bench-out-dir", ["bench", "--out", E], ["out", "existing", "directory"]),
     ("bench-out-missing", ["bench", "--out", "{root}/missing/b.json"], ["out", "missing"]),
@@ -445,7 +474,8 @@ def compiled():
 
 
 ERROR_LINE = re.compile(r"^ftdo: error: \S.* = .+: .+$|^ftdo: error: argument .+$|"
-                        r"^ftdo: error: (unrecognized arguments|the following arguments).+$")
+                        r"^ftdo: error: (unrecognized arguments|the following arguments|"
+                        r"a command is required).+$")
 
 
 def test_the_table_is_large_and_ids_unique():
@@ -453,7 +483,7 @@ def test_the_table_is_large_and_ids_unique():
     assert len(ids) >= 100 and len(set(ids)) == len(ids)
     for cmd in ("simulate", "bounds", "reproduce", "montecarlo", "sweep", "tune",
                 "planar-example", "bench"):
-        assert sum(c[1][0] == cmd for c in CASES) >= 4, cmd
+        assert sum(c[1][:1] == [cmd] for c in CASES) >= 4, cmd
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
