@@ -1,4 +1,4 @@
-"""Gradient-free baselines at an equal budget of rollouts: CMA-ES and random search.
+"""Gradient-free baselines at an equal budget of rollouts or seconds: CMA-ES and random search.
 
 Both minimise the same training objective (cost + constraint penalty) as the
 gradient tuner, over the same unconstrained ``theta`` (flattened), on the same
@@ -19,7 +19,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from ftdo_jax.tune.objective import Breakdown, ObjectiveConfig, breakdown, is_feasible
-from ftdo_jax.tune.optimise import HeldOut, Incumbent, TunerResult, breakdown_to_dict
+from ftdo_jax.tune.optimise import (
+    Budget,
+    Clock,
+    HeldOut,
+    Incumbent,
+    TunerResult,
+    aot_compile,
+    breakdown_to_dict,
+    not_run,
+)
 from ftdo_jax.tune.params import Parametrisation, decode, flatten
 
 from ftdo_jax._pytree import as_arrays
@@ -67,77 +76,115 @@ def _record(history, rnd, rollouts, vals, b: Breakdown, cfg, t_start):
                     **{f"best_{k}": v for k, v in breakdown_to_dict(_row(b, i)).items()}})
 
 
-def _curve_point(curve, heldout, best, name, rollouts):
+def _curve_point(curve, heldout, best, name, rollouts, clock):
     if heldout is not None and best.theta is not None:
-        curve.append((rollouts, float(heldout(best.theta, (name, best.version)).cost)))
+        with clock.paused():
+            curve.append((rollouts, clock(), float(heldout(best.theta, (name, best.version)).cost)))
+
+
+def _budget(budget, budget_seconds) -> Budget:
+    return budget if isinstance(budget, Budget) else Budget(budget, budget_seconds)
+
+
+def _population_loop(name, ask, tell, x0, theta_dtype, unflatten, base, param, cfg, batch_fn,
+                     budget: Budget, batch_size, round_size, *, heldout, model, reference,
+                     progress, select):
+    """The loop shared by CMA-ES and random search: ``ask(rnd) -> X (P, d)``,
+    evaluate the population (one jitted, vmapped call), ``tell(X, vals)``."""
+    wall0 = time.perf_counter()
+    base = as_arrays(base)
+    static = dict(unflatten=unflatten, param=param, cfg=cfg)
+    if budget.rollouts is not None and round_size * batch_size > budget.rollouts:
+        return not_run(name, budget, 0.0, time.perf_counter() - wall0,
+                       f"not run: one round ({round_size} x {batch_size} rollouts) exceeds the "
+                       f"budget of {budget.rollouts}")
+    X_probe = jnp.zeros((round_size, x0.size), theta_dtype)
+    evaluate, compile_s = aot_compile(evaluate_population, X_probe, batch_fn(0), base, model,
+                                      reference, **static)
+    clock = Clock()
+    best, history, curve = Incumbent(select), [], []
+    rollouts, rnd, last = 0, 0, 0.0
+    while budget.allows(rollouts, round_size * batch_size, clock(), last):
+        t_round = clock()
+        X = np.asarray(ask(rnd), float)
+        b = evaluate(jnp.asarray(X, dtype=theta_dtype), batch_fn(rnd), base, model, reference)
+        vals = np.asarray(b.objective, dtype=float)
+        last = clock() - t_round
+        if budget.over_time(clock()):
+            break  # ended past the budget: not counted
+        rollouts += len(X) * batch_size
+        vals = _offer_population(best, X, b, unflatten, cfg, rnd)
+        tell(X, vals)
+        _record(history, rnd, rollouts, vals, b, cfg, clock.start)
+        history[-1]["seconds"] = clock()
+        _curve_point(curve, heldout, best, name, rollouts, clock)
+        if progress is not None:
+            progress(rnd, float(np.min(vals)), rollouts)
+        rnd += 1
+    wall = time.perf_counter() - wall0
+    if rnd == 0:
+        return not_run(name, budget, compile_s, wall,
+                       "not run: one round does not fit in the budget")
+    return TunerResult(name, best.theta, best.train, rollouts, wall, curve, history,
+                       compile_s, True, clock())
 
 
 def run_cma(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfig,
-            batch_fn: Callable[[int], Any], budget: int, batch_size: int, *,
+            batch_fn: Callable[[int], Any], budget, batch_size: int, *,
             sigma0: float = 0.3, popsize: int | None = None, seed: int = 0,
             heldout: HeldOut | None = None, model=None, reference=None,
-            progress=None, select: str = "best") -> TunerResult:
+            progress=None, select: str = "best", budget_seconds: float | None = None
+            ) -> TunerResult:
     """CMA-ES (the ``cma`` package) from ``theta0`` with step ``sigma0`` (log units).
 
     Generation g is evaluated on ``batch_fn(g)``; it runs while a whole
-    generation (popsize · batch_size rollouts) fits in ``budget``.
+    generation (popsize · batch_size rollouts) fits in ``budget`` (rollouts,
+    or a :class:`Budget`) and, if given, in ``budget_seconds``.
     """
     import cma
 
-    t_start = time.perf_counter()
     x0, unflatten = flatten(theta0)
     opts = {"seed": int(seed) + 1, "verbose": -9}  # cma treats seed 0 as "random"
     if popsize is not None:
         opts["popsize"] = int(popsize)
     es = cma.CMAEvolutionStrategy(np.asarray(x0, float), float(sigma0), opts)
-    evaluate = make_population_eval(unflatten, base, param, cfg, model, reference)
-    best, history, curve = Incumbent(select), [], []
-    rollouts, gen = 0, 0
-    while rollouts + es.popsize * batch_size <= budget:
-        X = np.asarray(es.ask())
-        b = evaluate(jnp.asarray(X, dtype=x0.dtype), batch_fn(gen))
-        rollouts += len(X) * batch_size
-        vals = _offer_population(best, X, b, unflatten, cfg, gen)
+
+    def tell(X, vals):
         finite = vals[np.isfinite(vals)]
         worst = float(np.max(finite)) if finite.size else 1.0
         es.tell(list(X), [float(v) if np.isfinite(v) else 10.0 * abs(worst) + 1e6 for v in vals])
-        _record(history, gen, rollouts, vals, b, cfg, t_start)
-        _curve_point(curve, heldout, best, "cma", rollouts)
-        if progress is not None:
-            progress(gen, float(np.min(vals)), rollouts)
-        gen += 1
-    return TunerResult("cma", best.theta, best.train, rollouts, time.perf_counter() - t_start,
-                       curve, history)
+
+    return _population_loop("cma", lambda rnd: es.ask(), tell, x0, x0.dtype, unflatten, base,
+                            param, cfg, batch_fn, _budget(budget, budget_seconds), batch_size,
+                            es.popsize, heldout=heldout, model=model, reference=reference,
+                            progress=progress, select=select)
 
 
 def run_random(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfig,
-               batch_fn: Callable[[int], Any], budget: int, batch_size: int, *,
+               batch_fn: Callable[[int], Any], budget, batch_size: int, *,
                spread: float = math.log(4.0), round_size: int = 10, seed: int = 0,
                heldout: HeldOut | None = None, model=None, reference=None,
-               progress=None, select: str = "best") -> TunerResult:
+               progress=None, select: str = "best", budget_seconds: float | None = None
+               ) -> TunerResult:
     """Random search: θ uniform in θ0 ± ``spread`` per entry (log units for
     positive gains: a factor e^spread either way), in rounds of ``round_size``
-    candidates; the first candidate of the first round is θ0 itself."""
-    t_start = time.perf_counter()
+    candidates; the first candidate of the first round is θ0 itself. Budget as
+    for :func:`run_cma`; rounds are whole (a rollout budget that is not a
+    multiple of a round leaves the remainder unspent)."""
     x0, unflatten = flatten(theta0)
     x0_dtype = x0.dtype
-    x0 = np.asarray(x0, float)
+    x0n = np.asarray(x0, float)
     rng = np.random.default_rng(seed)
-    evaluate = make_population_eval(unflatten, base, param, cfg, model, reference)
-    best, history, curve = Incumbent(select), [], []
-    rollouts, rnd = 0, 0
-    while rollouts + batch_size <= budget:
-        p = min(round_size, (budget - rollouts) // batch_size)
-        X = x0 + rng.uniform(-spread, spread, size=(p, x0.size))
+    bud = _budget(budget, budget_seconds)
+    if bud.rollouts is not None:
+        round_size = max(1, min(round_size, bud.rollouts // batch_size))
+
+    def ask(rnd):
+        X = x0n + rng.uniform(-spread, spread, size=(round_size, x0n.size))
         if rnd == 0:
-            X[0] = x0
-        b = evaluate(jnp.asarray(X, dtype=x0_dtype), batch_fn(rnd))
-        rollouts += p * batch_size
-        vals = _offer_population(best, X, b, unflatten, cfg, rnd)
-        _record(history, rnd, rollouts, vals, b, cfg, t_start)
-        _curve_point(curve, heldout, best, "random", rollouts)
-        if progress is not None:
-            progress(rnd, float(np.min(vals)), rollouts)
-        rnd += 1
-    return TunerResult("random", best.theta, best.train, rollouts, time.perf_counter() - t_start,
-                       curve, history)
+            X[0] = x0n
+        return X
+
+    return _population_loop("random", ask, lambda X, v: None, x0, x0_dtype, unflatten, base,
+                            param, cfg, batch_fn, bud, batch_size, round_size, heldout=heldout,
+                            model=model, reference=reference, progress=progress, select=select)

@@ -172,9 +172,13 @@ class TunerResult(NamedTuple):
       theta: the chosen parameters (None if no candidate was feasible).
       train: the training :class:`Breakdown` of ``theta``.
       rollouts: training rollouts used.
-      wall_s: wall time [s] (compilation included).
-      curve: list of (rollouts used, held-out cost of the incumbent).
+      wall_s: wall time [s] (compilation included, held-out scoring not).
+      curve: list of (rollouts used, seconds used, held-out cost of the
+        incumbent); seconds exclude compilation and held-out scoring.
       history: per-step / per-round records (JSON-able).
+      compile_s: time spent compiling the tuner's jitted step [s].
+      ran: False when not one step / generation / round fitted in the budget.
+      seconds: tuning time used, compilation and held-out scoring excluded [s].
     """
 
     name: str
@@ -184,6 +188,71 @@ class TunerResult(NamedTuple):
     wall_s: float
     curve: list
     history: list
+    compile_s: float = 0.0
+    ran: bool = True
+    seconds: float = 0.0
+
+
+class Budget(NamedTuple):
+    """What a tuner may spend: training rollouts and/or seconds (None: no limit).
+
+    Seconds are the tuner's own time: compilation and held-out scoring are
+    excluded. A round (step, generation) is started only if, at the duration
+    of the previous round, it ends within the budget; a round that ends past
+    the seconds budget is discarded (its candidates are not offered).
+    """
+
+    rollouts: int | None = None
+    seconds: float | None = None
+
+    def allows(self, used_rollouts: int, round_rollouts: int, elapsed: float,
+               last_round_s: float) -> bool:
+        if self.rollouts is not None and used_rollouts + round_rollouts > self.rollouts:
+            return False
+        return self.seconds is None or elapsed + last_round_s <= self.seconds
+
+    def over_time(self, elapsed: float) -> bool:
+        return self.seconds is not None and elapsed > self.seconds
+
+
+class Clock:
+    """Seconds since start, with :meth:`paused` stretches (held-out scoring) left out."""
+
+    def __init__(self):
+        self.start = time.perf_counter()
+        self._paused = 0.0
+
+    def __call__(self) -> float:
+        return time.perf_counter() - self.start - self._paused
+
+    def wall(self) -> float:
+        return time.perf_counter() - self.start
+
+    class _Pause:
+        def __init__(self, clock):
+            self.clock = clock
+
+        def __enter__(self):
+            self.t0 = time.perf_counter()
+
+        def __exit__(self, *exc):
+            self.clock._paused += time.perf_counter() - self.t0
+
+    def paused(self):
+        return Clock._Pause(self)
+
+
+def aot_compile(fn, *args, **static):
+    """``(compiled, seconds)``: ``fn`` (jitted) lowered and compiled for ``args``;
+    call ``compiled`` with the non-static arguments only."""
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args, **static).compile()
+    return compiled, time.perf_counter() - t0
+
+
+def not_run(name: str, budget: Budget, compile_s: float, wall_s: float, why: str) -> TunerResult:
+    """The result of a tuner that could not run one round within ``budget``."""
+    return TunerResult(name, None, None, 0, wall_s, [], [{"note": why}], compile_s, False, 0.0)
 
 
 def breakdown_to_dict(b: Breakdown) -> dict:
@@ -267,3 +336,295 @@ def run_gradient(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfi
             curve.append((rollouts, float(heldout(best.theta, ("gradient", best.version)).cost)))
     return TunerResult("gradient", best.theta, best.train, rollouts,
                        time.perf_counter() - t_start, curve, history)
+
+
+# --------------------------------------------------------------------------- batched Adam
+
+
+def lr_factor(frac: float, step: int, cfg: OptimiserConfig) -> float:
+    """The schedule as a fraction of the peak rate, at budget fraction ``frac`` ∈ [0, 1]
+    and step ``step``: linear warm-up over ``warmup_steps`` steps, then (cosine) a
+    cosine decay in ``frac`` to ``final_lr_fraction``."""
+    lo = cfg.final_lr_fraction
+    if cfg.schedule == "constant":
+        return 1.0
+    warm = 1.0 if cfg.warmup_steps <= 0 else min(1.0, lo + (1 - lo) * step / cfg.warmup_steps)
+    frac = min(max(frac, 0.0), 1.0)
+    return warm * (lo + (1 - lo) * 0.5 * (1 + math.cos(math.pi * frac)))
+
+
+def _batched_optimiser(clip_norm: float) -> optax.GradientTransformation:
+    return optax.chain(optax.clip_by_global_norm(clip_norm), optax.scale_by_adam())
+
+
+@functools.partial(jax.jit, static_argnames=("param", "cfg", "clip_norm"))
+def batched_update_step(thetas, opt_states, lrs, lambda_taus, scenarios, base, model, reference,
+                        *, param: Parametrisation, cfg: ObjectiveConfig, clip_norm: float):
+    """One Adam step of R independent members in one vmapped program.
+
+    Member r has parameters ``thetas[r]`` (every leaf with a leading axis R),
+    its own Adam state, learning rate ``lrs[r]`` and weight ``lambda_taus[r]``
+    of ∫‖τ‖² dt (the Pareto tuner sweeps it; otherwise all equal cfg's). Each
+    member's gradient is clipped by its own global norm.
+
+    Returns:
+      ``(thetas', opt_states', Breakdown (R,) at thetas, grads, grad norms (R,))``.
+    """
+    opt = _batched_optimiser(clip_norm)
+
+    def one(theta, state, lr, lam):
+        def loss(th):
+            b = breakdown(decode(th, base, param), scenarios, cfg, model, reference, lam)
+            return b.objective, b
+
+        (_, b), grads = jax.value_and_grad(loss, has_aux=True)(theta)
+        updates, state = opt.update(grads, state, theta)
+        updates = jax.tree_util.tree_map(lambda u: -lr * u, updates)
+        return optax.apply_updates(theta, updates), state, b, grads, _global_norm(grads)
+
+    return jax.vmap(one)(thetas, opt_states, lrs, lambda_taus)
+
+
+def stack(trees: list):
+    """Stack pytrees along a new leading axis."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def member(tree, r: int):
+    """Member ``r`` of a stacked pytree."""
+    return jax.tree_util.tree_map(lambda x: x[r], tree)
+
+
+def lr_spread(lr: float, members: int, spread: float = 4.0) -> np.ndarray:
+    """``members`` learning rates log-spaced over [lr/√spread, lr·√spread] (lr alone for 1)."""
+    if members == 1:
+        return np.asarray([lr])
+    return lr * np.geomspace(1 / math.sqrt(spread), math.sqrt(spread), members)
+
+
+def run_gradient_batch(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfig,
+                       opt_cfg: OptimiserConfig, batch_fn: Callable[[int], Any],
+                       budget: Budget, *, lrs=None, lambda_taus=None,
+                       heldout: HeldOut | None = None, eval_every: int = 10, model=None,
+                       reference=None, progress=None, batch_size: int | None = None,
+                       select: str = "best", name: str = "gradient",
+                       step_cap: int | None = None):
+    """Adam on R members at once (one vmapped program), within a rollout and/or
+    time budget; the learning-rate schedule follows the budget fraction used.
+
+    Args:
+      theta0: starting parameters, shared by every member.
+      lrs: (R,) peak learning rates (default: ``opt_cfg.learning_rate`` alone).
+      lambda_taus: (R,) per-member λ_τ (default: ``cfg.lambda_tau`` for all).
+        With distinct λ_τ the members solve different problems:
+        :func:`run_gradient_batch` then returns one result per member.
+      budget: rollouts (R·B per step) and/or seconds; ``step_cap`` (default
+        ``opt_cfg.steps`` when the budget has no rollout limit and no seconds)
+        caps the steps.
+      Other arguments as for :func:`run_gradient`.
+
+    Returns:
+      A :class:`TunerResult` (the best feasible candidate of any member), or,
+      with ``lambda_taus`` given, a list of them (one per member).
+
+    Raises:
+      NonFiniteGradient: naming the step and the parameter.
+    """
+    lrs = np.asarray([opt_cfg.learning_rate] if lrs is None else lrs, float)
+    R = len(lrs)
+    per_member = lambda_taus is not None
+    lams = np.asarray([cfg.lambda_tau] * R if lambda_taus is None else lambda_taus, float)
+    if len(lams) != R:
+        raise ConfigError("lambda_taus", list(lams), f"must have {R} values, one per member")
+    theta0 = jax.tree_util.tree_map(jnp.asarray, theta0)
+    dtype = jax.tree_util.tree_leaves(theta0)[0].dtype
+    thetas = stack([theta0] * R)
+    states = jax.vmap(_batched_optimiser(opt_cfg.clip_norm).init)(thetas)
+    base_arr = as_arrays(base)
+    scen0 = batch_fn(0)
+    bsz = batch_size or int(jax.tree_util.tree_leaves(scen0)[0].shape[0])
+    static = dict(param=param, cfg=cfg, clip_norm=float(opt_cfg.clip_norm))
+    lams_a = jnp.asarray(lams, dtype)
+    step_fn, compile_s = aot_compile(batched_update_step, thetas, states, jnp.asarray(lrs, dtype),
+                                     lams_a, scen0, base_arr, model, reference, **static)
+    clock = Clock()  # the budget's clock starts after compilation
+    cap = step_cap if step_cap is not None else (
+        None if (budget.rollouts is not None or budget.seconds is not None) else opt_cfg.steps)
+    total = cap if cap is not None else (budget.rollouts // (R * bsz) if budget.rollouts
+                                         is not None else 1)
+    bests = [Incumbent(select) for _ in range(R if per_member else 1)]
+    history, curves = [], [[] for _ in bests]
+    rollouts, step, last = 0, 0, 0.0
+    while budget.allows(rollouts, R * bsz, clock(), last) and (cap is None or step < cap):
+        t_round = clock()
+        if budget.seconds is not None:
+            frac = t_round / budget.seconds
+        else:
+            frac = step / max(total - 1, 1)
+        lr_t = jnp.asarray(lrs * lr_factor(frac, step, opt_cfg), dtype)
+        scen = scen0 if step == 0 else batch_fn(step)
+        new_thetas, new_states, b, grads, gnorm = step_fn(thetas, states, lr_t, lams_a, scen,
+                                                          base_arr, model, reference)
+        objs = np.asarray(b.objective)
+        last = clock() - t_round
+        if budget.over_time(clock()):
+            break  # this step ended past the budget: not counted
+        rollouts += R * bsz
+        for r in range(R):
+            bad = first_non_finite(member(grads, r))
+            br = Breakdown(*(v[r] for v in b))
+            bests[r if per_member else 0].offer(member(thetas, r), br, cfg, step)
+            history.append({"step": step, "member": r, "lr": float(lr_t[r]),
+                            "lambda_tau": float(lams[r]), "rollouts": rollouts,
+                            **breakdown_to_dict(br), "grad_norm": float(gnorm[r]),
+                            "feasible": is_feasible(br, cfg), "seconds": clock(),
+                            "gains": gains_to_dict(decode(member(thetas, r), base, param))})
+            if bad is not None:
+                exc = NonFiniteGradient(step, *bad)
+                exc.history = history
+                raise exc
+        thetas, states = new_thetas, new_states
+        if progress is not None:
+            progress(step, float(np.min(objs)), float(np.max(np.asarray(gnorm))))
+        if heldout is not None and (step + 1) % eval_every == 0:
+            with clock.paused():
+                for i, best in enumerate(bests):
+                    if best.theta is not None:
+                        curves[i].append((rollouts, clock(), float(
+                            heldout(best.theta, (name, i, best.version)).cost)))
+        step += 1
+    if heldout is not None:
+        with clock.paused():
+            for i, best in enumerate(bests):
+                if best.theta is not None and (not curves[i] or curves[i][-1][0] != rollouts):
+                    curves[i].append((rollouts, clock(), float(
+                        heldout(best.theta, (name, i, best.version)).cost)))
+    results = []
+    for i, best in enumerate(bests):
+        if step == 0 or rollouts == 0:
+            results.append(not_run(name, budget, compile_s, clock.wall() + compile_s,
+                                   "not run: one step does not fit in the budget"))
+        else:
+            results.append(TunerResult(name, best.theta, best.train, rollouts,
+                                       clock.wall() + compile_s, curves[i], history,
+                                       compile_s, True, clock()))
+    return results if per_member else results[0]
+
+
+# --------------------------------------------------------------------------- Adam + vmapped step sizes
+
+
+@functools.partial(jax.jit, static_argnames=("param", "cfg", "clip_norm"))
+def search_step(theta, opt_state, scales, scenarios, base, model, reference, *,
+                param: Parametrisation, cfg: ObjectiveConfig, clip_norm: float):
+    """One step of Adam with the step size chosen among K in one vmapped program.
+
+    The gradient of the objective at ``theta`` gives Adam's direction d (clipped
+    gradient, bias-corrected moments); the K candidates θ − s_k·d,
+    s_k = ``scales[k]``, are evaluated forward on the same batch, vmapped.
+
+    Returns:
+      ``(candidates (K-stacked theta), opt_state', Breakdown at theta,
+      Breakdown (K,) of the candidates, grads, grad norm)``.
+    """
+    opt = _batched_optimiser(clip_norm)
+
+    def loss(th):
+        b = breakdown(decode(th, base, param), scenarios, cfg, model, reference)
+        return b.objective, b
+
+    (_, b), grads = jax.value_and_grad(loss, has_aux=True)(theta)
+    d, opt_state = opt.update(grads, opt_state, theta)
+    cands = jax.vmap(lambda s: jax.tree_util.tree_map(lambda t, u: t - s * u, theta, d))(scales)
+    bc = jax.vmap(lambda th: breakdown(decode(th, base, param), scenarios, cfg, model,
+                                       reference))(cands)
+    return cands, opt_state, b, bc, grads, _global_norm(grads)
+
+
+def run_gradient_search(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfig,
+                        opt_cfg: OptimiserConfig, batch_fn: Callable[[int], Any],
+                        budget: Budget, *, n_scales: int = 4, scale_range: float = 4.0,
+                        heldout: HeldOut | None = None, eval_every: int = 1, model=None,
+                        reference=None, progress=None, batch_size: int | None = None,
+                        select: str = "best", name: str = "gradient",
+                        step_cap: int | None = None) -> TunerResult:
+    """Adam whose step size is picked each step among ``n_scales`` candidates.
+
+    Step t evaluates the gradient at θ_t (B rollouts, reverse mode) and the K
+    candidates θ_t − s_k·d_t with s_k = lr_t·r^(k/(K−1) − 1/2) for k = 0 … K−1,
+    r = ``scale_range`` (K·B forward rollouts, one vmapped call inside the same
+    jitted program). θ_{t+1} is the candidate with the lowest training
+    objective (feasible ones first) and lr_{t+1} its step size, so the rate
+    adapts to the problem (a trust region on Adam's direction), starting from
+    ``opt_cfg.learning_rate``. Every candidate is offered to the incumbent.
+    Budget as for :func:`run_gradient_batch`, (K + 1)·B rollouts a step.
+
+    Raises:
+      NonFiniteGradient: naming the step and the parameter.
+    """
+    theta = jax.tree_util.tree_map(jnp.asarray, theta0)
+    dtype = jax.tree_util.tree_leaves(theta)[0].dtype
+    state = _batched_optimiser(opt_cfg.clip_norm).init(theta)
+    base_arr = as_arrays(base)
+    scen0 = batch_fn(0)
+    bsz = batch_size or int(jax.tree_util.tree_leaves(scen0)[0].shape[0])
+    K = int(n_scales)
+    ratios = (np.asarray([1.0]) if K == 1 else
+              scale_range ** (np.arange(K) / (K - 1) - 0.5))
+    static = dict(param=param, cfg=cfg, clip_norm=float(opt_cfg.clip_norm))
+    step_fn, compile_s = aot_compile(search_step, theta, state, jnp.asarray(ratios, dtype), scen0,
+                                     base_arr, model, reference, **static)
+    clock = Clock()
+    cap = step_cap if step_cap is not None else (
+        None if (budget.rollouts is not None or budget.seconds is not None) else opt_cfg.steps)
+    per_step = (K + 1) * bsz
+    best = Incumbent(select)
+    history, curve = [], []
+    rollouts, step, last, lr = 0, 0, 0.0, float(opt_cfg.learning_rate)
+    while budget.allows(rollouts, per_step, clock(), last) and (cap is None or step < cap):
+        t_round = clock()
+        scen = scen0 if step == 0 else batch_fn(step)
+        scales = lr * ratios
+        cands, new_state, b, bc, grads, gnorm = step_fn(theta, state, jnp.asarray(scales, dtype),
+                                                        scen, base_arr, model, reference)
+        vals = np.asarray(bc.objective, float)
+        last = clock() - t_round
+        if budget.over_time(clock()):
+            break
+        rollouts += per_step
+        bad = first_non_finite(grads)
+        best.offer(theta, b, cfg, step)
+        feas = np.asarray([is_feasible(Breakdown(*(v[k] for v in bc)), cfg) for k in range(K)])
+        order = np.argsort(np.where(np.isfinite(vals), vals, np.inf) + np.where(feas, 0, 1e300))
+        for k in order:
+            if best.offer(member(cands, int(k)), Breakdown(*(v[k] for v in bc)), cfg, step):
+                break
+        history.append({"step": step, "rollouts": rollouts, "lr": lr, **breakdown_to_dict(b),
+                        "grad_norm": float(gnorm), "feasible": is_feasible(b, cfg),
+                        "candidate_objectives": vals.tolist(), "seconds": clock(),
+                        "gains": gains_to_dict(decode(theta, base, param))})
+        if bad is not None:
+            exc = NonFiniteGradient(step, *bad)
+            exc.history = history
+            raise exc
+        k = int(order[0])
+        if np.isfinite(vals[k]):
+            theta, lr = member(cands, k), float(scales[k])
+        else:
+            lr = float(scales[0]) / scale_range  # every candidate failed: shrink, stay
+        state = new_state
+        if progress is not None:
+            progress(step, float(b.objective), float(gnorm))
+        step += 1
+        if heldout is not None and best.theta is not None and step % eval_every == 0:
+            with clock.paused():
+                curve.append((rollouts, clock(),
+                              float(heldout(best.theta, (name, best.version)).cost)))
+    if step == 0:
+        return not_run(name, budget, compile_s, clock.wall() + compile_s,
+                       "not run: one step does not fit in the budget")
+    if heldout is not None and best.theta is not None and (not curve or curve[-1][0] != rollouts):
+        with clock.paused():
+            curve.append((rollouts, clock(), float(heldout(best.theta, (name, best.version)).cost)))
+    return TunerResult(name, best.theta, best.train, rollouts, clock.wall() + compile_s, curve,
+                       history, compile_s, True, clock())
