@@ -44,30 +44,37 @@ DEFAULTS: dict = {
         "random_spread": 1.0,
         "random_round": 10,
         "mn_pairs": [],
+        "budget_seconds": 60.0,
+        "gradient": "search",
+        "search_scales": 4,
+        "search_range": 8.0,
+        "gradient_members": 1,
+        "member_lr_spread": 4.0,
+        "objective": "mean",
+        "cvar_level": 0.9,
+        "pareto": 0,
+        "pareto_lambda_range": [1e-7, 1e-4],
+        "validate_n": 512,
+        "validate_t_final": 5.0,
+        "validate_seed": 1000,
     },
     "objective": {
         "t_final": 3.0,
         "dt": 1e-3,
         "eps": 1e-4,
-        "lambda_tau": 1e-4,
-        "lambda_chattering": 1e-4,
-        "T_target": 2.0,
-        "tau_max": 200.0,
+        "lambda_tau": 0.0,
+        "lambda_chattering": 0.0,
+        "lambda_peak": 1e-4,
+        "T_target": 1.745,
+        "tau_max": 1000.0,
         "stability_margin": 0.9,
         "penalty_weight": 1.0,
         "penalty_sharpness": 100.0,
         "peak_temperature": 0.25,
-        "checkpoint_chunk": "auto",
+        "checkpoint_chunk": 0,
         "controller": "bfttc_ftdo",
     },
-    "scenarios": {
-        "families": ["sinusoid", "model_error", "initial_state"],
-        "model_error_percent": 20.0,
-        "q0_low": [0.0, 0.0],
-        "q0_high": [0.4, 0.4],
-        "dq0_low": [-0.1, -0.1],
-        "dq0_high": [0.1, 0.1],
-    },
+    "scenarios": {},  # ScenarioConfig's defaults, the same as ftdo montecarlo's
 }
 
 BASELINES = ("cma", "random")
@@ -160,6 +167,14 @@ def register(sub, common) -> None:
                    help="training rollouts per tuner (default steps x train_size)")
     p.add_argument("--baseline", metavar="LIST", help="comma list of baselines: cma,random "
                    "(default both; 'none' for none)")
+    p.add_argument("--budget-seconds", type=float, metavar="S",
+                   help="tuning seconds per tuner, compilation excluded (default: [tune] "
+                        "budget_seconds = 60 unless --steps or --budget is given)")
+    p.add_argument("--pareto", type=int, metavar="K",
+                   help="tune K weightings of tracking against torque (lambda_tau log-spaced) "
+                        "in one vmapped program; writes pareto.json and pareto.png")
+    p.add_argument("--validate-n", type=int, metavar="N",
+                   help="scenarios of the held-out study in result.md (default 512; 0: none)")
     p.add_argument("--seed", type=int, help="seed of the scenarios and the baselines")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
@@ -177,14 +192,7 @@ def _settings(args) -> dict:
     budget = args.budget if args.budget is not None else t.get("budget")
     if budget is not None:
         budget = _int(budget, "budget", lo=b)
-    if args.steps is not None:
-        steps = _int(args.steps, "steps")
-    elif budget is not None:
-        steps = budget // b  # the gradient tuner spends the budget too
-    else:
-        steps = _int(t["steps"], "tune.steps")
-    if budget is None:
-        budget = steps * b
+    steps = _int(args.steps, "steps") if args.steps is not None else _int(t["steps"], "tune.steps")
     t.update(steps=steps, budget=budget, baselines=parse_baselines(t["baselines"]))
     check_settings(cfg)
     return cfg
@@ -247,17 +255,64 @@ def _tqdm(enabled, **kw):
     return tqdm(disable=not enabled, file=sys.stderr, dynamic_ncols=True, **kw)
 
 
+def _budget(args, t) -> tuple:
+    """``(gradient budget, gradient step cap or None, baselines' budget or None)``.
+
+    ``--budget-seconds`` (or ``[tune] budget_seconds``, unless ``--steps`` or
+    ``--budget`` is given) limits every tuner's tuning seconds; ``--budget``
+    every tuner's rollouts; ``--steps`` the gradient steps. With only a step
+    count the baselines get the rollouts the gradient tuner used (None here).
+    """
+    from ftdo_jax.tune.optimise import Budget
+
+    secs = args.budget_seconds
+    if secs is None and args.steps is None and args.budget is None:
+        secs = t.get("budget_seconds") or None
+    if secs is not None:
+        secs = _num(secs, "budget_seconds")
+    rollouts = t["budget"]
+    if rollouts is None and secs is None:
+        return Budget(), t["steps"], None
+    cap = args.steps if args.steps is not None else None
+    return Budget(rollouts, secs), cap, Budget(rollouts, secs)
+
+
+def scenarios_toml(scen_cfg) -> str:
+    """``[scenarios]`` of ``scen_cfg`` as TOML (every key, so the file is the whole
+    distribution: ``ftdo montecarlo --config scenarios.toml`` draws from it)."""
+    def fmt(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(fmt(x) for x in v) + "]"
+        return repr(float(v)) if isinstance(v, float) else str(v)
+
+    lines = ["# The scenario distribution `ftdo tune` trained and scored on.",
+             "# Validate tuned gains on it: ftdo montecarlo --config scenarios.toml --gains ...",
+             "[scenarios]"]
+    for k, v in scen_cfg.to_dict().items():
+        if v is not None:
+            lines.append(f"{k} = {fmt(v)}")
+    return "\n".join(lines) + "\n"
+
+
 def run(args) -> int:
     import jax
     import numpy as np
     from ftdo_jax.tune.baselines import run_cma, run_random
     from ftdo_jax.tune.objective import ObjectiveConfig, is_feasible
     from ftdo_jax.tune.optimise import (
+        Budget,
         HeldOut,
         NonFiniteGradient,
         OptimiserConfig,
         breakdown_to_dict,
-        run_gradient,
+        evaluate_theta,
+        lr_spread,
+        run_gradient_batch,
+        run_gradient_search,
     )
     from ftdo_jax.tune.params import decode, encode, make_parametrisation
 
@@ -268,7 +323,11 @@ def run(args) -> int:
 
     cfg = _settings(args)
     t = cfg["tune"]
-    obj_cfg = ObjectiveConfig.from_dict(cfg["objective"])
+    risk = t["objective"]
+    if risk not in ("mean", "cvar"):
+        raise ConfigError("tune.objective", risk, "allowed: mean, cvar")
+    obj_cfg = ObjectiveConfig.from_dict({**cfg["objective"], "risk": risk,
+                                         "cvar_level": t["cvar_level"]})
     scen_cfg = ScenarioConfig.from_dict(cfg["scenarios"])
     opt_cfg = OptimiserConfig(
         steps=t["steps"], learning_rate=_num(t["learning_rate"], "tune.learning_rate"),
@@ -280,9 +339,21 @@ def run(args) -> int:
     base = validate_gains(base.for_joints(nominal.n_joints), nominal.n_joints)
     theta0 = encode(base, param)
     B, H = _int(t["train_size"], "tune.train_size"), _int(t["heldout_size"], "tune.heldout_size")
-    budget, seed = t["budget"], _int(t["seed"], "tune.seed", lo=0)
+    seed = _int(t["seed"], "tune.seed", lo=0)
+    budget, cap, base_budget = _budget(args, t)
     fresh = bool(t["fresh_batches"])
     eval_every = _int(t["eval_every_rollouts"], "tune.eval_every_rollouts")
+    kind = t["gradient"]
+    if kind not in ("search", "adam"):
+        raise ConfigError("tune.gradient", kind, "allowed: search, adam")
+    K = _int(t["search_scales"], "tune.search_scales")
+    R = _int(t["gradient_members"], "tune.gradient_members")
+    pareto = args.pareto if args.pareto is not None else t["pareto"]
+    pareto = _int(pareto, "pareto", lo=0)
+    n_val = args.validate_n if args.validate_n is not None else t["validate_n"]
+    n_val = _int(n_val, "validate_n", lo=0)
+    val_seed = _int(t["validate_seed"], "tune.validate_seed", lo=0)
+    val_t = _num(t["validate_t_final"], "tune.validate_t_final")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     dtype = np.float64 if args.dtype == "float64" else np.float32
@@ -291,6 +362,7 @@ def run(args) -> int:
     train_key, held_key = jax.random.fold_in(key, 0), jax.random.fold_in(key, 1)
     fixed_train = draw_scenarios(train_key, B, scen_cfg, nominal, dtype=dtype)
     heldout_set = draw_scenarios(held_key, H, scen_cfg, nominal, dtype=dtype)
+    (out / "scenarios.toml").write_text(scenarios_toml(scen_cfg))
 
     def batch_fn(i):
         if not fresh or i == 0:
@@ -302,42 +374,62 @@ def run(args) -> int:
     show = not args.no_progress
     t_total = time.perf_counter()
 
-    def describe(name, theta, rollouts, wall, train_b, gains_base=base, scorer=heldout):
-        if theta is None:
-            return {"tuner": name, "feasible": False, "rollouts": rollouts, "wall_s": wall,
+    if pareto:
+        from ftdo_jax.tune.pareto import run_pareto_command
+
+        return run_pareto_command(
+            pareto, theta0, base, param, obj_cfg, opt_cfg, batch_fn, budget, cap, heldout,
+            out, t=t, nominal=nominal, scen_cfg=scen_cfg, show=show, t_total=t_total)
+
+    def describe(name, res, gains_base=base, scorer=heldout):
+        if res is not None and not res.ran:
+            return {"tuner": name, "ran": False, "rollouts": 0, "wall_s": res.wall_s,
+                    "compile_s": res.compile_s, "note": res.history[0]["note"]}
+        if res is None or res.theta is None:
+            return {"tuner": name, "ran": True, "feasible": False,
+                    "rollouts": 0 if res is None else res.rollouts,
+                    "wall_s": 0.0 if res is None else res.wall_s,
                     "note": "no feasible candidate found"}
-        gains = decode(theta, gains_base, param)
-        held_b = scorer(theta, (name, "final"))
+        gains = decode(res.theta, gains_base, param)
+        held_b = scorer(res.theta, (name, "final"))
         return {
-            "tuner": name, "rollouts": rollouts, "wall_s": wall,
-            "train": breakdown_to_dict(train_b), "heldout": breakdown_to_dict(held_b),
-            "feasible_train": is_feasible(train_b, obj_cfg),
+            "tuner": name, "ran": True, "rollouts": res.rollouts, "seconds": res.seconds,
+            "compile_s": res.compile_s, "wall_s": res.wall_s,
+            "train": breakdown_to_dict(res.train), "heldout": breakdown_to_dict(held_b),
+            "feasible_train": is_feasible(res.train, obj_cfg),
             "feasible_heldout": is_feasible(held_b, obj_cfg),
             "max_stable_dt": max_stable_dt(gains, obj_cfg.eps),
             "gains": gains_to_dict(gains),
         }
 
-    # the paper's (starting) gains
-    from ftdo_jax.tune.optimise import evaluate_theta
-
     with compiling("the objective, on the starting gains"):
         paper_train = evaluate_theta(theta0, fixed_train, heldout._args[0], nominal, None,
                                      param=param, cfg=obj_cfg)
-        results = {"paper": describe("paper", theta0, 0, 0.0, paper_train)}
-    curves = {}
-    histories = {}
+    from ftdo_jax.tune.optimise import TunerResult
 
-    # gradient tuner, once per (m, n) pair (the steps split between the pairs)
+    paper_res = TunerResult("paper", theta0, paper_train, 0, 0.0, [], [])
+    results = {"paper": describe("paper", paper_res)}
+    paper_cost = results["paper"]["heldout"]["cost"]
+    curves, histories = {}, {}
+
+    def curve_dicts(res, offset=(0, 0.0)):
+        return [{"rollouts": offset[0] + r, "seconds": offset[1] + s, "heldout_cost": c}
+                for r, s, c in res.curve]
+
+    # gradient tuner, once per (m, n) pair (the budget split between the pairs)
     pairs = mn_pairs(t["mn_pairs"], base)
     bases = [validate_gains(dataclasses.replace(base, m=m, n=n), nominal.n_joints)
              for m, n in pairs]
-    pair_cfg = dataclasses.replace(opt_cfg, steps=max(1, opt_cfg.steps // len(pairs)))
-    curve, hist, runs, offset, wall = [(0, results["paper"]["heldout"]["cost"])], [], [], 0, 0.0
+    split = Budget(None if budget.rollouts is None else budget.rollouts // len(pairs),
+                   None if budget.seconds is None else budget.seconds / len(pairs))
+    pair_steps = None if cap is None else max(1, cap // len(pairs))
+    curve = [{"rollouts": 0, "seconds": 0.0, "heldout_cost": paper_cost}]
+    hist, runs, offset, secs, wall, comp = [], [], 0, 0.0, 0.0, 0.0
     for (m, n), base_mn in zip(pairs, bases, strict=True):
         held_mn = heldout if (m, n) == (base.m, base.n) else HeldOut(
             heldout_set, base_mn, param, obj_cfg, model=nominal)
         label = "gradient" if len(pairs) == 1 else f"gradient m/n={m}/{n}"
-        bar = _tqdm(show, total=pair_cfg.steps, desc=label)
+        bar = _tqdm(show, total=pair_steps, desc=label)
         note = CompileNotice("the tuner's update step").start()
 
         def grad_progress(step, value, gnorm, bar=bar, note=note):
@@ -345,10 +437,20 @@ def run(args) -> int:
             bar.set_postfix(cost=f"{value:.5g}", grad=f"{gnorm:.3g}")
             bar.update(1)
 
+        kw = dict(heldout=held_mn, progress=grad_progress, batch_size=B, step_cap=pair_steps,
+                  **common)
         try:
-            res = run_gradient(theta0, base_mn, param, obj_cfg, pair_cfg, batch_fn,
-                               heldout=held_mn, eval_every=max(1, eval_every // B),
-                               progress=grad_progress, batch_size=B, **common)
+            if kind == "search":
+                res = run_gradient_search(
+                    theta0, base_mn, param, obj_cfg, opt_cfg, batch_fn, split, n_scales=K,
+                    scale_range=_num(t["search_range"], "tune.search_range"),
+                    eval_every=max(1, eval_every // ((K + 1) * B)), **kw)
+            else:
+                res = run_gradient_batch(
+                    theta0, base_mn, param, obj_cfg, opt_cfg, batch_fn, split,
+                    lrs=lr_spread(opt_cfg.learning_rate, R, _num(t["member_lr_spread"],
+                                                                 "tune.member_lr_spread")),
+                    eval_every=max(1, eval_every // (R * B)), **kw)
         except NonFiniteGradient as exc:
             bar.close()
             _write_json(out / "history.json", {"gradient": hist + exc.history})
@@ -357,22 +459,31 @@ def run(args) -> int:
         bar.close()
         note.stop()
         hist += [{**h, "m": m, "n": n} for h in res.history]
-        curve += [(offset + r, c) for r, c in res.curve]
+        curve += curve_dicts(res, (offset, secs))
         offset += res.rollouts
+        secs += res.seconds
         wall += res.wall_s
+        comp += res.compile_s
         runs.append((res, base_mn, held_mn))
-    feasible = [r for r in runs if r[0].theta is not None]
+    ran = [r for r in runs if r[0].ran]
+    feasible = [r for r in ran if r[0].theta is not None]
     histories["gradient"] = hist
-    curves["gradient"] = curve
     if feasible:
         res, base_mn, held_mn = min(feasible, key=lambda r: float(r[0].train.objective))
-        results["gradient"] = describe("gradient", res.theta, offset, wall, res.train,
-                                       base_mn, held_mn)
+        results["gradient"] = describe("gradient", res._replace(
+            rollouts=offset, seconds=secs, wall_s=wall, compile_s=comp), base_mn, held_mn)
+    elif ran:
+        results["gradient"] = describe("gradient", None)
     else:
-        results["gradient"] = describe("gradient", None, offset, wall, None)
+        results["gradient"] = describe("gradient", runs[0][0])
+    if ran:
+        curves["gradient"] = curve
+    grad_rollouts = offset
 
+    if base_budget is None:
+        base_budget = Budget(max(grad_rollouts, 1), None)  # the gradient tuner's rollouts
     for name in t["baselines"]:
-        bar = _tqdm(show, total=budget, desc=name)
+        bar = _tqdm(show, total=base_budget.rollouts, desc=name)
         note = CompileNotice(f"the {name} candidates' rollout").start()
 
         def base_progress(i, value, rollouts, bar=bar, note=note):
@@ -382,18 +493,20 @@ def run(args) -> int:
 
         kw = dict(heldout=heldout, progress=base_progress, seed=seed, **common)
         if name == "cma":
-            r = run_cma(theta0, base, param, obj_cfg, batch_fn, budget, B,
+            r = run_cma(theta0, base, param, obj_cfg, batch_fn, base_budget, B,
                         sigma0=_num(t["cma_sigma0"], "tune.cma_sigma0"),
                         popsize=_int(t["cma_popsize"], "tune.cma_popsize", lo=2), **kw)
         else:
-            r = run_random(theta0, base, param, obj_cfg, batch_fn, budget, B,
+            r = run_random(theta0, base, param, obj_cfg, batch_fn, base_budget, B,
                            spread=_num(t["random_spread"], "tune.random_spread"),
                            round_size=_int(t["random_round"], "tune.random_round"), **kw)
         bar.close()
         note.stop()
         histories[name] = r.history
-        curves[name] = [(0, results["paper"]["heldout"]["cost"])] + r.curve
-        results[name] = describe(name, r.theta, r.rollouts, r.wall_s, r.train)
+        results[name] = describe(name, r)
+        if r.ran:
+            curves[name] = [{"rollouts": 0, "seconds": 0.0, "heldout_cost": paper_cost}
+                            ] + curve_dicts(r)
 
     for name, r in results.items():
         if name != "paper" and "gains" in r:
@@ -401,17 +514,53 @@ def run(args) -> int:
     if "gains" in results["gradient"]:
         _write_json(out / "gains.json", {"tuner": "gradient", "gains": results["gradient"]["gains"]})
     settings = {"tune": {k: (list(v) if isinstance(v, tuple) else v) for k, v in t.items()},
-                "objective": dict(cfg["objective"]), "scenarios": scen_cfg.to_dict(),
+                "budget": {"rollouts": budget.rollouts, "seconds": budget.seconds,
+                           "gradient_steps": cap},
+                "objective": dataclasses.asdict(obj_cfg), "scenarios": scen_cfg.to_dict(),
                 "dtype": args.dtype, "devices": [str(d) for d in jax.devices()]}
+    plot_curves(curves, out / "tuning.png", results)
+    md = [markdown_table(results)]
+
+    validation = None
+    if n_val and "gains" in results["gradient"]:
+        from ftdo_jax.tune.validate import criteria, result_table, validate
+
+        tuned = gains_from_dict(results["gradient"]["gains"], base)
+        print(f"validating on {n_val} scenarios x {val_t:g} s, seed {val_seed} ...",
+              file=sys.stderr)
+        with compiling("the validation study"):
+            summ = validate({"paper": base, "tuned (gradient)": tuned}, scen_cfg, nominal,
+                            n=n_val, seed=val_seed, t_final=val_t, dt=obj_cfg.dt,
+                            eps=obj_cfg.eps, tol=obj_cfg.tol, dtype=dtype)
+        paper_t5 = float(results["paper"]["heldout"]["T5"])
+        crit = criteria(summ["paper"], summ["tuned (gradient)"], t5_max=paper_t5)
+        validation = {"n": n_val, "seed": val_seed, "t_final": val_t, "summaries": summ,
+                      "criteria": crit}
+        md = [result_table(summ, crit, n=n_val, seed=val_seed, t_final=val_t), "",
+              "Tuning (held-out set of the tuner, "
+              f"{H} scenarios x {obj_cfg.t_final:g} s):", ""] + md
     _write_json(out / "history.json", histories)
     _write_json(out / "result.json", {"settings": settings, "results": results,
-                                      "curves": curves,
+                                      "curves": curves, "validation": validation,
                                       "wall_total_s": time.perf_counter() - t_total})
-    plot_curves(curves, out / "tuning.png", results)
-    (out / "result.md").write_text(markdown_table(results) + "\n")
+    (out / "result.md").write_text("\n".join(md) + "\n")
     _print_table(results)
-    print(f"wrote {out}/gains.json, result.json, result.md, history.json, tuning.png "
-          f"({time.perf_counter() - t_total:.0f} s)")
+    if validation is not None:
+        c = validation["criteria"]
+        print(f"held-out study ({n_val} x {val_t:g} s, seed {val_seed}): ISE median "
+              f"{100 * c['ise_median_change']:+.1f} %, peak |tau| q95 "
+              f"{100 * c['peak_q95_change']:+.1f} % against the paper's gains: "
+              + ("passed" if c["passed"] else "not passed: " + ", ".join(
+                  k for k, v in c["checks"].items() if not v)))
+    print(f"wrote {out}/gains.json, result.json, result.md, history.json, tuning.png, "
+          f"scenarios.toml ({time.perf_counter() - t_total:.0f} s)")
+    fresh_seed = val_seed + 1
+    if "gains" in results["gradient"]:
+        print("validate on a fresh seed:\n"
+              f"  ftdo montecarlo --config {out}/scenarios.toml --n 512 --t-final 5 "
+              f"--seed {fresh_seed} --gains {out}/gains.json --out {out}/mc_tuned\n"
+              f"  ftdo montecarlo --config {out}/scenarios.toml --n 512 --t-final 5 "
+              f"--seed {fresh_seed} --out {out}/mc_paper")
     return 0
 
 
@@ -421,54 +570,60 @@ def _write_json(path, obj) -> None:
 
 def _print_table(results: dict) -> None:
     print(f"{'tuner':<10}{'train cost':>12}{'held-out':>12}{'peak tau':>10}{'T5':>8}"
-          f"{'rollouts':>10}{'wall s':>9}")
+          f"{'rollouts':>10}{'tuning s':>10}{'compile s':>10}")
     for name, r in results.items():
         if "heldout" not in r:
             print(f"{name:<10} {r.get('note', '')}")
             continue
         print(f"{name:<10}{r['train']['cost']:>12.5g}{r['heldout']['cost']:>12.5g}"
               f"{r['heldout']['peak']:>10.4g}{r['heldout']['T5']:>8.4g}"
-              f"{r['rollouts']:>10d}{r['wall_s']:>9.1f}")
+              f"{r['rollouts']:>10d}{r.get('seconds', 0.0):>10.1f}{r.get('compile_s', 0.0):>10.1f}")
 
 
 def markdown_table(results: dict) -> str:
     """The comparison as a Markdown table (what docs/tuning.md shows)."""
-    lines = ["| gains | training cost | held-out cost | held-out peak |τ| [N m] | T5 bound [s] "
-             "| RK4 ρ·dt/2.785 | rollouts | wall [s] |",
-             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    lines = ["| gains | training cost | held-out cost | held-out peak \\|τ\\| [N m] | T5 bound [s] "
+             "| RK4 ρ·dt/2.785 | rollouts | tuning [s] | compile [s] |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for name, r in results.items():
         if "heldout" not in r:
-            lines.append(f"| {name} | {r.get('note', '')} | | | | | {r['rollouts']} | "
-                         f"{r['wall_s']:.0f} |")
+            lines.append(f"| {name} | {r.get('note', '')} | | | | | {r['rollouts']} | | |")
             continue
         h = r["heldout"]
         lines.append(f"| {name} | {r['train']['cost']:.5f} | {h['cost']:.5f} | {h['peak']:.1f} | "
-                     f"{h['T5']:.3f} | {h['rate_dt']:.3f} | {r['rollouts']} | {r['wall_s']:.0f} |")
+                     f"{h['T5']:.3f} | {h['rate_dt']:.3f} | {r['rollouts']} | "
+                     f"{r.get('seconds', 0.0):.0f} | {r.get('compile_s', 0.0):.0f} |")
     return "\n".join(lines)
 
 
 def plot_curves(curves: dict, path, results: dict | None = None) -> str:
-    """Held-out cost of each tuner's incumbent against training rollouts used."""
+    """Held-out cost of each tuner's incumbent against training rollouts and against
+    tuning seconds (compilation excluded). Tuners that did not run have no curve."""
     from ftdo_jax.plotting import _plt
 
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(7, 4.2))
-    for name, pts in curves.items():
-        if not pts:
-            continue
-        x, y = zip(*pts, strict=True)
-        ax.step(x, y, where="post", marker="o", ms=3, label=name)
-    if results and "heldout" in results.get("paper", {}):
-        ax.axhline(results["paper"]["heldout"]["cost"], color="k", ls="--", lw=1,
-                   label="paper's gains")
-    ax.set_xlabel("training rollouts used")
-    ax.set_ylabel("held-out cost (mean per scenario)")
-    ax.set_title("gain tuning at equal rollout budget")
-    ax.grid(alpha=0.3)
-    ax.legend()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
+    for ax, xkey, xlabel in ((axes[0], "rollouts", "training rollouts used"),
+                             (axes[1], "seconds", "tuning seconds (compilation excluded)")):
+        for name, pts in curves.items():
+            if not pts:
+                continue
+            ax.step([p[xkey] for p in pts], [p["heldout_cost"] for p in pts], where="post",
+                    marker="o", ms=3, label=name)
+        if results and "heldout" in results.get("paper", {}):
+            ax.axhline(results["paper"]["heldout"]["cost"], color="k", ls="--", lw=1,
+                       label="paper's gains")
+        ax.set_xlabel(xlabel)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("held-out cost (per scenario)")
+    axes[0].legend()
+    fig.suptitle("gain tuning: held-out cost of each tuner's incumbent")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+    skipped = [r["tuner"] for r in (results or {}).values() if r.get("ran") is False]
+    for name in skipped:
+        print(f"{name}: {results[name]['note']}; left out of {Path(path).name}")
     return str(path)
 
 
