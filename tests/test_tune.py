@@ -291,3 +291,83 @@ def test_cli_bad_input_is_one_line_exit_2(tmp_path, capsys):
         assert main(["tune", "--out", str(tmp_path / "o"), *extra]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and err.startswith(f"ftdo: error: {field} = ")
+
+
+# --------------------------------------------------------------------------- budgets
+
+
+def test_budget_rounds_and_not_run():
+    """A round starts only if it fits; a tuner with no room for one round is not run."""
+    from ftdo_jax.tune.baselines import run_cma, run_random
+    from ftdo_jax.tune.optimise import Budget
+
+    b = Budget(rollouts=10, seconds=5.0)
+    assert b.allows(0, 8, 0.0, 0.0) and not b.allows(8, 8, 0.0, 0.0)
+    assert not b.allows(0, 8, 4.0, 1.5) and b.allows(0, 8, 3.0, 1.5)
+    assert b.over_time(5.1) and not Budget().over_time(1e9)
+    theta0 = encode(BASE, PARAM)
+    never = lambda i: pytest.fail("a tuner without budget must not draw a batch")  # noqa: E731
+    c = run_cma(theta0, BASE, PARAM, CFG, never, budget=3 * B, batch_size=B, popsize=4)
+    r = run_random(theta0, BASE, PARAM, CFG, never, budget=B - 1, batch_size=B)
+    for res in (c, r):
+        assert not res.ran and res.theta is None and res.rollouts == 0 and res.curve == []
+        assert res.history[0]["note"].startswith("not run")
+
+
+def test_lr_schedule_follows_the_budget_fraction():
+    from ftdo_jax.tune.optimise import lr_factor
+
+    opt = OptimiserConfig(warmup_steps=0, final_lr_fraction=0.1)
+    assert lr_factor(0.0, 0, opt) == pytest.approx(1.0)
+    assert lr_factor(1.0, 50, opt) == pytest.approx(0.1)
+    assert lr_factor(0.5, 10, opt) == pytest.approx(0.55)
+    warm = dataclasses.replace(opt, warmup_steps=4)
+    assert lr_factor(0.0, 0, warm) == pytest.approx(0.1)
+    assert lr_factor(0.0, 4, warm) == pytest.approx(1.0)
+
+
+# --------------------------------------------------------------------------- Pareto
+
+
+def test_non_dominated():
+    from ftdo_jax.tune.pareto import non_dominated
+
+    pts = [{"ise": a, "peak_torque": b} for a, b in
+           [(1.0, 5.0), (2.0, 4.0), (2.0, 6.0), (3.0, 3.0), (1.0, 5.0), (4.0, 3.0), (0.5, 9.0)]]
+    assert non_dominated(pts) == [0, 1, 3, 6]
+
+
+TINY = """
+[tune]
+train_size = 2
+heldout_size = 3
+validate_n = 0
+pareto_lambda_range = [1e-6, 1e-2]
+[objective]
+t_final = 0.05
+"""
+
+
+def test_cli_pareto_front_is_mutually_non_dominated(tmp_path):
+    """`ftdo tune --pareto 3`: pareto.json holds mutually non-dominated points, each with
+    its gains file; pareto.png is written."""
+    import json
+
+    from ftdo_jax.cli import main
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY)
+    out = tmp_path / "p"
+    assert main(["tune", "--config", str(cfg), "--pareto", "3", "--steps", "3", "--no-progress",
+                 "--out", str(out)]) == 0
+    pts = json.loads((out / "pareto.json").read_text())
+    assert pts and (out / "pareto.png").is_file()
+    lams = [p["lambda_tau"] for p in pts]
+    assert lams == sorted(lams)
+    for p in pts:
+        assert set(p) >= {"lambda_tau", "gains", "ise", "peak_torque", "T5", "gains_file"}
+        assert (out / p["gains_file"]).is_file()
+        for q in pts:
+            dominates = (q["ise"] <= p["ise"] and q["peak_torque"] <= p["peak_torque"]
+                         and (q["ise"] < p["ise"] or q["peak_torque"] < p["peak_torque"]))
+            assert not dominates

@@ -1,0 +1,352 @@
+"""Worst-case search over the scenario distribution (``ftdo worst-case``).
+
+The paper proves a settling-time bound T5 for every bounded disturbance; a
+Monte Carlo study samples the distribution and may miss its worst corner.
+This module searches for it: gradient ascent of a metric of the closed loop
+over the scenario's parameters,
+
+    z = (q0, q̇0, force amplitude a, frequency w, phase φ, model-error factors),
+
+each inside the box the :class:`~ftdo_jax.scenarios.ScenarioConfig` draws it
+from, from S starts at once (one jitted program vmapped over the starts,
+rollouts through :func:`ftdo_jax.tune.objective.rollout_terms`). A start is a
+point u ∈ [0, 1]^d of the unit box, z = lo + (hi − lo)·u; each step is a
+projected signed-gradient ascent step u ← clip(u + η_t·sign(∇_u m), 0, 1)
+(η_t decays linearly from ``step0`` to ``step0``/10), and each start keeps the
+worst scenario it visited by the exact metric.
+
+Metrics (the ascent follows a smooth surrogate where the metric is not smooth):
+
+- ``convergence_time``: the last time max_j |e1_j| > tol (exact), ascended
+  through the smooth soft-max of the times outside the tolerance
+  (``RolloutTerms.soft_conv``);
+- ``ise``: ∫‖e1‖² dt (smooth);
+- ``peak_torque``: max |τ| (exact), ascended through T·logsumexp(|τ|/T).
+
+The worst found is reported against the worst of a Monte Carlo sample with as
+many rollouts as the search used (drawn from another key), and, for the
+convergence time, against T5.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ftdo_jax.errors import ConfigError
+
+METRICS = ("convergence_time", "ise", "peak_torque")
+#: (exact field, ascended field) of RolloutTerms per metric.
+_FIELDS = {"convergence_time": ("t_conv", "soft_conv"), "ise": ("ise", "ise"),
+           "peak_torque": ("peak", "soft_peak")}
+#: Model-error factors of TwoLinkArm: (m1, m2, I1, I2, r1, r2).
+_ARM_FIELDS = ("m1", "m2", "I1", "I2", "r1", "r2")
+
+
+class Boxes(NamedTuple):
+    """The searched parameters' boxes: dicts name -> (lo, hi) arrays of its shape."""
+
+    lo: dict
+    hi: dict
+
+
+def scenario_boxes(cfg, n_joints: int = 2, dtype=jnp.float64) -> Boxes:
+    """The boxes of the scenario parameters ``cfg`` varies (families on)."""
+    lo, hi = {}, {}
+
+    def put(name, a, b):
+        lo[name], hi[name] = jnp.asarray(a, dtype), jnp.asarray(b, dtype)
+
+    if cfg.has("initial_state"):
+        put("q0", _joints(cfg.q0_low, n_joints), _joints(cfg.q0_high, n_joints))
+        put("dq0", _joints(cfg.dq0_low, n_joints), _joints(cfg.dq0_high, n_joints))
+    if cfg.has("sinusoid"):
+        put("sin_amplitude", [cfg.sin_amplitude[0]] * 2, [cfg.sin_amplitude[1]] * 2)
+        put("sin_frequency", [cfg.sin_frequency[0]] * 2, [cfg.sin_frequency[1]] * 2)
+        put("sin_phase", [0.0, 0.0], [2 * math.pi] * 2)
+    if cfg.has("model_error") and not cfg.has("payload"):
+        p = cfg.model_error_percent / 100.0
+        put("factors", [1 - p] * 6, [1 + p] * 6)
+    return Boxes(lo, hi)
+
+
+def _joints(v, n):
+    return list(v) * n if len(v) == 1 else list(v)
+
+
+def to_unit(z: dict, boxes: Boxes) -> dict:
+    """u = (z − lo)/(hi − lo) (0 where the box is a point)."""
+    return {k: jnp.where(boxes.hi[k] > boxes.lo[k],
+                         (z[k] - boxes.lo[k]) / jnp.maximum(boxes.hi[k] - boxes.lo[k], 1e-300),
+                         0.0) for k in boxes.lo}
+
+
+def from_unit(u: dict, boxes: Boxes) -> dict:
+    return {k: boxes.lo[k] + (boxes.hi[k] - boxes.lo[k]) * u[k] for k in boxes.lo}
+
+
+def scenario_params(scenarios, nominal) -> dict:
+    """The searched parameters of a drawn batch (leading axis S), as a dict."""
+    d = {"q0": scenarios.q0, "dq0": scenarios.dq0,
+         "sin_amplitude": scenarios.disturbance.sin_amplitude,
+         "sin_frequency": scenarios.disturbance.sin_frequency,
+         "sin_phase": scenarios.disturbance.sin_phase}
+    d["factors"] = jnp.stack([getattr(scenarios.plant, f) / getattr(nominal, f)
+                              for f in _ARM_FIELDS], axis=-1)
+    return d
+
+
+def apply_params(scenario, z: dict, nominal):
+    """``scenario`` (unbatched) with the searched parameters set from ``z``."""
+    from ftdo_jax.scenarios import perturb_arm
+
+    kw = {}
+    if "q0" in z:
+        kw.update(q0=z["q0"], dq0=z["dq0"])
+    if "sin_amplitude" in z:
+        kw["disturbance"] = scenario.disturbance.replace(
+            sin_amplitude=z["sin_amplitude"], sin_frequency=z["sin_frequency"],
+            sin_phase=z["sin_phase"])
+    if "factors" in z:
+        kw["plant"] = perturb_arm(nominal, z["factors"], jnp.zeros((), z["factors"].dtype))
+    return scenario.replace(**kw)
+
+
+@functools.partial(jax.jit, static_argnames=("metric", "cfg"))
+def ascent_step(u, scenarios, eta, gains, nominal, boxes, *, metric: str, cfg):
+    """One projected signed-gradient ascent step for every start (vmapped).
+
+    Returns:
+      ``(u', exact metric at u (S,), surrogate at u (S,), gradient norms (S,))``.
+    """
+    from ftdo_jax.tune.objective import rollout_terms
+
+    exact_f, smooth_f = _FIELDS[metric]
+
+    def one(ui, scen):
+        def f(uu):
+            s = apply_params(scen, from_unit(uu, boxes), nominal)
+            terms = rollout_terms(gains, s, cfg, nominal)
+            return getattr(terms, smooth_f), getattr(terms, exact_f)
+
+        (val, exact), g = jax.value_and_grad(f, has_aux=True)(ui)
+        un = {k: jnp.clip(ui[k] + eta * jnp.sign(g[k]), 0.0, 1.0) for k in ui}
+        gn = jnp.sqrt(sum(jnp.sum(x ** 2) for x in jax.tree_util.tree_leaves(g)))
+        return un, exact, val, gn
+
+    return jax.vmap(one)(u, scenarios)
+
+
+@functools.partial(jax.jit, static_argnames=("metric", "cfg"))
+def evaluate_metric(scenarios, gains, nominal, *, metric: str, cfg):
+    """The exact metric of each scenario of a batch (forward only)."""
+    from ftdo_jax.tune.objective import rollout_terms
+
+    return jax.vmap(lambda s: getattr(rollout_terms(gains, s, cfg, nominal),
+                                      _FIELDS[metric][0]))(scenarios)
+
+
+def search(gains, scen_cfg, *, metric: str = "convergence_time", starts: int = 16,
+           steps: int = 20, step0: float = 0.1, t_final: float = 3.0, dt: float = 1e-3,
+           eps: float = 1e-4, tol: float = 1e-3, seed: int = 0, nominal=None,
+           controller: str = "bfttc_ftdo", dtype=jnp.float64, progress=None) -> dict:
+    """Worst-case search and the equal-size Monte Carlo comparison.
+
+    Args:
+      gains: the controller's gains.
+      scen_cfg: the distribution (its boxes bound the search).
+      metric: one of ``METRICS``.
+      starts: S, starts ascended together (drawn from the distribution, key
+        ``fold_in(PRNGKey(seed), 0)``).
+      steps: ascent steps; the search costs S·steps gradient rollouts.
+      step0: first ascent step in unit-box coordinates.
+      t_final, dt, eps, tol: the rollout.
+      seed: seeds the starts; the Monte Carlo sample (S·steps scenarios) is
+        drawn from ``fold_in(PRNGKey(seed), 1)``.
+
+    Returns:
+      A JSON-able dict: the worst scenarios found (sorted, worst first), the
+      Monte Carlo worst and quantiles, T5, the ascent history.
+    """
+    from ftdo_jax.tune.objective import ObjectiveConfig
+
+    from ftdo_jax._pytree import as_arrays
+    from ftdo_jax.arm import TwoLinkArm
+    from ftdo_jax.bounds import fixed_time_bounds
+    from ftdo_jax.scenarios import draw_scenarios
+
+    if metric not in METRICS:
+        raise ConfigError("metric", metric, f"allowed: {', '.join(METRICS)}")
+    for name, v in (("starts", starts), ("steps", steps)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ConfigError(name, v, "must be an integer >= 1")
+    nominal = as_arrays(TwoLinkArm() if nominal is None else nominal, dtype)
+    if not isinstance(nominal, TwoLinkArm):
+        raise ConfigError("arm", type(nominal).__name__, "worst-case search supports TwoLinkArm")
+    gains = as_arrays(gains, dtype)
+    cfg = ObjectiveConfig(t_final=t_final, dt=dt, eps=eps, tol=tol, controller=controller,
+                          checkpoint_chunk=0)
+    key = jax.random.PRNGKey(seed)
+    start = draw_scenarios(jax.random.fold_in(key, 0), starts, scen_cfg, nominal, dtype=dtype)
+    boxes = scenario_boxes(scen_cfg, nominal.n_joints, dtype)
+    z0 = {k: v for k, v in scenario_params(start, nominal).items() if k in boxes.lo}
+    u = jax.vmap(lambda z: to_unit(z, boxes))(z0)
+    t0 = time.perf_counter()
+    best_val = np.full(starts, -np.inf)
+    best_u = jax.tree_util.tree_map(np.asarray, u)
+    history = []
+    for k in range(steps):
+        eta = step0 * (1.0 - 0.9 * k / max(steps - 1, 1))
+        u_new, exact, smooth, gn = ascent_step(u, start, jnp.asarray(eta, dtype), gains, nominal,
+                                               boxes, metric=metric, cfg=cfg)
+        exact = np.asarray(exact, float)
+        better = exact > best_val
+        best_val = np.where(better, exact, best_val)
+        best_u = {n: np.where(better.reshape((-1,) + (1,) * (np.ndim(v) - 1)), np.asarray(u[n]), v)
+                  for n, v in best_u.items()}
+        history.append({"step": k, "eta": eta, "max": float(exact.max()),
+                        "mean": float(exact.mean()), "surrogate_mean": float(np.mean(smooth)),
+                        "grad_norm_mean": float(np.mean(gn))})
+        if progress is not None:
+            progress(k, float(best_val.max()))
+        u = u_new
+    search_s = time.perf_counter() - t0
+    n_mc = starts * steps
+    mc = draw_scenarios(jax.random.fold_in(key, 1), n_mc, scen_cfg, nominal, dtype=dtype)
+    t1 = time.perf_counter()
+    mc_vals = np.asarray(evaluate_metric(mc, gains, nominal, metric=metric, cfg=cfg), float)
+    mc_s = time.perf_counter() - t1
+    mc_params = scenario_params(mc, nominal)
+    i_mc = int(np.nanargmax(mc_vals))
+    order = np.argsort(-best_val)
+    worst_z = jax.vmap(lambda uu: from_unit(uu, boxes))(
+        jax.tree_util.tree_map(jnp.asarray, best_u))
+    found = [{"value": float(best_val[i]), "start": int(i),
+              "params": {k: np.asarray(v[i]).tolist() for k, v in worst_z.items()}}
+             for i in order]
+    t5 = float(fixed_time_bounds(gains).T5)
+    return {
+        "metric": metric, "starts": starts, "steps": steps, "rollouts": n_mc,
+        "t_final": t_final, "dt": dt, "tol": tol, "seed": seed, "T5": t5,
+        "worst_found": found[0]["value"], "found": found,
+        "monte_carlo": {"n": n_mc, "worst": float(mc_vals[i_mc]),
+                        "worst_params": {k: np.asarray(v[i_mc]).tolist()
+                                         for k, v in mc_params.items() if k in boxes.lo},
+                        "q50": float(np.quantile(mc_vals, 0.5)),
+                        "q99": float(np.quantile(mc_vals, 0.99)),
+                        "values": mc_vals.tolist()},
+        "start_values": [float(x) for x in np.asarray(
+            evaluate_metric(start, gains, nominal, metric=metric, cfg=cfg))],
+        "boxes": {k: [np.asarray(boxes.lo[k]).tolist(), np.asarray(boxes.hi[k]).tolist()]
+                  for k in boxes.lo},
+        "history": history, "search_s": search_s, "monte_carlo_s": mc_s,
+    }
+
+
+def plot_worst_case(res: dict, path) -> str:
+    """The Monte Carlo distribution of the metric, its worst, the worst found and T5."""
+    from ftdo_jax.plotting import _plt
+
+    plt = _plt()
+    fig, (a0, a1) = plt.subplots(1, 2, figsize=(11, 4.2))
+    vals = np.asarray(res["monte_carlo"]["values"])
+    a0.hist(vals, bins=30, color="0.7", label=f"Monte Carlo ({res['monte_carlo']['n']})")
+    a0.axvline(res["monte_carlo"]["worst"], color="0.3", ls=":", label="Monte Carlo worst")
+    for i, f in enumerate(res["found"]):
+        a0.axvline(f["value"], color="C3", lw=1.5 if i == 0 else 0.5, alpha=1 if i == 0 else 0.4,
+                   label="worst found" if i == 0 else None)
+    if res["metric"] == "convergence_time":
+        a0.axvline(res["T5"], color="k", ls="--", label=f"T5 = {res['T5']:.3f} s")
+    a0.set_xlabel(res["metric"])
+    a0.set_ylabel("count")
+    a0.legend(fontsize=8)
+    h = res["history"]
+    a1.plot([x["step"] for x in h], [x["max"] for x in h], "-o", ms=3, label="max over starts")
+    a1.plot([x["step"] for x in h], [x["mean"] for x in h], "-", label="mean over starts")
+    a1.axhline(res["monte_carlo"]["worst"], color="0.3", ls=":", label="Monte Carlo worst")
+    a1.set_xlabel("ascent step")
+    a1.set_ylabel(res["metric"])
+    a1.grid(alpha=0.3)
+    a1.legend(fontsize=8)
+    fig.suptitle(f"worst-case search: {res['starts']} starts x {res['steps']} steps against "
+                 f"{res['monte_carlo']['n']} Monte Carlo samples")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return str(path)
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def register(sub, common) -> None:
+    p = sub.add_parser(
+        "worst-case", parents=[common], formatter_class=argparse.RawDescriptionHelpFormatter,
+        help="search the scenario distribution for the worst case of given gains",
+        description=__doc__)
+    p.add_argument("--gains", metavar="FILE", help="gains (ftdo tune's gains.json or TOML); "
+                   "default the paper's")
+    p.add_argument("--config", metavar="FILE.toml", help="the distribution: a [scenarios] "
+                   "table (e.g. ftdo tune's scenarios.toml); default ScenarioConfig's")
+    p.add_argument("--metric", default="convergence_time", choices=METRICS,
+                   help="metric to maximise (default convergence_time)")
+    p.add_argument("--starts", type=int, default=16, help="starts ascended together (default 16)")
+    p.add_argument("--steps", type=int, default=20, help="ascent steps (default 20)")
+    p.add_argument("--step0", type=float, default=0.1,
+                   help="first ascent step in unit-box coordinates (default 0.1)")
+    p.add_argument("--t-final", type=float, default=3.0, help="horizon [s] (default 3)")
+    p.add_argument("--dt", type=float, default=1e-3, help="RK4 step [s] (default 1e-3)")
+    p.add_argument("--tol", type=float, default=1e-3, help="convergence tolerance [rad]")
+    p.add_argument("--seed", type=int, default=0, help="seed of the starts and the Monte Carlo")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ftdo_jax.config import load_gains_file, load_toml
+    from ftdo_jax.gains import Gains
+    from ftdo_jax.scenarios import ScenarioConfig
+
+    gains = load_gains_file(args.gains, Gains()) if args.gains else Gains()
+    scen = ScenarioConfig.from_dict(load_toml(args.config).get("scenarios", {})
+                                    if args.config else {})
+    for name in ("step0", "t_final", "dt", "tol"):
+        v = getattr(args, name)
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise ConfigError(name.replace("_", "-"), v, "must be a finite number > 0")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
+    res = search(gains, scen, metric=args.metric, starts=args.starts, steps=args.steps,
+                 step0=args.step0, t_final=args.t_final, dt=args.dt, tol=args.tol,
+                 seed=args.seed, dtype=dtype,
+                 progress=lambda k, v: print(f"  step {k}: worst so far {v:.6g}",
+                                             file=sys.stderr))
+    res["gains_file"] = args.gains
+    (out / "worst_case.json").write_text(json.dumps(res, indent=2, default=float) + "\n")
+    plot_worst_case(res, out / "worst_case.png")
+    mc = res["monte_carlo"]
+    print(f"{args.metric}: worst found {res['worst_found']:.6g} "
+          f"({args.starts} starts x {args.steps} steps), Monte Carlo worst {mc['worst']:.6g} "
+          f"of {mc['n']} (median {mc['q50']:.6g})"
+          + (f", T5 = {res['T5']:.4g} s" if args.metric == "convergence_time" else ""))
+    if args.metric == "convergence_time" and res["worst_found"] > res["T5"]:
+        print(f"  the bound is broken: a scenario converges after T5 "
+              f"(t_final {args.t_final:g} s; see worst_case.json)")
+    print(f"wrote {out}/worst_case.json, worst_case.png "
+          f"(search {res['search_s']:.0f} s, Monte Carlo {res['monte_carlo_s']:.0f} s)")
+    return 0
+
+
+__all__ = ["METRICS", "Boxes", "apply_params", "ascent_step", "plot_worst_case", "run",
+           "scenario_boxes", "search"]
