@@ -413,8 +413,7 @@ def run(args) -> int:
     curves, histories = {}, {}
 
     def curve_dicts(res, offset=(0, 0.0)):
-        return [{"rollouts": offset[0] + r, "seconds": offset[1] + s, "heldout_cost": c}
-                for r, s, c in res.curve]
+        return [[offset[0] + r, c, offset[1] + s] for r, s, c in res.curve]
 
     # gradient tuner, once per (m, n) pair (the budget split between the pairs)
     pairs = mn_pairs(t["mn_pairs"], base)
@@ -423,7 +422,7 @@ def run(args) -> int:
     split = Budget(None if budget.rollouts is None else budget.rollouts // len(pairs),
                    None if budget.seconds is None else budget.seconds / len(pairs))
     pair_steps = None if cap is None else max(1, cap // len(pairs))
-    curve = [{"rollouts": 0, "seconds": 0.0, "heldout_cost": paper_cost}]
+    curve = [[0, paper_cost, 0.0]]
     hist, runs, offset, secs, wall, comp = [], [], 0, 0.0, 0.0, 0.0
     for (m, n), base_mn in zip(pairs, bases, strict=True):
         held_mn = heldout if (m, n) == (base.m, base.n) else HeldOut(
@@ -505,8 +504,7 @@ def run(args) -> int:
         histories[name] = r.history
         results[name] = describe(name, r)
         if r.ran:
-            curves[name] = [{"rollouts": 0, "seconds": 0.0, "heldout_cost": paper_cost}
-                            ] + curve_dicts(r)
+            curves[name] = [[0, paper_cost, 0.0]] + curve_dicts(r)
 
     for name, r in results.items():
         if name != "paper" and "gains" in r:
@@ -541,7 +539,9 @@ def run(args) -> int:
               f"{H} scenarios x {obj_cfg.t_final:g} s):", ""] + md
     _write_json(out / "history.json", histories)
     _write_json(out / "result.json", {"settings": settings, "results": results,
-                                      "curves": curves, "validation": validation,
+                                      "curves": curves,
+                                      "curve_columns": ["rollouts", "heldout_cost", "seconds"],
+                                      "validation": validation,
                                       "wall_total_s": time.perf_counter() - t_total})
     (out / "result.md").write_text("\n".join(md) + "\n")
     _print_table(results)
@@ -597,18 +597,28 @@ def markdown_table(results: dict) -> str:
 
 
 def plot_curves(curves: dict, path, results: dict | None = None) -> str:
-    """Held-out cost of each tuner's incumbent against training rollouts and against
-    tuning seconds (compilation excluded). Tuners that did not run have no curve."""
+    """Held-out cost of each tuner's incumbent against training rollouts and, where the
+    points carry it, against tuning seconds (compilation excluded).
+
+    ``curves[name]`` is a list of (rollouts, held-out cost[, seconds]). Tuners that
+    did not run have no curve.
+    """
     from ftdo_jax.plotting import _plt
 
     plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
-    for ax, xkey, xlabel in ((axes[0], "rollouts", "training rollouts used"),
-                             (axes[1], "seconds", "tuning seconds (compilation excluded)")):
+    timed = any(len(p) > 2 for pts in curves.values() for p in pts)
+    fig, axes = plt.subplots(1, 2 if timed else 1, figsize=(11 if timed else 7, 4.2),
+                             sharey=True, squeeze=False)
+    axes = axes[0]
+    panels = [(axes[0], 0, "training rollouts used")]
+    if timed:
+        panels.append((axes[1], 2, "tuning seconds (compilation excluded)"))
+    for ax, col, xlabel in panels:
         for name, pts in curves.items():
+            pts = [p for p in pts if len(p) > col]
             if not pts:
                 continue
-            ax.step([p[xkey] for p in pts], [p["heldout_cost"] for p in pts], where="post",
+            ax.step([p[col] for p in pts], [p[1] for p in pts], where="post",
                     marker="o", ms=3, label=name)
         if results and "heldout" in results.get("paper", {}):
             ax.axhline(results["paper"]["heldout"]["cost"], color="k", ls="--", lw=1,
