@@ -670,6 +670,13 @@ def scenario_config(cfg, n: int):
         if len(v) not in (1, n):
             raise ConfigError(f"scenarios.{f}", list(v),
                               f"must have one value per joint ({n}) or one value")
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if f.name == "tau_max" or isinstance(v, str) or v is None:
+            continue  # tau_max = inf: no actuator limit
+        a = _concrete(v)
+        if a is not None and a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+            raise ConfigError(f"scenarios.{f.name}", _tolist(v), "must be finite (no NaN or inf)")
     if cfg.multisine_components > MAX_MULTISINE:
         raise ConfigError("scenarios.multisine_components", cfg.multisine_components,
                           f"allowed: at most {MAX_MULTISINE} components per axis")

@@ -649,3 +649,15 @@ def test_eps_zero_under_grad_warns(monkeypatch):
             jax.grad(lambda g: sim.simulate(TwoLinkArm(), g, t_final=0.01).q[-1, 0])(Gains())
         with pytest.raises(Stop):  # eps = 0 without differentiation: no warning
             sim.simulate(TwoLinkArm(), Gains(), t_final=0.01, eps=0.0)
+
+
+def test_library_defaults_follow_the_arms_joint_count():
+    from ftdo_jax import validate
+    from ftdo_jax.planar import default_planar_arm
+    from ftdo_jax.study import StudySpec
+
+    spec = validate.study_spec(StudySpec(model=default_planar_arm(3), n=4))
+    assert np.shape(spec.gains.kappa4) == (3,) and np.shape(spec.reference.amplitude) == (3,)
+    fp = StudySpec(model=default_planar_arm(3), n=4).fingerprint()
+    assert fp == spec.fingerprint()  # the fingerprint sees the same defaults
+    assert len(fp["reference"]["amplitude"]) == 3
