@@ -59,7 +59,11 @@ def grid_axis(spec, name):
     if n > 1 and lo == hi:
         raise ConfigError(name, list(spec), "low == high with more than one point repeats one "
                           "cell; allowed: low < high, or N = 1")
-    return np.linspace(lo, hi, int(n))
+    grid = np.linspace(lo, hi, int(n))
+    if not np.all(np.isfinite(grid)) or np.max(np.abs(grid)) > validate.Q_BOUND:
+        raise ConfigError(name, list(spec), f"the grid must lie within |q| <= {validate.Q_BOUND:g} "
+                          "rad (beyond it a run counts as diverged at once)")
+    return grid
 
 
 def grid_scenarios(q1, q2, dq0, nominal, dtype):

@@ -195,6 +195,7 @@ def _run_simulate(args) -> int:
     q0 = args.q0 if args.q0 is not None else s.sim.get("q0", [0.2] * n)
     dq0 = args.dq0 if args.dq0 is not None else s.sim.get("dq0", [0.0] * n)
     q0, dq0 = validate.vector("q0", q0, n), validate.vector("dq0", dq0, n)
+    validate.initial_state("q0", q0, n, validate.Q_BOUND)
     save_every = args.save_every if args.save_every is not None else s.sim.get("save_every", 1)
     save_every = validate.integer("save_every", save_every, lo=1)
     if s.n_steps % save_every:

@@ -395,9 +395,12 @@ def memory_limit() -> int:
     env = os.environ.get("FTDO_MEMORY_LIMIT_GB")
     if env:
         try:
-            return int(float(env) * 2**30)
+            gib = float(env)
         except ValueError:
-            raise ConfigError("FTDO_MEMORY_LIMIT_GB", env, "must be a number of GiB") from None
+            gib = float("nan")
+        if not (math.isfinite(gib) and gib > 0):
+            raise ConfigError("FTDO_MEMORY_LIMIT_GB", env, "must be a finite number of GiB > 0")
+        return int(gib * 2**30)
     try:
         total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     except (ValueError, OSError, AttributeError):
@@ -646,8 +649,12 @@ def exact_gradient(gains, eps_value: float) -> None:
             t = getattr(t, "primal", None) if hasattr(t, "primal") else getattr(t, "val", None)
 
 
-def initial_state(name: str, v, n: int) -> None:
-    """q0 / q̇0 of ``n`` joints, finite (skipped when traced)."""
+#: |q| beyond this [rad] counts as divergence (``simulate``'s and the studies' q_bound).
+Q_BOUND = 100.0
+
+
+def initial_state(name: str, v, n: int, q_bound: float | None = None) -> None:
+    """q0 / q̇0 of ``n`` joints, finite, |q0| within ``q_bound`` (skipped when traced)."""
     if _is_traced(v):
         return
     a = _concrete(v)
@@ -657,6 +664,9 @@ def initial_state(name: str, v, n: int) -> None:
         raise ConfigError(name, a.tolist(), f"must have one value per joint ({n})")
     if not np.all(np.isfinite(a)):
         raise ConfigError(name, a.tolist(), "must be finite numbers (no NaN or inf)")
+    if q_bound is not None and np.any(np.abs(a) > q_bound):
+        raise ConfigError(name, a.tolist(), f"|q0| beyond the divergence bound {q_bound:g} rad "
+                          "would count as diverged at once; allowed: |q0| <= q_bound")
 
 
 def scenario_config(cfg, n: int):
@@ -711,10 +721,10 @@ def unused(cfg: dict, keys: dict, command: str) -> None:
 
 
 def simulate_inputs(*, q0, dq0, n: int, t_final, dt, eps_value, save_every, gains,
-                    dtype) -> None:
+                    dtype, q_bound=None) -> None:
     """What ``simulate`` checks beyond its own: finite initial state, a whole
     number of steps, resources, and exact-power gradients."""
-    initial_state("q0", q0, n)
+    initial_state("q0", q0, n, q_bound)
     initial_state("dq0", dq0, n)
     n_steps = steps(t_final, dt)
     name = np.dtype(dtype).name if dtype is not None else "float64"
@@ -763,6 +773,13 @@ def study_spec(spec, dtype=None, *, n_runs: int = 1):
     stable_dt(gains, loop.dt, eps_value)
     ref = reference(spec.reference, nj)
     scenario_config(spec.scenarios, nj)
+    sc = spec.scenarios
+    boxes = ("q0_low", "q0_high") if sc.has("initial_state") else ("q0",)
+    for f in boxes:
+        if max(abs(x) for x in getattr(sc, f)) > loop.q_bound:
+            raise ConfigError(f"scenarios.{f}", list(getattr(sc, f)), f"beyond the divergence "
+                              f"bound q_bound = {loop.q_bound:g} rad (every run would count as "
+                              "diverged at once)")
     if spec.block is not None:
         check_block(spec.block, nj)
     check_resources(n_steps=n_steps, n_samples=max(n, 1), n_joints=nj, n_runs=n_runs, value=n)
