@@ -46,6 +46,7 @@ from ftdo_jax.powers import DEFAULT_EPS
 from ftdo_jax.reference import as_reference
 from ftdo_jax.scenarios import wrap_for_scenario
 from ftdo_jax.simulate import RK4_REAL_STABILITY
+from ftdo_jax.soa import soa_call, tree_batched, tree_unbatch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -237,52 +238,74 @@ def _scan_steps(step, carry, n_steps: int, chunk: int):
     return carry
 
 
-def rollout_terms(gains, scenario, cfg: ObjectiveConfig, model=None, reference=None
-                  ) -> RolloutTerms:
-    """The running integrals of one (unbatched) scenario, O(1) memory.
+def batch_terms(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=None
+                ) -> RolloutTerms:
+    """The running integrals of a batch of scenarios (leading axis B), O(B) memory.
+
+    The closed loop is that of ``simulate`` (``make_vector_field``,
+    ``rk4_step``); its per-sample functions run struct of arrays, one (B,)
+    array per entry (:func:`ftdo_jax.soa.soa_call`), as in
+    :func:`ftdo_jax.study.batch_metrics`.
 
     Args:
-      gains: the controller's gains (traced leaves allowed).
-      scenario: one :class:`ftdo_jax.scenarios.Scenario` (no batch axis).
+      gains: the controller's gains (traced leaves allowed), shared by the batch.
+      scenarios: a :class:`ftdo_jax.scenarios.Scenario` with a leading batch axis.
       cfg: the objective's settings.
       model: the controller's nominal arm (default ``TwoLinkArm()``).
       reference: q_d(t) (default [sin t, cos t]).
+
+    Returns:
+      :class:`RolloutTerms` of (B,) arrays.
     """
-    dtype = scenario.q0.dtype
+    dtype = scenarios.q0.dtype
+    b, n = int(scenarios.q0.shape[0]), int(scenarios.q0.shape[-1])
     model = as_arrays(TwoLinkArm() if model is None else model, dtype)
-    reference = as_arrays(as_reference(reference, scenario.q0.shape[-1]), dtype)
-    ctrl, wgains = wrap_for_scenario(get_controller(cfg.controller), gains, scenario, cfg.dt)
+    reference = as_arrays(as_reference(reference, n), dtype)
+    proto = jax.tree_util.tree_map(lambda x: x[0], scenarios)
+    ctrl, _ = wrap_for_scenario(get_controller(cfg.controller), gains, proto, cfg.dt)
     f = make_vector_field(ctrl, float(cfg.eps))
-    args = LoopArgs(scenario.plant, model, wgains, reference, scenario.disturbance)
-    y0 = LoopState(scenario.q0, scenario.dq0, ctrl.init(wgains, scenario.q0, scenario.dq0))
     dt, temp = float(cfg.dt), float(cfg.peak_temperature)
     conv = (float(cfg.tol), float(cfg.conv_temperature), float(cfg.conv_sharpness))
 
-    _, out0 = f(jnp.zeros((), dtype), y0, args)
-    zero = jnp.zeros((), dtype)
-    ninf = jnp.asarray(-jnp.inf, dtype)
-    acc0 = _Acc(zero, zero, zero, zero, ninf, out0.tau, zero, ninf)
+    def loop_args(s):
+        _, wgains = wrap_for_scenario(get_controller(cfg.controller), gains, s, cfg.dt)
+        return LoopArgs(s.plant, model, wgains, reference, s.disturbance)
+
+    def loop_init(s, args):
+        y0 = LoopState(s.q0, s.dq0, ctrl.init(args.gains, s.q0, s.dq0))
+        _, out0 = f(jnp.zeros((), dtype), y0, args)
+        zero = jnp.zeros((), dtype)
+        ninf = jnp.asarray(-jnp.inf, dtype)
+        return y0, _Acc(zero, zero, zero, zero, ninf, out0.tau, zero, ninf)
+
+    def record(acc, y, out, t, weight):
+        return _accumulate(acc, y.q - out.q_ref, out.tau, dt, temp, weight, t=t, conv=conv)
+
+    def vector_field(t, y, args):
+        return soa_call(f, t, y, args, spread=True)
 
     def step(carry, k):
         y, acc = carry
         t = k.astype(dtype) * dt
-        y_next, out = rk4_step(f, t, y, dt, args)
-        acc = _accumulate(acc, y.q - out.q_ref, out.tau, dt, temp, t=t, conv=conv)
-        return (y_next, acc), None
+        y_next, out = rk4_step(vector_field, t, y, dt, args)
+        return (y_next, soa_call(record, acc, y, out, t, 1.0, spread=True)), None
 
+    scen = tree_batched(scenarios)
+    args = soa_call(loop_args, scen)
+    y0, acc0 = soa_call(loop_init, scen, args, spread=True)
     y_fin, acc = _scan_steps(step, (y0, acc0), cfg.n_steps, cfg.chunk)
     t_fin = jnp.asarray(cfg.n_steps * dt, dtype)
-    _, out_fin = f(t_fin, y_fin, args)
-    acc = _accumulate(acc, y_fin.q - out_fin.q_ref, out_fin.tau, dt, temp, weight=0.0,
-                      t=t_fin, conv=conv)
+    _, out_fin = vector_field(t_fin, y_fin, args)
+    acc = tree_unbatch(soa_call(record, acc, y_fin, out_fin, t_fin, 0.0), b)
     return RolloutTerms(acc.ise, acc.tau2, acc.abs_dtau / t_fin, acc.peak, temp * acc.lse,
                         acc.t_conv, conv[1] * acc.lse_conv)
 
 
-def batch_terms(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=None
-                ) -> RolloutTerms:
-    """:func:`rollout_terms` vmapped over the leading axis of ``scenarios``."""
-    return jax.vmap(lambda s: rollout_terms(gains, s, cfg, model, reference))(scenarios)
+def rollout_terms(gains, scenario, cfg: ObjectiveConfig, model=None, reference=None
+                  ) -> RolloutTerms:
+    """:func:`batch_terms` of one (unbatched) scenario: :class:`RolloutTerms` of scalars."""
+    one = jax.tree_util.tree_map(lambda x: x[None], scenario)
+    return jax.tree_util.tree_map(lambda x: x[0], batch_terms(gains, one, cfg, model, reference))
 
 
 def per_scenario_cost(terms: RolloutTerms, cfg: ObjectiveConfig, lambda_tau=None):
