@@ -669,3 +669,20 @@ def test_library_defaults_follow_the_arms_joint_count():
     fp = StudySpec(model=default_planar_arm(3), n=4).fingerprint()
     assert fp == spec.fingerprint()  # the fingerprint sees the same defaults
     assert len(fp["reference"]["amplitude"]) == 3
+
+
+@pytest.mark.parametrize("argv", [
+    ["simulate", "--t-final", "nan"],
+    ["montecarlo", "--resume", "{root}/study", "--n", "16", "--seed", "3"],
+], ids=["simulate-nan", "resume-conflict"])
+def test_hostile_in_a_fresh_process(argv, world):
+    import subprocess
+    import sys
+
+    before = _snapshot(world)
+    p = subprocess.run([sys.executable, "-m", "ftdo_jax", *[_fill(a, world) for a in argv]],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.splitlines()
+    assert len(lines) == 1 and ERROR_LINE.match(lines[0]) and "Traceback" not in p.stderr, p.stderr
+    assert _snapshot(world) == before
