@@ -121,4 +121,6 @@ def test_float64_without_x64_is_refused_with_the_fix(tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                        env={**__import__("os").environ, "JAX_ENABLE_X64": "0"})
     assert "REFUSED dtype = 'float64'" in r.stdout, r.stdout + r.stderr
-    assert 'jax.config.update("jax_enable_x64", True)' in r.stdout
+    import re
+
+    assert re.search(r"jax\.config\.update\(['\"]jax_enable_x64['\"], True\)", r.stdout), r.stdout
