@@ -214,38 +214,49 @@ def check_settings(cfg: dict) -> None:
 
     t, o = cfg["tune"], cfg["objective"]
     for k in ("fresh_batches", "tune_exponents"):
-        validate.boolean(f"tune.{k}", t[k])
-    for k in ("alpha1_range", "beta1_range"):
-        validate.numbers(f"tune.{k}", t[k], shapes=[(2,)], what="a pair [low, high] of finite numbers")
-    validate.integer("tune.seed", t["seed"], lo=0, hi=validate.MAX_SEED)
-    for k in ("train_size", "heldout_size", "eval_every_rollouts", "random_round"):
-        validate.integer(f"tune.{k}", t[k], lo=1)
-    validate.integer("tune.cma_popsize", t["cma_popsize"], lo=2)
-    validate.integer("tune.warmup_steps", t["warmup_steps"], lo=0)
-    for k in ("learning_rate", "cma_sigma0", "random_spread", "clip_norm", "final_lr_fraction"):
-        validate.number(f"tune.{k}", t[k], lo=0, lo_open=True)
-    validate.string("tune.schedule", t["schedule"], ("cosine", "constant"))
+        if k in t:
+            validate.boolean(f"tune.{k}", t[k])
+    for k in ("alpha1_range", "beta1_range", "pareto_lambda_range"):
+        if k in t:
+            validate.numbers(f"tune.{k}", t[k], shapes=[(2,)],
+                             what="a pair [low, high] of finite numbers")
+    validate.integer("tune.seed", t.get("seed", 0), lo=0, hi=validate.MAX_SEED)
+    for k, lo in (("train_size", 1), ("heldout_size", 1), ("eval_every_rollouts", 1),
+                  ("random_round", 1), ("cma_popsize", 2), ("warmup_steps", 0),
+                  ("validate_n", 0)):
+        if k in t:
+            validate.integer(f"tune.{k}", t[k], lo=lo)
+    for k in ("learning_rate", "cma_sigma0", "random_spread", "clip_norm", "final_lr_fraction",
+              "budget_seconds"):
+        if t.get(k) is not None:
+            validate.number(f"tune.{k}", t[k], lo=0, lo_open=True)
+    if "schedule" in t:
+        validate.string("tune.schedule", t["schedule"], ("cosine", "constant"))
     n_steps = validate.steps(o["t_final"], o["dt"], t_name="objective.t_final",
                              dt_name="objective.dt")
     eps = validate.number("objective.eps", o["eps"], lo=0, lo_open=True)
+    k = o.get("checkpoint_chunk", "auto")
+    if k != "auto":
+        k = validate.integer("objective.checkpoint_chunk", k, lo=0)
     nominal = arm_from_spec("two_link", cfg.get("arm"))
     nj = nominal.n_joints
     base = Gains().for_joints(nj) if nj != 2 else Gains()
     base = validate_gains(gains_from_dict(cfg["gains"], base) if "gains" in cfg else base, nj)
     validate.stable_dt(base, float(o["dt"]), eps, name="objective.dt")
-    for pair in mn_pairs(t["mn_pairs"], base):
+    for pair in mn_pairs(t.get("mn_pairs", []), base):
         validate_gains(dataclasses.replace(base, m=pair[0], n=pair[1]), nj)
-    budget = t.get("budget") or t["steps"] * t["train_size"]
-    work = (t["steps"] * t["train_size"] + budget * len(t.get("baselines") or ())) * n_steps
+    b = int(t.get("train_size", 1))
+    steps = int(t.get("steps") or 0)
+    budget = t.get("budget") or steps * b
+    work = (steps * b + budget * len(t.get("baselines") or ())) * n_steps
     if work > validate.MAX_SAMPLE_STEPS:
-        raise ConfigError("steps", t["steps"], f"{work:.3g} sample-steps of training; allowed: at "
+        raise ConfigError("steps", steps, f"{work:.3g} sample-steps of training; allowed: at "
                           f"most {validate.MAX_SAMPLE_STEPS:.0e}")
     validate.scenario_config(ScenarioConfig.from_dict(cfg["scenarios"]), nj)
-    k = o.get("checkpoint_chunk", "auto")
-    kept = (n_steps if k == 0 else 2 * int(math.sqrt(n_steps)) + 1 if k == "auto"
-            else n_steps // max(int(k), 1) + int(k)) if not isinstance(k, bool) else n_steps
-    batch = max(t["train_size"], t["heldout_size"], t["cma_popsize"] * t["train_size"])
-    validate.check_memory("tune.train_size", t["train_size"], 4.0 * batch * kept * 40 * nj * 8,
+    kept = n_steps if k == 0 else 2 * int(math.sqrt(n_steps)) + 1 if k == "auto" \
+        else n_steps // k + k
+    batch = max(b, int(t.get("heldout_size", 1)), int(t.get("cma_popsize", 1)) * b)
+    validate.check_memory("tune.train_size", b, 4.0 * batch * kept * 40 * nj * 8,
                           f"the gradient through {batch} rollouts of {n_steps} steps")
 
 
