@@ -252,7 +252,11 @@ def _print_report(r: dict) -> None:
     print(f"controller {r['controller']}, t_final {r['t_final']} s, dt {r['dt']} s, "
           f"eps {r['eps']}, {r['dtype']}")
     from ftdo_jax.metrics import UNITS as units
+    t5 = r.get("bounds", {}).get("T5")
     for k, v in r["metrics"].items():
+        if k == "chattering_ss" and t5 is not None and r["t_final"] <= t5:
+            print(f"  {k:<17} {'-':>12} (the run ends before T5 = {t5:.4g} s)")
+            continue
         print(f"  {k:<17} {v:12.6g} {units.get(k, '')}")
     if "bounds" in r:
         b = r["bounds"]
