@@ -192,6 +192,40 @@ def _restored(exc, path):
     return ConfigError(f"{exc.field} (restored from {path})", exc.value, exc.allowed)
 
 
+def _check_previous_run(args, out: Path) -> None:
+    """Refuse to overwrite the run.json and summary of another finished study in ``out``.
+
+    A folder whose run.json records other settings (anything but the figures)
+    and that holds finished chunks or a summary is another study: rewriting
+    its run.json would make it un-resumable.
+    """
+    from ftdo_jax import validate
+    from ftdo_jax.errors import ConfigError
+
+    path = out / "run.json"
+    if not path.exists():
+        return
+    finished = (out / "summary.json").exists() or any((out / "chunks").glob("*/chunk_*.npz"))
+    if not finished:
+        return  # a run stopped before its first chunk: nothing to lose
+    old = validate.read_json("out", path)
+    if not isinstance(old, dict):
+        raise ConfigError("out", str(path), "is corrupt (not the run.json of ftdo montecarlo); "
+                          "use another --out")
+    new = {k: getattr(args, k, None) for k in RESUMED}
+
+    def same(k):
+        a, b = old.get(k), new.get(k)
+        if k in ("config", "gains") and isinstance(a, str) and isinstance(b, str):
+            return os.path.realpath(a) == os.path.realpath(b)
+        return a == b
+
+    diff = [k for k in RESUMED if k != "plots" and not same(k)]
+    if diff:
+        raise ConfigError("out", str(out), f"holds another finished study (its run.json differs in: "
+                          f"{', '.join(diff)}); use another --out, or --resume {out}")
+
+
 def _settings(args, cfg):
     """n, seed, t_final, chunk, block, tol and out from options, [montecarlo] and defaults."""
     from ftdo_jax import validate
@@ -256,6 +290,7 @@ def _prepare(args):
         specs[name] = validate.study_spec(spec, dtype, n_runs=len(loops))
         # a folder holding another study is refused here, before anything is written
         ChunkStore.check(out / "chunks" / name, specs[name].fingerprint(dtype))
+    _check_previous_run(args, out)
 
     return specs, loops, bounds, scenarios, dtype, (n, seed, t_final, chunk, block, tol, out)
 

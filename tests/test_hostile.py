@@ -166,6 +166,8 @@ def world(tmp_path_factory):
     _write_study(root / "manifest_corrupt", manifest='{"sha256": "ab', chunk=b"x")
     _write_study(root / "manifest_list", manifest="[1]", chunk=b"x")
     _write_study(root / "chunk_is_dir", chunk_dir=True)
+    _write_study(root / "finished", run_json=json.dumps(RUN_JSON))
+    (root / "finished" / "summary.json").write_text('{"n": 8}\n')
     _write_study(root / "restored_bad_n", run_json='{"n": "abc"}')
     _write_study(root / "restored_bad_plots", run_json='{"n": 4, "plots": "yes"}')
     _write_study(root / "restored_bad_config", run_json='{"n": 4, "config": "/nonexistent.toml"}')
@@ -437,6 +439,8 @@ CASES = [
     ("mc-block-huge", ["montecarlo", "--out", E, "--block", "1000000000"], ["block", "GiB"]),
     ("mc-multisine-huge", ["montecarlo", "--out", E, "--config", "{root}/multisine_huge.toml"], ["multisine_components", "100000"]),
     ("mc-cfg-out-int", ["montecarlo", "--config", "{root}/mc_out_int.toml"], ["montecarlo.out", "5"]),
+    ("mc-other-finished", ["montecarlo", "--out", "{root}/finished", "--n", "8", "--seed", "2",
+                           "--t-final", "0.1"], ["finished", "another finished study", "seed"]),
     ("mc-restored-n", ["montecarlo", "--resume", "{root}/restored_bad_n"], ["n (restored from", "run.json", "'abc'"]),
     ("mc-restored-plots", ["montecarlo", "--resume", "{root}/restored_bad_plots"], ["plots (restored from", "'yes'"]),
     ("mc-restored-config", ["montecarlo", "--resume", "{root}/restored_bad_config"], ["config (restored from", "not found"]),
