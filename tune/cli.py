@@ -29,7 +29,7 @@ DEFAULTS: dict = {
         "heldout_size": 32,
         "fresh_batches": False,
         "seed": 0,
-        "baselines": ["cma", "random"],
+        "baselines": ["cma"],
         "tune_exponents": False,
         "alpha1_range": [0.1, 0.95],
         "beta1_range": [1.05, 3.0],
@@ -44,7 +44,7 @@ DEFAULTS: dict = {
         "random_spread": 1.0,
         "random_round": 10,
         "mn_pairs": [],
-        "budget_seconds": 60.0,
+        "budget_seconds": 90.0,
         "gradient": "search",
         "search_scales": 4,
         "search_range": 8.0,
@@ -57,6 +57,7 @@ DEFAULTS: dict = {
         "validate_n": 512,
         "validate_t_final": 5.0,
         "validate_seed": 1000,
+        "ise_max_ratio": 0.95,
     },
     "objective": {
         "t_final": 3.0,
@@ -64,7 +65,7 @@ DEFAULTS: dict = {
         "eps": 1e-4,
         "lambda_tau": 0.0,
         "lambda_chattering": 0.0,
-        "lambda_peak": 1e-4,
+        "lambda_peak": 3e-4,
         "T_target": 1.745,
         "tau_max": 1000.0,
         "stability_margin": 0.9,
@@ -392,7 +393,8 @@ def run(args) -> int:
             pareto, theta0, base, param, obj_cfg, opt_cfg, batch_fn, budget, cap, heldout,
             out, t=t, nominal=nominal, scen_cfg=scen_cfg, show=show, t_total=t_total)
 
-    def describe(name, res, gains_base=base, scorer=heldout):
+    def describe(name, res, gains_base=base, scorer=None):
+        scorer = heldout if scorer is None else scorer
         if res is not None and not res.ran:
             return {"tuner": name, "ran": False, "rollouts": 0, "wall_s": res.wall_s,
                     "compile_s": res.compile_s, "note": res.history[0]["note"]}
@@ -416,6 +418,12 @@ def run(args) -> int:
     with compiling("the objective, on the starting gains"):
         paper_train = evaluate_theta(theta0, fixed_train, heldout._args[0], nominal, None,
                                      param=param, cfg=obj_cfg)
+    ratio = t["ise_max_ratio"]
+    if ratio:
+        # tracking no worse than the start's: mean training ISE <= ratio x the start's
+        ratio = _num(ratio, "tune.ise_max_ratio")
+        obj_cfg = dataclasses.replace(obj_cfg, ise_max=ratio * float(paper_train.ise))
+        heldout = HeldOut(heldout_set, base, param, obj_cfg, model=nominal)
     from ftdo_jax.tune.optimise import TunerResult
 
     paper_res = TunerResult("paper", theta0, paper_train, 0, 0.0, [], [])

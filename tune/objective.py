@@ -77,6 +77,9 @@ class ObjectiveConfig:
       tol: convergence tolerance on max_j |e1_j| [rad] (the convergence time).
       conv_temperature: τ_c of the smooth convergence time [s].
       conv_sharpness: s of the smooth convergence time (in log |e1| units).
+      ise_max: the constraint mean_b ∫‖e1‖² dt ≤ ise_max on the batch [rad² s]
+        (inf: none); ``ftdo tune`` sets it from ``[tune] ise_max_ratio`` times
+        the starting gains' value, so that torque is cut without losing tracking.
     """
 
     t_final: float = 5.0
@@ -98,6 +101,7 @@ class ObjectiveConfig:
     tol: float = 1e-3
     conv_temperature: float = 0.01
     conv_sharpness: float = 0.1
+    ise_max: float = math.inf
 
     def __post_init__(self):
         for name in ("t_final", "dt", "T_target", "tau_max", "penalty_sharpness",
@@ -114,6 +118,9 @@ class ObjectiveConfig:
         if not (isinstance(self.eps, (int, float)) and self.eps > 0 and math.isfinite(self.eps)):
             raise ConfigError("objective.eps", self.eps, "must be > 0: gradients through exact "
                               "signed powers are unsound (docs/paper-notes.md); e.g. 1e-4")
+        v = self.ise_max
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+            raise ConfigError("objective.ise_max", v, "must be a number > 0 (inf: none)")
         if self.risk not in ("mean", "cvar"):
             raise ConfigError("objective.risk", self.risk, "allowed: mean, cvar")
         a = self.cvar_level
@@ -400,6 +407,8 @@ def breakdown(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=None
         + jnp.mean(hinge(terms.soft_peak / cfg.tau_max - 1.0, k))
         + hinge(rate / cfg.stability_margin - 1.0, k)
     )
+    if math.isfinite(cfg.ise_max):
+        pen = pen + cfg.penalty_weight * hinge(jnp.mean(terms.ise) / cfg.ise_max - 1.0, k)
     cost = combine(per, cfg)
     return Breakdown(cost + pen, cost, pen, jnp.mean(terms.ise), jnp.mean(terms.tau2),
                      jnp.mean(terms.chattering), jnp.max(terms.peak), t5, rate,
@@ -414,7 +423,7 @@ def objective(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=None
 
 def is_feasible(b: Breakdown, cfg: ObjectiveConfig) -> bool:
     """Hard constraints on concrete values: T5 ≤ T_target, every peak ≤ τ_max,
-    RK4 stable with margin, and every rollout finite."""
+    RK4 stable with margin, mean ISE ≤ ise_max, and every rollout finite."""
     return bool(float(b.T5) <= cfg.T_target and float(b.peak) <= cfg.tau_max
                 and float(b.rate_dt) <= cfg.stability_margin and int(b.n_bad) == 0
-                and math.isfinite(float(b.cost)))
+                and float(b.ise) <= cfg.ise_max and math.isfinite(float(b.cost)))
