@@ -556,7 +556,9 @@ def run_gradient_search(theta0: dict, base, param: Parametrisation, cfg: Objecti
     jitted program). θ_{t+1} is the candidate with the lowest training
     objective (feasible ones first) and lr_{t+1} its step size, so the rate
     adapts to the problem (a trust region on Adam's direction), starting from
-    ``opt_cfg.learning_rate``. Every candidate is offered to the incumbent.
+    ``opt_cfg.learning_rate``; if no candidate is lower than θ_t, θ stays and
+    the rate shrinks to the smallest one tried. Every candidate is offered to
+    the incumbent.
     Budget as for :func:`run_gradient_batch`, (K + 1)·B rollouts a step.
 
     Raises:
@@ -608,10 +610,10 @@ def run_gradient_search(theta0: dict, base, param: Parametrisation, cfg: Objecti
             exc.history = history
             raise exc
         k = int(order[0])
-        if np.isfinite(vals[k]):
+        if np.isfinite(vals[k]) and vals[k] < float(b.objective):
             theta, lr = member(cands, k), float(scales[k])
         else:
-            lr = float(scales[0]) / scale_range  # every candidate failed: shrink, stay
+            lr = float(scales[0])  # no candidate improves: stay, with a shorter step
         state = new_state
         if progress is not None:
             progress(step, float(b.objective), float(gnorm))
