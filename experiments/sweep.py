@@ -60,9 +60,11 @@ def grid_axis(spec, name):
         raise ConfigError(name, list(spec), "low == high with more than one point repeats one "
                           "cell; allowed: low < high, or N = 1")
     grid = np.linspace(lo, hi, int(n))
-    if not np.all(np.isfinite(grid)) or np.max(np.abs(grid)) > validate.Q_BOUND:
-        raise ConfigError(name, list(spec), f"the grid must lie within |q| <= {validate.Q_BOUND:g} "
-                          "rad (beyond it a run counts as diverged at once)")
+    if not np.all(np.isfinite(grid)) or np.min(np.abs(grid)) > validate.Q_BOUND:
+        raise ConfigError(name, list(spec), f"the grid must reach |q| <= {validate.Q_BOUND:g} "
+                          "rad (beyond it every run counts as diverged at once)")
+    if np.max(np.abs(grid)) > validate.Q_BOUND:
+        validate.warn(f"{name}: cells with |q| > {validate.Q_BOUND:g} rad count as diverged at once")
     return grid
 
 

@@ -177,7 +177,7 @@ def simulate(arm, gains=None, q0=(0.2, 0.2), dq0=None, *, t_final: float, dt: fl
     from ftdo_jax.validate import simulate_inputs  # finite state, whole steps, size, eps = 0 grads
 
     simulate_inputs(q0=q0, dq0=dq0, n=n, t_final=t_final, dt=dt, eps_value=eps,
-                    save_every=save_every, gains=gains, dtype=dtype, q_bound=q_bound)
+                    save_every=save_every, gains=gains, dtype=dtype)
     if _is_concrete(arm):
         validate_arm(arm)
     if _is_concrete(model):

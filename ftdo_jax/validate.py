@@ -774,12 +774,16 @@ def study_spec(spec, dtype=None, *, n_runs: int = 1):
     ref = reference(spec.reference, nj)
     scenario_config(spec.scenarios, nj)
     sc = spec.scenarios
-    boxes = ("q0_low", "q0_high") if sc.has("initial_state") else ("q0",)
-    for f in boxes:
-        if max(abs(x) for x in getattr(sc, f)) > loop.q_bound:
-            raise ConfigError(f"scenarios.{f}", list(getattr(sc, f)), f"beyond the divergence "
-                              f"bound q_bound = {loop.q_bound:g} rad (every run would count as "
-                              "diverged at once)")
+    if sc.has("initial_state"):
+        lo, hi, name = np.asarray(sc.q0_low), np.asarray(sc.q0_high), "scenarios.q0_low/q0_high"
+    else:
+        lo = hi = np.asarray(sc.q0)
+        name = "scenarios.q0"
+    nearest = np.where((lo <= 0) & (hi >= 0), 0.0, np.minimum(np.abs(lo), np.abs(hi)))
+    if np.any(nearest > loop.q_bound):
+        raise ConfigError(name, [lo.tolist(), hi.tolist()] if lo is not hi else lo.tolist(),
+                          f"lies beyond the divergence bound q_bound = {loop.q_bound:g} rad "
+                          "(every run would count as diverged at once)")
     if spec.block is not None:
         check_block(spec.block, nj)
     check_resources(n_steps=n_steps, n_samples=max(n, 1), n_joints=nj, n_runs=n_runs, value=n)
