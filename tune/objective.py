@@ -75,7 +75,6 @@ class ObjectiveConfig:
         (the mean of the worst (1 − cvar_level) fraction, at least one).
       cvar_level: the CVaR level in (0, 1).
       tol: convergence tolerance on max_j |e1_j| [rad] (the convergence time).
-      conv_temperature: τ_c of the smooth convergence time [s].
       conv_sharpness: s of the smooth convergence time (in log |e1| units).
       ise_max: the constraint mean_b ∫‖e1‖² dt ≤ ise_max on the batch [rad² s]
         (inf: none); ``ftdo tune`` sets it from ``[tune] ise_max_ratio`` times
@@ -99,13 +98,12 @@ class ObjectiveConfig:
     risk: str = "mean"
     cvar_level: float = 0.9
     tol: float = 1e-3
-    conv_temperature: float = 0.01
     conv_sharpness: float = 0.1
     ise_max: float = math.inf
 
     def __post_init__(self):
         for name in ("t_final", "dt", "T_target", "tau_max", "penalty_sharpness",
-                     "peak_temperature", "tol", "conv_temperature", "conv_sharpness"):
+                     "peak_temperature", "tol", "conv_sharpness"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
                     or v <= 0:
@@ -179,9 +177,10 @@ class RolloutTerms(NamedTuple):
       soft_peak: T·logsumexp(|τ|/T) ≥ peak [N m].
       t_conv: the convergence time, the last sample time at which
         max_j |e1_j| > tol (as :func:`ftdo_jax.metrics.convergence_time`) [s].
-      soft_conv: a smooth t_conv, τ_c·logsumexp_k(t_k/τ_c + log σ(z_k)),
-        z_k = log(max_j |e1_j(t_k)| / tol) / s: a soft max of the sample times
-        at which the error is outside the tolerance [s].
+      soft_conv: a smooth t_conv, the time spent outside the tolerance,
+        Σ_k dt·σ(z_k) with z_k = log(max_j |e1_j(t_k)| / tol) / s (rectangle
+        rule over samples 0 … N−1); it equals t_conv when the error leaves
+        the tolerance band once and for all [s].
     """
 
     ise: Any
@@ -201,21 +200,21 @@ class _Acc(NamedTuple):
     lse: Any
     tau_prev: Any
     t_conv: Any = 0.0
-    lse_conv: Any = -jnp.inf
+    out_conv: Any = 0.0
 
 
 def _accumulate(acc: _Acc, e1, tau, dt, temp, weight=1.0, t=None, conv=None) -> _Acc:
     """Add the sample (e1, τ) at one instant; ``weight`` = 1 for samples 0 … N−1
     (the rectangle rule), 0 for the last sample N (peak and chattering only).
-    ``t`` and ``conv`` = (tol, τ_c, s) add the sample to the convergence times."""
+    ``t`` and ``conv`` = (tol, s) add the sample to the convergence times."""
     a = jnp.abs(tau)
-    t_conv, lse_conv = acc.t_conv, acc.lse_conv
+    t_conv, out_conv = acc.t_conv, acc.out_conv
     if conv is not None:
-        tol, tc, sharp = conv
+        tol, sharp = conv
         err = jnp.max(jnp.abs(e1))
         t_conv = jnp.where(err > tol, t, t_conv)
         z = (jnp.log(jnp.maximum(err, jnp.finfo(err.dtype).tiny)) - math.log(tol)) / sharp
-        lse_conv = jnp.logaddexp(lse_conv, t / tc + jax.nn.log_sigmoid(z))
+        out_conv = out_conv + weight * dt * jax.nn.sigmoid(z)
     return _Acc(
         ise=acc.ise + weight * dt * jnp.sum(e1**2),
         tau2=acc.tau2 + weight * dt * jnp.sum(tau**2),
@@ -224,7 +223,7 @@ def _accumulate(acc: _Acc, e1, tau, dt, temp, weight=1.0, t=None, conv=None) -> 
         lse=jnp.logaddexp(acc.lse, jax.nn.logsumexp(a / temp)),
         tau_prev=tau,
         t_conv=t_conv,
-        lse_conv=lse_conv,
+        out_conv=out_conv,
     )
 
 
@@ -272,7 +271,7 @@ def batch_terms(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=No
     ctrl, _ = wrap_for_scenario(get_controller(cfg.controller), gains, proto, cfg.dt)
     f = make_vector_field(ctrl, float(cfg.eps))
     dt, temp = float(cfg.dt), float(cfg.peak_temperature)
-    conv = (float(cfg.tol), float(cfg.conv_temperature), float(cfg.conv_sharpness))
+    conv = (float(cfg.tol), float(cfg.conv_sharpness))
 
     def loop_args(s):
         _, wgains = wrap_for_scenario(get_controller(cfg.controller), gains, s, cfg.dt)
@@ -283,7 +282,7 @@ def batch_terms(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=No
         _, out0 = f(jnp.zeros((), dtype), y0, args)
         zero = jnp.zeros((), dtype)
         ninf = jnp.asarray(-jnp.inf, dtype)
-        return y0, _Acc(zero, zero, zero, zero, ninf, out0.tau, zero, ninf)
+        return y0, _Acc(zero, zero, zero, zero, ninf, out0.tau, zero, zero)
 
     def record(acc, y, out, t, weight):
         return _accumulate(acc, y.q - out.q_ref, out.tau, dt, temp, weight, t=t, conv=conv)
@@ -305,7 +304,7 @@ def batch_terms(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=No
     _, out_fin = vector_field(t_fin, y_fin, args)
     acc = tree_unbatch(soa_call(record, acc, y_fin, out_fin, t_fin, 0.0), b)
     return RolloutTerms(acc.ise, acc.tau2, acc.abs_dtau / t_fin, acc.peak, temp * acc.lse,
-                        acc.t_conv, conv[1] * acc.lse_conv)
+                        acc.t_conv, acc.out_conv)
 
 
 def rollout_terms(gains, scenario, cfg: ObjectiveConfig, model=None, reference=None

@@ -18,7 +18,7 @@ worst scenario it visited by the exact metric.
 Metrics (the ascent follows a smooth surrogate where the metric is not smooth):
 
 - ``convergence_time``: the last time max_j |e1_j| > tol (exact), ascended
-  through the smooth soft-max of the times outside the tolerance
+  through the smooth time spent outside the tolerance, Σ dt·σ(log(|e1|/tol)/s)
   (``RolloutTerms.soft_conv``);
 - ``ise``: ∫‖e1‖² dt (smooth);
 - ``peak_torque``: max |τ| (exact), ascended through T·logsumexp(|τ|/T).
