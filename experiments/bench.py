@@ -2,8 +2,18 @@
 
 The B-FTTC + FTDO loop on the paper's case (RK4, dt = 1 ms, eps = 1e-4), timed as
 
-* JAX, :func:`ftdo_jax.fast.fast_rollout`, on one device (``jax``) and sharded
-  over all local devices (``jax_sharded``), float64 and float32;
+* JAX, :func:`ftdo_jax.batch.batch_rollout` (the one closed loop, struct of
+  arrays) on one device (``jax``), float64 and float32;
+* the study engine (:func:`ftdo_jax.study.run_study`, every device): the
+  default scenario families with model error (``study``), without
+  (``study_nominal``), and a three-link planar arm (``planar3``), with CPU
+  time per sample-step with and without compilation;
+* one step of the default tuner (``tune_step``: the objective's gradient and
+  an Adam update) against the forward objective;
+* diffrax (``diffrax``, ``diffrax_grad``): the same vector field through
+  ``diffrax.diffeqsolve`` with a fixed-step classical RK4 tableau, vmapped,
+  and its gradient with ``RecursiveCheckpointAdjoint``, beside
+  ``batch_rollout`` on the same batch, when diffrax is installed;
 * JAX, ``vmap`` of :func:`ftdo_jax.simulate` (``jax_vmap``: the straightforward
   version that records every sample), for reference;
 * the gradient of a tracking cost (mean ∫‖e1‖² dt) with respect to the gains,
@@ -40,9 +50,11 @@ SEED = 0
 JAX_HORIZON = {"quick": {1: 2.0, 64: 1.0, 1024: 0.5, 4096: 0.25},
                "full": {1: 10.0, 64: 5.0, 1024: 2.0, 4096: 2.0}}
 REPEATS = {"quick": 3, "full": 7}
-#: which (dtype, batch) also run sharded over all devices
-SHARDED = {"quick": {"float64": (1024, 4096), "float32": (4096,)},
-           "full": {"float64": (64, 1024, 4096), "float32": (64, 1024, 4096)}}
+#: study rows: (batch, horizon [s])
+STUDY = {"quick": (4096, 0.5), "full": (4096, 10.0)}
+PLANAR3 = {"quick": (1024, 0.5), "full": (4096, 2.0)}
+#: diffrax against batch_rollout: (batch, horizon [s])
+DIFFRAX = {"quick": (1024, 0.2), "full": (4096, 1.0)}
 #: vmap(simulate), recording every sample: (batch, horizon)
 VMAP = {"quick": (4096, 0.1), "full": (4096, 0.5)}
 #: gradient of the tracking cost: (batch, horizon)
@@ -124,26 +136,180 @@ def _record(impl, dtype, batch, n_steps, wall, cpu=None, **extra) -> dict:
 # ----------------------------------------------------------------- JAX
 
 
-def bench_jax(dtype: str, batch: int, t_final: float, repeats: int, *, sharded: bool) -> dict:
-    """Forward rollouts of :func:`fast_rollout` on one device or all of them."""
-    import jax
+def bench_jax(dtype: str, batch: int, t_final: float, repeats: int) -> dict:
+    """Forward rollouts of :func:`ftdo_jax.batch.batch_rollout` on one device."""
     import jax.numpy as jnp
 
-    from ftdo_jax.fast import fast_rollout
+    from ftdo_jax.batch import batch_rollout
 
     set_dtype(dtype)
     q0 = jnp.asarray(initial_states(batch), dtype=jnp.dtype(dtype))
-    devices = jax.local_devices() if sharded else jax.local_devices()[:1]
     n_steps = int(round(t_final / DT))
 
     def call():
-        return fast_rollout(q0=q0, t_final=t_final, dt=DT, eps=EPS, devices=devices).q
+        return batch_rollout(q0=q0, t_final=t_final, dt=DT, eps=EPS).q
 
     first, wall, walls, cpu = time_calls(call, repeats)
-    res = fast_rollout(q0=q0, t_final=t_final, dt=DT, eps=EPS, devices=devices)
-    return _record("jax_sharded" if sharded else "jax", dtype, batch, n_steps, wall, cpu,
-                   compile_s=max(first - wall, 0.0), repeats=walls, n_devices=len(devices),
-                   diverged=int(np.sum(np.asarray(res.diverged))))
+    res = batch_rollout(q0=q0, t_final=t_final, dt=DT, eps=EPS)
+    return _record("jax", dtype, batch, n_steps, wall, cpu, compile_s=max(first - wall, 0.0),
+                   repeats=walls, n_devices=1, diverged=int(np.sum(np.asarray(res.diverged))))
+
+
+def bench_study(impl: str, batch: int, t_final: float, *, families=None, arm=None) -> dict:
+    """The study engine (``ftdo montecarlo``'s) on ``batch`` random scenarios over
+    every device: the first call (compile included) and a second one."""
+    import dataclasses
+
+    import jax
+
+    from ftdo_jax.gains import Gains
+    from ftdo_jax.scenarios import ScenarioConfig
+    from ftdo_jax.study import LoopSpec, StudySpec, run_study
+
+    set_dtype("float64")
+    cfg = ScenarioConfig() if families is None else dataclasses.replace(
+        ScenarioConfig(), families=tuple(families))
+    n_joints = 2 if arm is None else arm.n_joints
+    spec = StudySpec(loop=LoopSpec(t_final=t_final, dt=DT, eps=EPS), scenarios=cfg, n=batch,
+                     seed=SEED, chunk=batch, model=arm,
+                     gains=None if arm is None else Gains().for_joints(n_joints))
+    n_steps = int(round(t_final / DT))
+    times = []
+    for _ in range(2):
+        t0, c0 = time.perf_counter(), time.process_time()
+        res = run_study(spec)
+        times.append((time.perf_counter() - t0, time.process_time() - c0))
+    (w1, c1), (w2, c2) = times
+    steps = batch * n_steps
+    return _record(impl, "float64", batch, n_steps, w2, c2, compile_s=max(w1 - w2, 0.0),
+                   cpu_ns_per_step_with_compile=c1 / steps * 1e9, wall_s_with_compile=w1,
+                   n_devices=jax.device_count(), families=list(cfg.families),
+                   n_joints=n_joints, diverged=int(np.sum(res.samples["diverged"])))
+
+
+def bench_tune_step(repeats: int) -> list[dict]:
+    """One step of the default tuner (value and gradient of the objective on its
+    training batch, then an Adam update) against the forward objective."""
+    import jax
+    import optax
+    from ftdo_jax.tune.cli import DEFAULTS
+    from ftdo_jax.tune.objective import ObjectiveConfig, objective
+
+    from ftdo_jax import Gains
+    from ftdo_jax._pytree import as_arrays
+    from ftdo_jax.scenarios import ScenarioConfig, draw_scenarios
+
+    set_dtype("float64")
+    obj = {k: v for k, v in DEFAULTS["objective"].items()
+           if k in {f.name for f in __import__("dataclasses").fields(ObjectiveConfig)}}
+    cfg = ObjectiveConfig(**obj)
+    b = int(DEFAULTS["tune"]["train_size"])
+    scen = draw_scenarios(jax.random.PRNGKey(SEED), b, ScenarioConfig())
+    gains = as_arrays(Gains(), jax.numpy.float64)
+    opt = optax.adam(1e-2)
+    state = opt.init(gains)
+    fwd = jax.jit(lambda g: objective(g, scen, cfg))
+
+    @jax.jit
+    def step(g, st):
+        loss, grads = jax.value_and_grad(lambda x: objective(x, scen, cfg))(g)
+        upd, st = opt.update(grads, st, g)
+        return optax.apply_updates(g, upd), st, loss
+
+    first_f, t_f, _, cpu_f = time_calls(lambda: fwd(gains), repeats)
+    first_g, t_g, _, cpu_g = time_calls(lambda: step(gains, state)[2], repeats)
+    n = cfg.n_steps
+    return [_record("tune_forward", "float64", b, n, t_f, cpu_f, compile_s=max(first_f - t_f, 0)),
+            _record("tune_step", "float64", b, n, t_g, cpu_g, compile_s=max(first_g - t_g, 0),
+                    cost_vs_forward=t_g / t_f, cpu_vs_forward=cpu_g / cpu_f,
+                    checkpoint_chunk=cfg.chunk)]
+
+
+def diffrax_rk4():
+    """Classical RK4 as a diffrax explicit Runge–Kutta solver class."""
+    from typing import ClassVar
+
+    import diffrax
+
+    tb = diffrax.ButcherTableau(
+        c=np.array([0.5, 0.5, 1.0]), b_sol=np.array([1 / 6, 1 / 3, 1 / 3, 1 / 6]),
+        b_error=np.zeros(4),
+        a_lower=(np.array([0.5]), np.array([0.0, 0.5]), np.array([0.0, 0.0, 1.0])))
+
+    class RK4(diffrax.AbstractERK):
+        tableau: ClassVar = tb
+        interpolation_cls: ClassVar = diffrax.LocalLinearInterpolation
+
+        def order(self, terms):
+            return 4
+
+    return RK4
+
+
+def bench_diffrax(batch: int, t_final: float, repeats: int) -> list[dict]:
+    """The closed loop through ``diffrax.diffeqsolve`` (fixed-step RK4, vmapped),
+    forward and gradient of the mean final ‖e1‖², beside ``batch_rollout``."""
+    import jax
+    import jax.numpy as jnp
+
+    from ftdo_jax import Gains, TwoLinkArm
+    from ftdo_jax._pytree import as_arrays
+    from ftdo_jax.batch import make_batch_rollout
+    from ftdo_jax.closed_loop import LoopArgs, LoopState, make_vector_field
+    from ftdo_jax.controllers import get_controller
+    from ftdo_jax.disturbance import SinusoidForce
+    from ftdo_jax.reference import SinusoidReference
+
+    try:
+        import diffrax
+    except ImportError:
+        return []
+    set_dtype("float64")
+    ctrl = get_controller("bfttc_ftdo")
+    n_steps = int(round(t_final / DT))
+    arm, gains = as_arrays(TwoLinkArm(), jnp.float64), as_arrays(Gains(), jnp.float64)
+    ref, dist = as_arrays(SinusoidReference(), jnp.float64), as_arrays(SinusoidForce(), jnp.float64)
+    q0 = jnp.asarray(initial_states(batch))
+    dq0 = jnp.zeros_like(q0)
+    f = make_vector_field(ctrl, EPS, model_is_plant=True)
+    term = diffrax.ODETerm(lambda t, y, args: f(t, y, args)[0])
+    solver = diffrax_rk4()()
+
+    def solve_one(g, q, adjoint):
+        args = LoopArgs(arm, arm, g, ref, dist)
+        y0 = LoopState(q, jnp.zeros_like(q), ctrl.init(g, q, jnp.zeros_like(q)))
+        sol = diffrax.diffeqsolve(term, solver, 0.0, n_steps * DT, DT, y0, args,
+                                  saveat=diffrax.SaveAt(t1=True), max_steps=n_steps + 1,
+                                  stepsize_controller=diffrax.ConstantStepSize(), adjoint=adjoint,
+                                  throw=False)
+        return jax.tree_util.tree_map(lambda x: x[-1], sol.ys)
+
+    def dfx_cost(g):
+        y = jax.vmap(lambda q: solve_one(g, q, diffrax.RecursiveCheckpointAdjoint()))(q0)
+        return jnp.mean(jnp.sum((y.q - ref(n_steps * DT)) ** 2, axis=-1))
+
+    run = make_batch_rollout("bfttc_ftdo", EPS, dt=DT, n_steps=n_steps, model_is_plant=True,
+                             checkpoint=True)
+
+    def soa_cost(g):
+        y = run(arm, arm, g, ref, dist, q0, dq0)
+        return jnp.mean(jnp.sum((y.q - ref(n_steps * DT)) ** 2, axis=-1))
+
+    out = []
+    walls = {}
+    for impl, fn in (("diffrax", jax.jit(dfx_cost)), ("jax_batch", jax.jit(soa_cost)),
+                     ("diffrax_grad", jax.jit(jax.grad(dfx_cost))),
+                     ("jax_batch_grad", jax.jit(jax.grad(soa_cost)))):
+        first, wall, _, cpu = time_calls(lambda fn=fn: fn(gains), repeats)
+        walls[impl] = wall
+        out.append(_record(impl, "float64", batch, n_steps, wall, cpu,
+                           compile_s=max(first - wall, 0.0), n_devices=1,
+                           note="diffrax RK4 tableau, ConstantStepSize, vmapped"
+                           if impl.startswith("diffrax") else "batch_rollout, checkpointed"))
+    for r in out:
+        if r["impl"].endswith("_grad"):
+            r["cost_vs_forward"] = walls[r["impl"]] / walls[r["impl"][:-5]]
+    return out
 
 
 def bench_jax_vmap(batch: int, t_final: float, repeats: int) -> dict:
@@ -170,8 +336,8 @@ def bench_gradient(batch: int, t_final: float, repeats: int) -> list[dict]:
 
     from ftdo_jax import Gains, TwoLinkArm
     from ftdo_jax._pytree import as_arrays
+    from ftdo_jax.batch import make_batch_rollout
     from ftdo_jax.disturbance import SinusoidForce
-    from ftdo_jax.fast import make_fast_rollout
     from ftdo_jax.reference import SinusoidReference
 
     set_dtype("float64")
@@ -183,8 +349,8 @@ def bench_gradient(batch: int, t_final: float, repeats: int) -> list[dict]:
     dq0 = jnp.zeros_like(q0)
 
     def cost_fn(checkpoint):
-        run = make_fast_rollout("bfttc_ftdo", EPS, dt=DT, n_steps=n_steps, model_is_plant=True,
-                                checkpoint=checkpoint)
+        run = make_batch_rollout("bfttc_ftdo", EPS, dt=DT, n_steps=n_steps, model_is_plant=True,
+                                 checkpoint=checkpoint)
         return lambda g: jnp.mean(run(arm, arm, g, ref, dist, q0, dq0).ise)
 
     def temp_mib(jitted):
@@ -244,16 +410,16 @@ def bench_scipy(n_samples: int, t_final: float) -> dict:
 def check_agreement(n_samples: int = 4, t_final: float = 0.5, tol: float = AGREE_TOL) -> dict:
     """Final (q, q̇, Γ) of every implementation against ``simulate`` (float64).
 
-    Checked to ``tol`` (max abs difference): the fast rollout (float64), NumPy
+    Checked to ``tol`` (max abs difference): the batched rollout (float64), NumPy
     RK4, and SciPy RK45 at rtol 1e-9. Reported only: SciPy at the benchmark's
-    rtol 1e-6 (its own error is of that order) and the fast rollout in float32.
+    rtol 1e-6 (its own error is of that order) and the batched rollout in float32.
     """
     import jax
     import jax.numpy as jnp
     from ftdo_jax.experiments.baselines_numpy import PaperCase, rollout_numpy, rollout_scipy
 
     from ftdo_jax import Gains, TwoLinkArm, simulate
-    from ftdo_jax.fast import fast_rollout
+    from ftdo_jax.batch import batch_rollout
 
     set_dtype("float64")
     q0 = initial_states(n_samples)
@@ -265,19 +431,19 @@ def check_agreement(n_samples: int = 4, t_final: float = 0.5, tol: float = AGREE
         return np.stack([np.asarray(a, float).reshape(-1) for a in y], 0)
 
     case = PaperCase(eps=EPS)
-    fast = fast_rollout(q0=jnp.asarray(q0), t_final=t_final, dt=DT, eps=EPS)
+    fast = batch_rollout(q0=jnp.asarray(q0), t_final=t_final, dt=DT, eps=EPS)
     results = {
-        "jax_fast_float64": flat((fast.q, fast.dq, fast.ctrl)),
+        "jax_batch_float64": flat((fast.q, fast.dq, fast.ctrl)),
         "numpy": flat(rollout_numpy(case, q0, t_final=t_final, dt=DT)),
         "scipy_rtol1e-9": flat(rollout_scipy(case, q0, t_final=t_final, rtol=1e-9, atol=1e-12)[0]),
         "scipy_rtol1e-6": flat(rollout_scipy(case, q0, t_final=t_final, rtol=SCIPY_RTOL,
                                              atol=SCIPY_ATOL)[0]),
     }
     set_dtype("float32")
-    f32 = fast_rollout(q0=jnp.asarray(q0, jnp.float32), t_final=t_final, dt=DT, eps=EPS)
-    results["jax_fast_float32"] = flat((f32.q, f32.dq, f32.ctrl))
+    f32 = batch_rollout(q0=jnp.asarray(q0, jnp.float32), t_final=t_final, dt=DT, eps=EPS)
+    results["jax_batch_float32"] = flat((f32.q, f32.dq, f32.ctrl))
     set_dtype("float64")
-    checked = ("jax_fast_float64", "numpy", "scipy_rtol1e-9")
+    checked = ("jax_batch_float64", "numpy", "scipy_rtol1e-9")
     dev = {k: float(np.max(np.abs(v - ref))) for k, v in results.items()}
     return {"reference": "simulate (float64)", "n_samples": n_samples, "t_final": t_final,
             "tol": tol, "max_abs_diff": dev, "checked": list(checked),
@@ -313,7 +479,7 @@ def transcendental_costs(n: int = 8192, reps: int = 500) -> dict:
 
 
 def hlo_op_counts(batch: int = 4096) -> dict:
-    """Elementwise ops on (batch,) arrays in the compiled fast rollout (one RK4
+    """Elementwise ops on (batch,) arrays in the compiled batched rollout (one RK4
     stage, the body of its inner scan), and the transcendentals among them."""
     import re
     from collections import Counter
@@ -323,12 +489,12 @@ def hlo_op_counts(batch: int = 4096) -> dict:
 
     from ftdo_jax import Gains, TwoLinkArm
     from ftdo_jax._pytree import as_arrays
+    from ftdo_jax.batch import make_batch_rollout
     from ftdo_jax.disturbance import SinusoidForce
-    from ftdo_jax.fast import make_fast_rollout
     from ftdo_jax.reference import SinusoidReference
 
     set_dtype("float64")
-    run = jax.jit(make_fast_rollout("bfttc_ftdo", EPS, dt=DT, n_steps=10, model_is_plant=True))
+    run = jax.jit(make_batch_rollout("bfttc_ftdo", EPS, dt=DT, n_steps=10, model_is_plant=True))
     args = [as_arrays(x, jnp.float64) for x in
             (TwoLinkArm(), TwoLinkArm(), Gains(), SinusoidReference(), SinusoidForce())]
     q0 = jnp.full((batch, 2), 0.2)
@@ -342,14 +508,64 @@ def hlo_op_counts(batch: int = 4096) -> dict:
                     "the work outside it (initial stage inputs, divergence check)"}
 
 
+#: XLA CPU flags compared by ``--diagnostics`` (each in a fresh process).
+XLA_FLAG_VARIANTS = {
+    "default": "",
+    "thunk_runtime_off": "--xla_cpu_use_thunk_runtime=false",
+    "vector_width_512": "--xla_cpu_prefer_vector_width=512",
+    "fast_math_honouring_nan_inf": (
+        "--xla_cpu_enable_fast_math=true --xla_cpu_fast_math_honor_nans=true "
+        "--xla_cpu_fast_math_honor_infs=true --xla_cpu_fast_math_honor_division=true "
+        "--xla_cpu_fast_math_honor_functions=true"),
+    "fusion_emitters_off": "--xla_cpu_use_fusion_emitters=false",
+}
+
+_FLAG_PROBE = r"""
+import json, sys, time
+import jax, numpy as np
+jax.config.update("jax_enable_x64", True)
+from ftdo_jax import TwoLinkArm
+from ftdo_jax.batch import batch_rollout
+B, T = int(sys.argv[1]), float(sys.argv[2])
+q0 = 0.2 + 0.1 * np.random.default_rng(0).standard_normal((B, 2))
+out = {}
+for name, kw in (("nominal", {}), ("model_error", {"model": TwoLinkArm(m2=0.9)})):
+    c0 = time.process_time()
+    r = jax.block_until_ready(batch_rollout(q0=q0, t_final=T, **kw))
+    first = time.process_time() - c0
+    c0 = time.process_time()
+    jax.block_until_ready(batch_rollout(q0=q0, t_final=T, **kw).q)
+    cpu = time.process_time() - c0
+    out[name] = {"cpu_ns_per_step": cpu / (B * round(T / 1e-3)) * 1e9, "compile_cpu_s": first - cpu,
+                 "checksum": float(np.asarray(r.q).sum())}
+print(json.dumps(out))
+"""
+
+
+def xla_flag_costs(batch: int = 4096, t_final: float = 0.5) -> dict:
+    """CPU ns per sample-step and compile CPU seconds of ``batch_rollout`` (one
+    device, float64, nominal and with model error) under each of
+    :data:`XLA_FLAG_VARIANTS`, each in a fresh process."""
+    import subprocess
+
+    out = {}
+    for name, flags in XLA_FLAG_VARIANTS.items():
+        env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
+        p = subprocess.run([sys.executable, "-c", _FLAG_PROBE, str(batch), str(t_final)],
+                           env=env, capture_output=True, text=True)
+        out[name] = (json.loads(p.stdout.strip().splitlines()[-1]) if p.returncode == 0
+                     else {"error": p.stderr.strip().splitlines()[-1:]})
+    return out
+
+
 # ----------------------------------------------------------------- report
 
 
 def ratios(results: list[dict]) -> dict:
-    """JAX (best of one device and sharded) over NumPy per batch, and over SciPy."""
+    """JAX (batch_rollout, one device) over NumPy per batch, and over SciPy."""
     best = {}
     for r in results:
-        if r["impl"] in ("jax", "jax_sharded") and r["dtype"] == "float64":
+        if r["impl"] == "jax" and r["dtype"] == "float64":
             best[r["batch"]] = max(best.get(r["batch"], 0.0), r["steps_per_s"])
     numpy_ = {r["batch"]: r["steps_per_s"] for r in results if r["impl"] == "numpy"}
     scipy_ = [r["steps_per_s"] for r in results if r["impl"] == "scipy"]
@@ -370,6 +586,9 @@ def format_table(report: dict) -> str:
             note += f"{', ' if note else ''}temp {r['temp_mib']:.1f} MiB"
         if r["impl"] == "scipy":
             note = f"RK45 rtol {r['rtol']:g}, {r['nfev']} f-evals"
+        if "cpu_ns_per_step_with_compile" in r:
+            note += (f"{', ' if note else ''}{r['cpu_ns_per_step_with_compile']:.4g} CPU ns/step "
+                     f"with compile ({r['wall_s_with_compile']:.1f} s wall)")
         if r.get("diverged"):
             note += f" {r['diverged']} diverged"
         comp = f"{r['compile_s']:10.2f}" if "compile_s" in r else f"{'-':>10}"
@@ -403,11 +622,20 @@ def run_bench(quick: bool = True, log=print) -> dict:
     rep = REPEATS[mode]
     for dtype in ("float64", "float32"):
         for b in BATCHES:
-            res.append(bench_jax(dtype, b, JAX_HORIZON[mode][b], rep, sharded=False))
+            res.append(bench_jax(dtype, b, JAX_HORIZON[mode][b], rep))
             log(f"  {res[-1]['impl']} {dtype} B={b}: {res[-1]['steps_per_s']:.4g} steps/s")
-            if b in SHARDED[mode][dtype]:
-                res.append(bench_jax(dtype, b, JAX_HORIZON[mode][b], rep, sharded=True))
-                log(f"  {res[-1]['impl']} {dtype} B={b}: {res[-1]['steps_per_s']:.4g} steps/s")
+    from ftdo_jax.planar import default_planar_arm
+
+    for impl, kw, (b, t) in (
+            ("study", {}, STUDY[mode]),
+            ("study_nominal", {"families": ("sinusoid", "initial_state")}, STUDY[mode]),
+            ("planar3", {"arm": default_planar_arm(3)}, PLANAR3[mode])):
+        res.append(bench_study(impl, b, t, **kw))
+        log(f"  {impl} B={b} {t} s: CPU {res[-1]['cpu_ns_per_step']:.4g} ns/step, "
+            f"{res[-1]['cpu_ns_per_step_with_compile']:.4g} with compile")
+    res.extend(bench_tune_step(rep))
+    log(f"  tune_step: {res[-1]['cost_vs_forward']:.2f}x forward")
+    res.extend(bench_diffrax(*DIFFRAX[mode], rep))
     b, t = VMAP[mode]
     res.append(bench_jax_vmap(b, t, rep))
     log(f"  jax_vmap B={b}: {res[-1]['steps_per_s']:.4g} steps/s")
@@ -432,15 +660,15 @@ def register(sub, common) -> None:
     p = sub.add_parser(
         "bench", parents=[common], help="throughput of JAX against NumPy and SciPy",
         description="Time the B-FTTC + FTDO closed loop (paper case, RK4, dt = 1 ms) in JAX "
-                    "(one device and sharded, float64 and float32, and its gradient) against "
+                    "(batched rollout in float64 and float32 and its gradient, the study engine, a tuner step, diffrax) against "
                     "NumPy and SciPy baselines; print a table and check agreement. --dtype is "
                     "ignored: both precisions are timed.",
     )
     p.add_argument("--quick", action="store_true", help="short horizons and few repeats (< 3 min)")
     p.add_argument("--out", metavar="FILE.json", help="write the report as JSON")
     p.add_argument("--diagnostics", action="store_true",
-                   help="also time float64 exp/log/sin/tanh in XLA and NumPy, and count the "
-                        "ops in the compiled fast rollout")
+                   help="also time float64 exp/log/sin/tanh in XLA and NumPy, count the ops "
+                        "in the compiled batched rollout, and compare XLA CPU flags")
     p.set_defaults(func=run)
 
 
@@ -459,12 +687,17 @@ def run(args) -> int:
     if args.diagnostics:
         report["transcendentals_cpu_ns"] = transcendental_costs()
         report["hlo_op_counts"] = hlo_op_counts()
+        report["xla_flags"] = xla_flag_costs()
     print(format_table(report))
     if args.diagnostics:
         for k, v in report["transcendentals_cpu_ns"].items():
             print(f"float64 {k:<5} CPU ns/element: XLA {v['xla_ns']:.2f}, NumPy {v['numpy_ns']:.2f}")
-        print("compiled fast rollout (static counts):", {k: v for k, v in report["hlo_op_counts"].items()
+        print("compiled batched rollout (static counts):", {k: v for k, v in report["hlo_op_counts"].items()
                                                          if k != "note"})
+        for k, v in report["xla_flags"].items():
+            print(f"XLA_FLAGS {k:<28} " + ", ".join(
+                f"{case} {r['cpu_ns_per_step']:.0f} CPU ns/step (compile {r['compile_cpu_s']:.1f} s)"
+                for case, r in v.items()) if "error" not in v else f"XLA_FLAGS {k}: {v['error']}")
     print(f"total {report['total_s']:.0f} s")
     if args.out:
         with open(args.out, "w") as fh:

@@ -33,7 +33,7 @@ DEFAULTS = {
     "seed": 0,
     "t_final": 10.0,
     "chunk": 1024,
-    "block": None,  # None: 64 on CPU, 1024 on accelerators
+    "block": None,  # None: 1024 on CPU, 8192 on accelerators
     "tol": 1e-3,
     "out": "montecarlo",
 }
@@ -69,16 +69,62 @@ def register(sub, common):
                    help="model error ±P %% (default 20; 0 <= P < 100)")
     p.add_argument("--chunk", type=int, help="samples per chunk, written to disk as it finishes "
                    "(default 1024)")
-    p.add_argument("--block", type=int, help="samples vmapped together per device (default 64 "
-                   "on CPU); results are bit-identical for one block size")
+    p.add_argument("--block", type=int, help="samples computed together per device (default "
+                   "1024 on CPU, 8192 on accelerators); results are bit-identical for one block "
+                   "size")
     p.add_argument("--resume", metavar="DIR", help="continue the study in DIR (its settings are "
                    "read from DIR/run.json)")
     p.add_argument("--no-plots", dest="plots", action="store_false", help="skip the figures")
+    add_distributed_options(p)
+    p.set_defaults(func=run, plots=True)
+
+
+def add_distributed_options(p):
+    """``--distributed`` and ``--coordinator/--num-processes/--process-id`` (also ``ftdo sweep``)."""
     p.add_argument("--distributed", action="store_true",
                    help="call jax.distributed.initialize() first: one process per host, the "
-                        "mesh spans every host's devices (coordinator from the environment: "
+                        "study spans every process's devices (coordinator from the environment: "
                         "SLURM, Open MPI, or JAX_COORDINATOR_ADDRESS etc.)")
-    p.set_defaults(func=run, plots=True)
+    p.add_argument("--coordinator", metavar="HOST:PORT",
+                   help="multi-process run: the coordinator's address (process 0 listens there); "
+                        "with --num-processes and --process-id")
+    p.add_argument("--num-processes", type=int, metavar="N", help="multi-process run: processes")
+    p.add_argument("--process-id", type=int, metavar="I",
+                   help="multi-process run: this process's index, 0 … N−1 (0 writes the results)")
+
+
+def start_distributed(args) -> None:
+    """``jax.distributed.initialize`` from the options, before anything touches a device.
+
+    Every process runs the blocks of its own devices; results are gathered per
+    chunk and process 0 writes them (:func:`ftdo_jax.study.run_chunks`).
+    """
+    from ftdo_jax.errors import ConfigError
+
+    given = {"coordinator": args.coordinator, "num_processes": args.num_processes,
+             "process_id": args.process_id}
+    if all(v is None for v in given.values()):
+        if getattr(args, "distributed", False):
+            import jax
+
+            jax.distributed.initialize()
+        return
+    missing = [k for k, v in given.items() if v is None]
+    if missing:
+        raise ConfigError(f"--{missing[0].replace('_', '-')}", None,
+                          "--coordinator, --num-processes and --process-id go together")
+    host, _, port = str(args.coordinator).rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ConfigError("--coordinator", args.coordinator, "must be HOST:PORT (port 1-65535)")
+    if args.num_processes < 1:
+        raise ConfigError("--num-processes", args.num_processes, "must be an integer >= 1")
+    if not 0 <= args.process_id < args.num_processes:
+        raise ConfigError("--process-id", args.process_id,
+                          f"must lie in 0 … {args.num_processes - 1}")
+    import jax
+
+    jax.distributed.initialize(coordinator_address=args.coordinator,
+                               num_processes=args.num_processes, process_id=args.process_id)
 
 
 def add_study_options(p):
@@ -259,6 +305,7 @@ def _prepare(args):
 
     from ftdo_jax import validate
     from ftdo_jax.config import load_toml
+    from ftdo_jax.metrics import DEFAULT_T_SS
     from ftdo_jax.scenarios import ScenarioConfig
     from ftdo_jax.study import ChunkStore, LoopSpec, StudySpec
 
@@ -278,12 +325,13 @@ def _prepare(args):
     loops = resolve_controllers(args, table, float(t_final))
     bounds = _bounds(loops)
     t_obs = bounds["T4"] if bounds else 0.0
+    t_ss = bounds["T5"] if bounds else DEFAULT_T_SS
     dtype = np.float64 if args.dtype == "float64" else np.float32
     specs = {}
     for name, s in loops.items():
         spec = StudySpec(
             loop=LoopSpec(controller=name, t_final=s.t_final, dt=s.dt, eps=s.eps, tol=float(tol),
-                          t_obs=float(t_obs)),
+                          t_obs=float(t_obs), t_ss=float(t_ss)),
             scenarios=scenarios, n=n, seed=seed, chunk=chunk, block=block, gains=s.gains,
             model=s.arm, reference=s.reference,
         )
@@ -303,10 +351,7 @@ def run(args) -> int:
     from ftdo_jax.errors import ConfigError
     from ftdo_jax.study import run_study, summarize
 
-    if getattr(args, "distributed", False):
-        import jax
-
-        jax.distributed.initialize()  # before anything touches a device
+    start_distributed(args)  # before anything touches a device
     if args.resume:
         args = _load_resume(args)
     try:
@@ -318,13 +363,14 @@ def run(args) -> int:
     specs, loops, bounds, scenarios, dtype, (n, seed, t_final, chunk, block, tol, out) = prep
 
     validate.ready()
-    out.mkdir(parents=True, exist_ok=True)
-    run_json = {k: getattr(args, k, None) for k in RESUMED}
-    from ftdo_jax.study import _atomic_write
-
-    _atomic_write(out / "run.json", json.dumps(run_json, indent=2).encode())
-
     import jax
+
+    if jax.process_index() == 0:  # process 0 writes everything
+        out.mkdir(parents=True, exist_ok=True)
+        run_json = {k: getattr(args, k, None) for k in RESUMED}
+        from ftdo_jax.study import _atomic_write
+
+        _atomic_write(out / "run.json", json.dumps(run_json, indent=2).encode())
 
     results, t_start = {}, time.perf_counter()
     for name, spec in specs.items():
@@ -364,7 +410,10 @@ def run(args) -> int:
         if args.plots:
             summary["plots"] = make_plots(results, out, t5=t5, t_final=float(t_final))
             (out / "summary.json").write_text(validate.dumps(summary, indent=2))
-    print_summary(summary, out)
+        print_summary(summary, out)
+    else:
+        print(f"process {jax.process_index()} of {jax.process_count()}: done "
+              f"(process 0 writes {out})")
     return 0
 
 

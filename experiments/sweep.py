@@ -26,7 +26,7 @@ OUT = "sweep"
 
 
 def register(sub, common):
-    from ftdo_jax.experiments.montecarlo import add_study_options
+    from ftdo_jax.experiments.montecarlo import add_distributed_options, add_study_options
 
     p = sub.add_parser("sweep", parents=[common], help="convergence time over a grid of q(0)",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -39,6 +39,7 @@ def register(sub, common):
                    help="initial rates [rad/s] (default 0 0)")
     p.add_argument("--chunk", type=int, default=1024, help="samples per chunk (default 1024)")
     p.add_argument("--block", type=int, help="samples vmapped together per device")
+    add_distributed_options(p)
     p.set_defaults(func=run)
 
 
@@ -96,12 +97,14 @@ def grid_scenarios(q1, q2, dq0, nominal, dtype):
 
 def run(args) -> int:
     import numpy as np
-    from ftdo_jax.experiments.montecarlo import _bounds, resolve_controllers
+    from ftdo_jax.experiments.montecarlo import _bounds, resolve_controllers, start_distributed
     from tqdm import tqdm
 
     from ftdo_jax import validate
+    from ftdo_jax.metrics import DEFAULT_T_SS
     from ftdo_jax.study import LoopSpec, run_batch
 
+    start_distributed(args)  # before anything touches a device
     # ---- everything is checked before anything runs or is written
     q1, q2 = grid_axis(args.q1, "q1"), grid_axis(args.q2, "q2")
     validate.numbers("dq0", list(args.dq0), shapes=[(2,)], what="two finite numbers")
@@ -145,14 +148,19 @@ def run(args) -> int:
     tol = validate.tol(args.tol if args.tol is not None else 1e-3)
     dtype = np.float64 if args.dtype == "float64" else np.float32
     validate.ready()
-    out.mkdir(parents=True, exist_ok=True)
+    import jax
+
+    writer = jax.process_index() == 0  # process 0 writes everything
+    if writer:
+        out.mkdir(parents=True, exist_ok=True)
     grids, report, arrays = {}, {"q1": list(args.q1), "q2": list(args.q2), "dq0": args.dq0,
                                  "t_final": float(t_final), "tol": tol, "bounds": bounds,
                                  "controllers": {}}, {"q1": q1, "q2": q2}
     for name, s in loops.items():
         scen = grid_scenarios(q1, q2, args.dq0, s.arm, dtype)
         spec = LoopSpec(controller=name, t_final=s.t_final, dt=s.dt, eps=s.eps, tol=float(tol),
-                        t_obs=bounds["T4"] if bounds else 0.0, model_is_plant=True)
+                        t_obs=bounds["T4"] if bounds else 0.0,
+                        t_ss=bounds["T5"] if bounds else DEFAULT_T_SS, model_is_plant=True)
         with tqdm(total=q1.size * q2.size, unit="sample", desc=name, file=sys.stderr) as bar:
             r = run_batch(scen, spec, gains=s.gains, model=s.arm, reference=s.reference,
                           chunk=args.chunk, block=args.block, progress=bar.update)
@@ -169,6 +177,10 @@ def run(args) -> int:
             "fraction_within_T5": float(np.mean(grid <= t5)) if t5 is not None else None,
             "wall_s": round(r.wall_s, 2),
         }
+    if not writer:
+        print(f"process {jax.process_index()} of {jax.process_count()}: done "
+              f"(process 0 writes {out})")
+        return 0
     from ftdo_jax.experiments.study_plots import heatmap_figure
 
     report["plot"] = Path(heatmap_figure(q1, q2, grids, out / "sweep_heatmap.png", t5=t5,

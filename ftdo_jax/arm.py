@@ -84,9 +84,8 @@ def kinetic_energy(arm, q, dq):
     return 0.5 * dq @ mass_matrix(arm, q) @ dq
 
 
-# Entries of eqs. (42)–(45) as separate arrays. The registered functions below
-# stack them into matrices; the struct-of-arrays rollout (ftdo_jax.fast) reads
-# them directly, since a stacked-then-sliced matrix is materialised by XLA.
+# Entries of eqs. (42)–(45) as separate arrays; the registered functions below
+# stack them into matrices.
 
 
 def two_link_mass_entries(arm: TwoLinkArm, q):
@@ -171,6 +170,12 @@ def forward_dynamics(arm, q, dq, tau, f_ext=None):
     if f_ext is not None:
         rhs = rhs - matvec(jnp.swapaxes(jacobian(arm, q), 0, 1), f_ext)
     return solve_small(mass_matrix(arm, q), rhs)
+
+
+def inverse_dynamics(arm, q, dq, acc):
+    """τ = M(q) q̈ + C(q, q̇) q̇ + G(q): the torque of eq. (8) (no force) for q̈ = ``acc``."""
+    return (matvec(mass_matrix(arm, q), acc) + matvec(coriolis_matrix(arm, q, dq), dq)
+            + gravity_vector(arm, q))
 
 
 def matvec(a, x):

@@ -16,7 +16,14 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
-from ftdo_jax.arm import forward_dynamics, jacobian, mass_matrix, matvec, solve_small
+from ftdo_jax.arm import (
+    forward_dynamics,
+    inverse_dynamics,
+    jacobian,
+    mass_matrix,
+    matvec,
+    solve_small,
+)
 
 
 class LoopState(NamedTuple):
@@ -56,16 +63,27 @@ def make_vector_field(controller, eps: float, *, model_is_plant: bool = False):
         (no model error); ``args.model`` is then not read. The controller is
         handed ``args.plant``, so XLA computes M, C, G once for both, and
         eq. (8) is split as q̈ = M⁻¹(τ − C q̇ − G) + ω with ω = −M⁻¹Jᵀf
-        (eq. 10), which saves one solve. Equal to the full form to rounding
-        (tests/test_fast.py). With model error it must stay False.
+        (eq. 10), which saves one solve. For a computed-torque controller
+        (``controller.accel``: τ = M a + C q̇ + G) the first term is a itself,
+        so q̈ = a + ω and τ is computed only where it is recorded. Equal to
+        the full form to rounding (tests/test_batch.py). With model error it
+        must stay False.
     """
 
     def f(t, y, args):
         model = args.plant if model_is_plant else args.model
+        force = args.disturbance(t)
+        if model_is_plant and controller.accel is not None:
+            acc, dctrl, omega_hat = controller.accel(
+                t, y.q, y.dq, y.ctrl, args.gains, model, args.reference, eps)
+            jf = matvec(jnp.swapaxes(jacobian(args.plant, y.q), 0, 1), force)
+            omega = -solve_small(mass_matrix(args.plant, y.q), jf)
+            tau = inverse_dynamics(model, y.q, y.dq, acc)
+            out = LoopOutputs(args.reference(t), tau, omega, omega_hat)
+            return LoopState(y.dq, acc + omega, dctrl), out
         tau, dctrl, omega_hat = controller.law(
             t, y.q, y.dq, y.ctrl, args.gains, model, args.reference, eps
         )
-        force = args.disturbance(t)
         if model_is_plant:
             jf = matvec(jnp.swapaxes(jacobian(args.plant, y.q), 0, 1), force)
             omega = -solve_small(mass_matrix(args.plant, y.q), jf)

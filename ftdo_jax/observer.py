@@ -28,9 +28,16 @@ def observer_estimate(E, gains, eps):
     return gains.kappa1 * E + gains.kappa2 * p_a + gains.kappa3 * p_b + gains.kappa4 * jnp.tanh(E)
 
 
-def observer_rate(model, q, dq, tau, omega_hat):
-    """Γ̇ of eq. (31): M⁻¹(τ − C v − G) + ω̂, with the controller's model."""
-    return forward_dynamics(model, q, dq, tau) + omega_hat
+def nominal_acceleration(model, q, dq, tau):
+    """M⁻¹(τ − C v − G) of eq. (31), with the controller's model."""
+    return forward_dynamics(model, q, dq, tau)
+
+
+def observer_rate(nominal_acc, omega_hat):
+    """Γ̇ of eq. (31): M⁻¹(τ − C v − G) + ω̂, given M⁻¹(τ − C v − G)
+    (:func:`nominal_acceleration`; for the computed-torque law of eq. (38) it is
+    eq. (38)'s bracket, exactly)."""
+    return nominal_acc + omega_hat
 
 
 def observer_init(dq0):

@@ -73,8 +73,11 @@ class Soa:
         return _obj(self.entries, self.shape)
 
     @classmethod
-    def from_grid(cls, grid: np.ndarray) -> "Soa":
-        return cls(tuple(np.asarray(grid, dtype=object).reshape(-1)), np.shape(grid))
+    def from_grid(cls, grid) -> "Soa":
+        """From an object array of entries (or one entry: a per-sample scalar)."""
+        if not isinstance(grid, np.ndarray):
+            return cls((grid,), ())
+        return cls(tuple(grid.reshape(-1)), grid.shape)
 
     def __getitem__(self, index) -> "Soa":
         """Static indexing of the per-sample array (``x[0]``: the first joint's (B,) entry)."""

@@ -48,7 +48,7 @@ from ftdo_jax.closed_loop import LoopArgs, LoopState, make_vector_field
 from ftdo_jax.controllers import get_controller
 from ftdo_jax.errors import ConfigError
 from ftdo_jax.integrate import _finite, rk4_step
-from ftdo_jax.metrics import DEFAULT_TOL, Metrics
+from ftdo_jax.metrics import DEFAULT_T_SS, DEFAULT_TOL, Metrics
 from ftdo_jax.online import accumulate, finalize, init_accumulator
 from ftdo_jax.powers import DEFAULT_EPS
 from ftdo_jax.reference import as_reference
@@ -76,6 +76,7 @@ class LoopSpec:
       eps: signed-power regularisation.
       tol: convergence tolerance [rad].
       t_obs: observer error is measured for t ≥ t_obs [s] (T4 by default in the CLI).
+      t_ss: steady-state chattering is measured for t ≥ t_ss [s] (T5 in the CLI).
       q_bound: |q| beyond this [rad] counts as divergence (as in ``simulate``).
       model_is_plant: the plant is the controller's model (no model error):
         the closed loop's fast path (``make_vector_field(model_is_plant=True)``),
@@ -89,6 +90,7 @@ class LoopSpec:
     eps: float = DEFAULT_EPS
     tol: float = DEFAULT_TOL
     t_obs: float = 0.0
+    t_ss: float = DEFAULT_T_SS
     q_bound: float = 100.0
     model_is_plant: bool = False
 
@@ -134,7 +136,7 @@ def batch_metrics(scenarios: Scenario, gains, model, reference, spec: LoopSpec) 
 
     def record(acc, k, t, last, y, out):
         return accumulate(acc, k, t, y.q - out.q_ref, out.tau, out.omega, out.omega_hat,
-                          last=last, tol=spec.tol, t_obs=spec.t_obs)
+                          last=last, tol=spec.tol, t_obs=spec.t_obs, t_ss=spec.t_ss)
 
     def freeze(y, y_new, div, t_div, t, last):
         ok = (_finite(y_new) & jnp.all(jnp.abs(y_new.q) <= spec.q_bound)) | last
@@ -563,7 +565,7 @@ class StudySpec:
       chunk: samples per chunk (rounded up to a multiple of devices × block).
       block: samples vmapped together on a device (:func:`make_chunk_fn`); the
         results are bit-identical for one block size, whatever the chunk and
-        device count. None: :func:`default_block` (64 on CPU, 1024 otherwise).
+        device count. None: :func:`default_block` (1024 on CPU, 8192 otherwise).
       gains: the controller's gains (default its defaults).
       model: the controller's nominal arm (default ``TwoLinkArm()``).
       reference: q_d(t) (default [sin t, cos t]).
@@ -647,8 +649,12 @@ def run_study(spec: StudySpec, *, out_dir=None, progress=None, devices=None, dty
 
 
 def default_block() -> int:
-    """Samples per vmapped block: 64 on CPU (SIMD width × a few), 1024 on accelerators."""
-    return 64 if jax.default_backend() == "cpu" else 1024
+    """Samples per block: 1024 on CPU, 8192 on accelerators.
+
+    A block runs struct of arrays, one (block,) array per entry of the state and
+    of every intermediate: on a CPU, 1024 keeps those arrays in cache while
+    amortising the per-kernel cost of the loop body over many samples."""
+    return 1024 if jax.default_backend() == "cpu" else 8192
 
 
 def run_batch(scenarios: Scenario, spec: LoopSpec, *, gains=None, model=None, reference=None,
@@ -661,9 +667,10 @@ def run_batch(scenarios: Scenario, spec: LoopSpec, *, gains=None, model=None, re
     model = as_arrays(TwoLinkArm() if model is None else model, dtype)
     reference = as_arrays(as_reference(reference), dtype)
     devices = study_devices(devices)
-    block = block or default_block()
-    fn = make_block_fn(take_source, spec)
     n = int(scenarios.q0.shape[0])
+    # an explicit batch (a grid) is not padded beyond the next power of two per device
+    block = block or min(default_block(), 1 << max(math.ceil(n / len(devices)) - 1, 0).bit_length())
+    fn = make_block_fn(take_source, spec)
     return run_chunks(fn, (scenarios, gains, model, reference), n, chunk, devices, block,
                       progress=progress)
 

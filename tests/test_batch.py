@@ -1,9 +1,5 @@
-"""The fast struct-of-arrays rollout equals the straightforward ``simulate`` (float64)."""
-
-import json
-import os
-import subprocess
-import sys
+"""The batched struct-of-arrays rollout equals ``simulate`` one sample at a time (float64),
+and struct-of-arrays evaluation equals ``vmap`` for every controller and arm."""
 
 import jax
 import jax.numpy as jnp
@@ -19,8 +15,8 @@ from ftdo_jax import (
     trajectory_metrics,
 )
 from ftdo_jax._pytree import as_arrays
+from ftdo_jax.batch import batch_rollout, make_batch_rollout
 from ftdo_jax.errors import ConfigError
-from ftdo_jax.fast import fast_rollout, make_fast_rollout
 
 T = 0.1
 Q0 = np.array([[0.2, 0.2], [0.5, -0.3], [-1.0, 1.5]])
@@ -51,29 +47,29 @@ def _assert_equal(res, trajs, tol=TOL, observer=True):
 @pytest.mark.parametrize("model_is_plant", [True, False])
 def test_equals_simulate_paper_case(model_is_plant):
     """Both the M·M⁻¹-cancelled form and the full form equal simulate to 1e-10."""
-    res = fast_rollout(TwoLinkArm(), Gains(), Q0, t_final=T, model_is_plant=model_is_plant,
+    res = batch_rollout(TwoLinkArm(), Gains(), Q0, t_final=T, model_is_plant=model_is_plant,
                        model=None if model_is_plant else TwoLinkArm())
     _assert_equal(res, _simulate_batch(Q0))
 
 
 def test_equals_simulate_with_model_error_and_no_observer():
     model = TwoLinkArm(m2=1.1, I2=0.025)
-    res = fast_rollout(TwoLinkArm(), Gains(), Q0, t_final=T, model=model)
+    res = batch_rollout(TwoLinkArm(), Gains(), Q0, t_final=T, model=model)
     _assert_equal(res, _simulate_batch(Q0, model=model))
-    res = fast_rollout(TwoLinkArm(), Gains(), Q0, t_final=T, controller="bfttc")
+    res = batch_rollout(TwoLinkArm(), Gains(), Q0, t_final=T, controller="bfttc")
     _assert_equal(res, _simulate_batch(Q0, controller="bfttc"), observer=False)
     assert res.ctrl == ()
 
 
 def test_equals_simulate_exact_powers():
-    res = fast_rollout(TwoLinkArm(), Gains(), Q0, t_final=T, eps=0.0)
+    res = batch_rollout(TwoLinkArm(), Gains(), Q0, t_final=T, eps=0.0)
     _assert_equal(res, _simulate_batch(Q0, eps=0.0))
 
 
 def test_batched_gains_equal_per_sample_simulate():
     gl = [Gains(), Gains(k1=10.0, kappa4=(50.0, 500.0)), Gains(alpha=10.0, beta1=1.5)]
     stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[as_arrays(g, jnp.float64) for g in gl])
-    res = fast_rollout(TwoLinkArm(), stacked, Q0, t_final=T, batched=("gains",))
+    res = batch_rollout(TwoLinkArm(), stacked, Q0, t_final=T, batched=("gains",))
     _assert_equal(res, _simulate_batch(Q0, gains_list=gl))
 
 
@@ -85,7 +81,7 @@ def test_batched_arm_model_and_reference_equal_per_sample_simulate():
             SinusoidReference(frequency=(2.0, 0.5), offset=(0.1, -0.2))]
     stack = lambda xs: jax.tree_util.tree_map(  # noqa: E731
         lambda *v: jnp.stack(v), *[as_arrays(x, jnp.float64) for x in xs])
-    res = fast_rollout(stack(arms), Gains(), Q0, t_final=T, model=stack(models),
+    res = batch_rollout(stack(arms), Gains(), Q0, t_final=T, model=stack(models),
                        reference=stack(refs), batched=("arm", "model", "reference"))
     trajs = [simulate(a, Gains(), q, t_final=T, model=m, reference=r, check_dt=False)
              for a, m, r, q in zip(arms, models, refs, Q0, strict=True)]
@@ -97,7 +93,7 @@ def test_divergence_freeze_matches_simulate():
     q0 = np.array([[0.2, 0.2], [0.2, 0.9]])
     with pytest.warns(RuntimeWarning):
         trajs = _simulate_batch(q0, q_bound=0.91)
-    res = fast_rollout(TwoLinkArm(), Gains(), q0, t_final=T, q_bound=0.91)
+    res = batch_rollout(TwoLinkArm(), Gains(), q0, t_final=T, q_bound=0.91)
     assert bool(np.any(res.diverged))
     _assert_equal(res, trajs)
 
@@ -120,7 +116,7 @@ def test_gradient_matches_simulate_gradient():
     g0 = as_arrays(Gains(), jnp.float64)
     want = jax.grad(slow_cost)(g0)
     for ck in (False, True):
-        run = make_fast_rollout(dt=1e-3, n_steps=n, model_is_plant=True, checkpoint=ck)
+        run = make_batch_rollout(dt=1e-3, n_steps=n, model_is_plant=True, checkpoint=ck)
         got = jax.grad(lambda g: jnp.mean(run(arm, arm, g, ref, dist, q0, jnp.zeros_like(q0)).ise))(g0)
         for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want), strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-14)
@@ -128,32 +124,33 @@ def test_gradient_matches_simulate_gradient():
 
 def test_bad_input_is_config_error():
     with pytest.raises(ConfigError):
-        fast_rollout(TwoLinkArm(), Gains(), Q0, t_final=T, controller="ctpd")
+        batch_rollout(TwoLinkArm(), Gains(), Q0, t_final=T, controller="nope")
     with pytest.raises(ConfigError):
-        fast_rollout(TwoLinkArm(), Gains(), np.zeros((3, 3)), t_final=T)
+        batch_rollout(TwoLinkArm(), Gains(), np.zeros((3, 3)), t_final=T)
     with pytest.raises(ConfigError):
-        fast_rollout(TwoLinkArm(), Gains(), Q0, t_final=T, batched=("nope",))
+        batch_rollout(TwoLinkArm(), Gains(), Q0, t_final=T, batched=("nope",))
 
 
-_SHARDED = r"""
-import json, sys
-import jax, jax.numpy as jnp, numpy as np
-jax.config.update("jax_enable_x64", True)
-from ftdo_jax import Gains, TwoLinkArm, simulate
-from ftdo_jax.fast import fast_rollout
-q0 = np.array(json.loads(sys.argv[1]))
-res = fast_rollout(TwoLinkArm(), Gains(), q0, t_final=0.05)
-ref = np.stack([np.asarray(simulate(TwoLinkArm(), Gains(), q, t_final=0.05).q[-1]) for q in q0])
-print(json.dumps({"n_devices": jax.device_count(), "diff": float(np.max(np.abs(np.asarray(res.q) - ref)))}))
-"""
+@pytest.mark.parametrize("controller", ["ctpd", "nstsmc", "nstsmc_rate"])
+def test_other_controllers_equal_simulate(controller):
+    from ftdo_jax.controllers import get_controller
+
+    res = batch_rollout(TwoLinkArm(), None, Q0, t_final=0.05, controller=controller)
+    trajs = [simulate(TwoLinkArm(), get_controller(controller).gains_type(), q, t_final=0.05,
+                      controller=controller, check_dt=False) for q in Q0]
+    for i, tr in enumerate(trajs):
+        np.testing.assert_allclose(res.q[i], tr.q[-1], rtol=0, atol=TOL)
+        np.testing.assert_allclose(res.dq[i], tr.dq[-1], rtol=0, atol=TOL)
 
 
-def test_sharded_over_two_host_devices_with_padding():
-    """Three samples over two CPU devices (padded to four) equal simulate."""
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    out = subprocess.run([sys.executable, "-c", _SHARDED, json.dumps(Q0.tolist())], env=env,
-                         capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stderr[-2000:]
-    rep = json.loads(out.stdout.strip().splitlines()[-1])
-    assert rep["n_devices"] == 2
-    assert rep["diff"] <= TOL
+def test_planar_three_links_equal_simulate():
+    from ftdo_jax.planar import default_planar_arm
+
+    arm = default_planar_arm(3)
+    gains = Gains().for_joints(3)
+    q0 = np.array([[0.2, 0.1, -0.1], [0.5, -0.3, 0.2]])
+    res = batch_rollout(arm, gains, q0, t_final=0.05)
+    for i, q in enumerate(q0):
+        tr = simulate(arm, gains, q, t_final=0.05, check_dt=False)
+        np.testing.assert_allclose(res.q[i], tr.q[-1], rtol=0, atol=TOL)
+        np.testing.assert_allclose(res.ctrl[i], tr.ctrl_state[-1], rtol=0, atol=TOL)

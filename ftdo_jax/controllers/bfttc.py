@@ -17,7 +17,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ftdo_jax.arm import coriolis_matrix, gravity_vector, mass_matrix, matvec
+from ftdo_jax.arm import inverse_dynamics
 from ftdo_jax.controllers.base import Controller
 from ftdo_jax.gains import Gains
 from ftdo_jax.observer import observer_error, observer_estimate, observer_init, observer_rate
@@ -46,43 +46,56 @@ def kinematic_law_and_rate(t, q, dq, gains, reference, eps):
     )
 
 
+def backstepping_acceleration(e2, dalpha_v, omega_hat, gains, eps):
+    """The bracket of eq. (38): −k1 e2 − α sig^{2−m/n}(e2) − β sig^{m/n}(e2) + α̇_v − ω̂."""
+    hi, lo = sig_powers(e2, (2.0 - gains.mn, gains.mn), eps)
+    return -gains.k1 * e2 - gains.alpha * hi - gains.beta * lo + dalpha_v - omega_hat
+
+
 def backstepping_torque(model, q, dq, e2, dalpha_v, omega_hat, gains, eps):
     """τ of eq. (38) (eq. (21) when ω̂ = 0)."""
-    hi, lo = sig_powers(e2, (2.0 - gains.mn, gains.mn), eps)
-    acc = -gains.k1 * e2 - gains.alpha * hi - gains.beta * lo + dalpha_v - omega_hat
-    return (matvec(mass_matrix(model, q), acc) + matvec(coriolis_matrix(model, q, dq), dq)
-            + gravity_vector(model, q))
+    return inverse_dynamics(model, q, dq, backstepping_acceleration(e2, dalpha_v, omega_hat,
+                                                                   gains, eps))
 
 
 def _bfttc_init(gains, q0, dq0):
     return ()
 
 
-def _bfttc_law(t, q, dq, cstate, gains, model, reference, eps):
+def _bfttc_accel(t, q, dq, cstate, gains, model, reference, eps):
     alpha_v, dalpha_v = kinematic_law_and_rate(t, q, dq, gains, reference, eps)
-    e2 = dq - alpha_v
     omega_hat = jnp.zeros_like(dq)
-    tau = backstepping_torque(model, q, dq, e2, dalpha_v, omega_hat, gains, eps)
-    return tau, (), omega_hat
+    return backstepping_acceleration(dq - alpha_v, dalpha_v, omega_hat, gains, eps), (), omega_hat
+
+
+def _bfttc_law(t, q, dq, cstate, gains, model, reference, eps):
+    acc, dc, omega_hat = _bfttc_accel(t, q, dq, cstate, gains, model, reference, eps)
+    return inverse_dynamics(model, q, dq, acc), dc, omega_hat
 
 
 def _bfttc_ftdo_init(gains, q0, dq0):
     return observer_init(dq0)
 
 
-def _bfttc_ftdo_law(t, q, dq, gamma, gains, model, reference, eps):
+def _bfttc_ftdo_accel(t, q, dq, gamma, gains, model, reference, eps):
+    """Eq. (38)'s bracket and the observer rate of eq. (31). With τ from eq. (38),
+    M⁻¹(τ − C v − G) of eq. (31) is the bracket itself, exactly (same model)."""
     alpha_v, dalpha_v = kinematic_law_and_rate(t, q, dq, gains, reference, eps)
-    e2 = dq - alpha_v
     omega_hat = observer_estimate(observer_error(dq, gamma), gains, eps)
-    tau = backstepping_torque(model, q, dq, e2, dalpha_v, omega_hat, gains, eps)
-    return tau, observer_rate(model, q, dq, tau, omega_hat), omega_hat
+    acc = backstepping_acceleration(dq - alpha_v, dalpha_v, omega_hat, gains, eps)
+    return acc, observer_rate(acc, omega_hat), omega_hat
+
+
+def _bfttc_ftdo_law(t, q, dq, gamma, gains, model, reference, eps):
+    acc, dgamma, omega_hat = _bfttc_ftdo_accel(t, q, dq, gamma, gains, model, reference, eps)
+    return inverse_dynamics(model, q, dq, acc), dgamma, omega_hat
 
 
 BFTTC = Controller(
     "bfttc", Gains, _bfttc_init, _bfttc_law,
-    "B-FTTC without observer, eqs. (15), (19), (21)",
+    "B-FTTC without observer, eqs. (15), (19), (21)", accel=_bfttc_accel,
 )
 BFTTC_FTDO = Controller(
     "bfttc_ftdo", Gains, _bfttc_ftdo_init, _bfttc_ftdo_law,
-    "B-FTTC with FTDO compensation, eqs. (15), (19), (31), (38)",
+    "B-FTTC with FTDO compensation, eqs. (15), (19), (31), (38)", accel=_bfttc_ftdo_accel,
 )
