@@ -227,8 +227,6 @@ def bench_tune_step(repeats: int) -> list[dict]:
 
 def diffrax_rk4():
     """Classical RK4 as a diffrax explicit Runge–Kutta solver class."""
-    from typing import ClassVar
-
     import diffrax
 
     tb = diffrax.ButcherTableau(
@@ -237,8 +235,8 @@ def diffrax_rk4():
         a_lower=(np.array([0.5]), np.array([0.0, 0.5]), np.array([0.0, 0.0, 1.0])))
 
     class RK4(diffrax.AbstractERK):
-        tableau: ClassVar = tb
-        interpolation_cls: ClassVar = diffrax.LocalLinearInterpolation
+        tableau = tb  # class attributes, not fields (as diffrax's own tableaus)
+        interpolation_cls = diffrax.ThirdOrderHermitePolynomialInterpolation.from_k
 
         def order(self, terms):
             return 4

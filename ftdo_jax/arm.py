@@ -192,15 +192,43 @@ def matvec(a, x):
     return out
 
 
+#: Mass matrices up to this size are solved by the unrolled elimination of :func:`solve_small`.
+UNROLLED_SOLVE_MAX = 8
+
+
 def solve_small(m, b):
-    """m⁻¹ b: Cramer's rule for 2×2 (a batched LAPACK solve of 2×2 systems is slow
-    under vmap on the CPU), ``jnp.linalg.solve`` otherwise."""
+    """m⁻¹ b for a small symmetric positive-definite m (a mass matrix).
+
+    2×2: Cramer's rule. Up to :data:`UNROLLED_SOLVE_MAX`: Gaussian elimination
+    without pivoting (sound for SPD matrices), unrolled into elementwise
+    arithmetic on the entries, so that batched (``vmap`` or struct-of-arrays,
+    :mod:`ftdo_jax.soa`) evaluation needs no batched LAPACK call. Larger:
+    ``jnp.linalg.solve``.
+    """
+    n = m.shape[0]
     if m.shape[:2] == (2, 2):
         det = m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]
         x0 = (m[1, 1] * b[0] - m[0, 1] * b[1]) / det
         x1 = (m[0, 0] * b[1] - m[1, 0] * b[0]) / det
         return jnp.stack([x0, x1])
-    return jnp.linalg.solve(m, b)
+    if n > UNROLLED_SOLVE_MAX or m.shape[:2] != (n, n):
+        return jnp.linalg.solve(m, b)
+    a = [[m[i, j] for j in range(n)] for i in range(n)]
+    r = [b[i] for i in range(n)]
+    for k in range(n):  # forward elimination
+        inv = 1.0 / a[k][k]
+        for i in range(k + 1, n):
+            f = a[i][k] * inv
+            for j in range(k + 1, n):
+                a[i][j] = a[i][j] - f * a[k][j]
+            r[i] = r[i] - f * r[k]
+    x = [None] * n
+    for i in reversed(range(n)):  # back substitution
+        acc = r[i]
+        for j in range(i + 1, n):
+            acc = acc - a[i][j] * x[j]
+        x[i] = acc / a[i][i]
+    return jnp.stack(x)
 
 
 def validate_arm(arm) -> None:

@@ -108,3 +108,16 @@ def test_unforced_arm_conserves_energy():
     e = np.asarray(run(y0))
     e0 = float(energy(y0))
     assert np.max(np.abs(e - e0)) / abs(e0) < 1e-8
+
+
+def test_solve_small_equals_linalg_solve_for_spd_matrices():
+    """The unrolled elimination (n <= 8) and Cramer's rule (n = 2) against LAPACK."""
+    from ftdo_jax.arm import solve_small
+
+    for n in (2, 3, 4, 6, 8):
+        rng = np.random.default_rng(n)
+        a = rng.standard_normal((n, n))
+        m = a @ a.T + n * np.eye(n)
+        b = rng.standard_normal(n)
+        np.testing.assert_allclose(solve_small(jnp.asarray(m), jnp.asarray(b)),
+                                   np.linalg.solve(m, b), rtol=1e-12, atol=1e-12)

@@ -81,22 +81,24 @@ def test_numpy_batch_equals_one_at_a_time_and_scipy_is_close():
 def test_ratios_and_table():
     res = [
         {"impl": "jax", "dtype": "float64", "batch": 64, "steps": 100, "steps_per_s": 2e6, "compile_s": 1.0},
-        {"impl": "jax_sharded", "dtype": "float64", "batch": 64, "steps": 100, "steps_per_s": 3e6,
-         "compile_s": 1.0, "n_devices": 2},
+        {"impl": "study", "dtype": "float64", "batch": 64, "steps": 100, "steps_per_s": 3e6,
+         "compile_s": 1.0, "n_devices": 2, "cpu_ns_per_step": 700.0,
+         "cpu_ns_per_step_with_compile": 900.0, "wall_s_with_compile": 4.0},
         {"impl": "numpy", "dtype": "float64", "batch": 64, "steps": 10, "steps_per_s": 1e5},
         {"impl": "scipy", "dtype": "float64", "batch": 1, "steps": 10, "steps_per_s": 1e3,
          "nfev": 100, "rtol": 1e-6},
     ]
     r = bench.ratios(res)
-    assert r["jax_over_numpy"]["64"] == pytest.approx(30.0)
-    assert r["jax_over_scipy"]["64"] == pytest.approx(3000.0)
+    assert r["jax_over_numpy"]["64"] == pytest.approx(20.0)
+    assert r["jax_over_scipy"]["64"] == pytest.approx(2000.0)
     rep = {"results": res, "ratios": r,
            "agreement": {"n_samples": 2, "t_final": 0.1, "max_abs_diff": {"numpy": 1e-15}, "ok": True,
                          "tol": 1e-6, "checked": ["numpy"]},
            "machine": {"cores": 2, "cpu": "x", "backend": "cpu", "n_devices": 2, "jax": "0", "numpy": "0",
                        "scipy": "0", "load_average": [0, 0, 0]}}
     text = bench.format_table(rep)
-    assert "jax_sharded" in text and "30x" in text and "OK" in text
+    assert "study" in text and "900 CPU ns/step with compile" in text
+    assert "20x" in text and "OK" in text
 
 
 def test_cli_rejects_directory_out(tmp_path, capsys):
