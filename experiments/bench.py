@@ -477,8 +477,8 @@ def transcendental_costs(n: int = 8192, reps: int = 500) -> dict:
 
 
 def hlo_op_counts(batch: int = 4096) -> dict:
-    """Elementwise ops on (batch,) arrays in the compiled batched rollout (one RK4
-    stage, the body of its inner scan), and the transcendentals among them."""
+    """Elementwise ops on (batch,) arrays in the compiled batched rollout (the first
+    RK4 stage and the scanned body of stages 2-4), and the transcendentals among them."""
     import re
     from collections import Counter
 
@@ -502,8 +502,8 @@ def hlo_op_counts(batch: int = 4096) -> dict:
     trans = ("exponential", "log", "sine", "cosine", "tanh", "divide")
     return {"elementwise_ops": sum(v for k, v in ops.items() if k not in skip),
             "fusions": txt.count(" fusion("), **{k: ops.get(k, 0) for k in trans},
-            "note": "static counts in the compiled program: the inner stage body once, plus "
-                    "the work outside it (initial stage inputs, divergence check)"}
+            "note": "static counts in the compiled program: the vector field of the first "
+                    "RK4 stage, the scanned body of stages 2-4, and the work outside them"}
 
 
 #: XLA CPU flags compared by ``--diagnostics`` (each in a fresh process).

@@ -16,13 +16,13 @@ from ftdo_jax import Gains, TwoLinkArm
 
 
 def test_implementations_agree_short_horizon():
-    """The check ``ftdo bench`` prints: fast JAX, NumPy and SciPy equal simulate to 1e-6."""
+    """The check ``ftdo bench`` prints: batched JAX, NumPy and SciPy equal simulate to 1e-6."""
     rep = bench.check_agreement(n_samples=2, t_final=0.1)
     assert rep["ok"], rep["max_abs_diff"]
     # the fixed-step implementations run the same arithmetic: far tighter than 1e-6
-    assert rep["max_abs_diff"]["jax_fast_float64"] < 1e-10
+    assert rep["max_abs_diff"]["jax_batch_float64"] < 1e-10
     assert rep["max_abs_diff"]["numpy"] < 1e-10
-    assert rep["max_abs_diff"]["jax_fast_float32"] < 1e-2
+    assert rep["max_abs_diff"]["jax_batch_float32"] < 1e-2
 
 
 def test_paper_case_matches_core_defaults():
@@ -110,7 +110,9 @@ def test_cli_rejects_directory_out(tmp_path, capsys):
 
 def test_signed_powers_share_log_in_compiled_kernel():
     """One log|x| per signed-power variable (e1, e2, E per joint) per RK4 stage,
-    two exps per variable, and the jvp that gives α̇_v adds none."""
+    two exps per variable, and the jvp that gives α̇_v adds none. The compiled
+    program holds the vector field twice (the first stage, and the scanned body
+    of stages 2-4: ``integrate.rk4_step``), so 2 x 6 logs and 2 x 12 exps."""
     counts = bench.hlo_op_counts(batch=8)
-    assert counts["log"] == 6
-    assert counts["exponential"] == 12
+    assert counts["log"] == 2 * 6
+    assert counts["exponential"] == 2 * 12
