@@ -191,11 +191,7 @@ def _bcast(entries, b):
 
 
 def _spread(e, b):
-    """A shared entry broadcast to the batch. The barrier keeps XLA from fusing the
-    entry's own arithmetic (e.g. sin t of a reference) into the batched loop that
-    reads it, which would recompute it once per sample instead of once."""
-    if isinstance(e, jax.core.Tracer):
-        e = lax.optimization_barrier(e)
+    """A shared entry broadcast to the batch (XLA fuses the broadcast into its consumer)."""
     return jnp.broadcast_to(e, (b,))
 
 
