@@ -52,3 +52,14 @@ __all__ = [
     "potential_energy", "reference_derivatives", "register_controller", "rk4_step", "rollout",
     "sig", "sig_powers", "simulate", "trajectory_metrics", "validate_gains",
 ]
+
+import os as _os
+
+# Installed, the repository's tune/ and experiments/ folders are the subpackages
+# ftdo_jax.tune and ftdo_jax.experiments (pyproject.toml's package-dir). Imported
+# from a source checkout (``python -m ftdo_jax`` in the repository), they sit
+# beside this folder: look for them there too.
+_root = _os.path.dirname(_os.path.dirname(_os.path.abspath(__file__)))
+if _os.path.isfile(_os.path.join(_root, "pyproject.toml")) and all(
+        _os.path.isfile(_os.path.join(_root, _d, "__init__.py")) for _d in ("tune", "experiments")):
+    __path__.append(_root)  # noqa: F821  (a package's __path__)
