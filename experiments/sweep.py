@@ -84,7 +84,7 @@ def grid_scenarios(q1, q2, dq0, nominal, dtype):
         sin_amplitude=rep(PAPER_FORCE["sin_amplitude"]), sin_frequency=rep(PAPER_FORCE["sin_frequency"]),
         sin_phase=rep(PAPER_FORCE["sin_phase"]), ms_amplitude=rep(((0.0, 0.0),)),
         ms_frequency=rep(((0.0, 0.0),)), ms_phase=rep(((0.0, 0.0),)), step_value=rep((0.0, 0.0)),
-        step_on=rep(0.0), step_off=rep(0.0),
+        step_on=rep(0.0), step_off=rep(0.0), terms=("sinusoid",),
     )
     plant = as_arrays(nominal, dtype)
     plant = type(plant)(**{k: rep(v) for k, v in vars(plant).items()})

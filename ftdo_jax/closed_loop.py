@@ -67,7 +67,8 @@ def make_vector_field(controller, eps: float, *, model_is_plant: bool = False):
         (``controller.accel``: τ = M a + C q̇ + G) the first term is a itself,
         so q̈ = a + ω and τ is computed only where it is recorded. Equal to
         the full form to rounding (tests/test_batch.py). With model error it
-        must stay False.
+        must stay False; a computed-torque controller then still saves the
+        second solve, since M_c⁻¹(τ − C_c q̇ − G_c) = a and ω = q̈ − a.
     """
 
     def f(t, y, args):
@@ -81,6 +82,14 @@ def make_vector_field(controller, eps: float, *, model_is_plant: bool = False):
             tau = inverse_dynamics(model, y.q, y.dq, acc)
             out = LoopOutputs(args.reference(t), tau, omega, omega_hat)
             return LoopState(y.dq, acc + omega, dctrl), out
+        if controller.accel is not None:
+            # τ = M_c a + C_c q̇ + G_c, so M_c⁻¹(τ − C_c q̇ − G_c) = a exactly: ω = q̈ − a
+            acc, dctrl, omega_hat = controller.accel(
+                t, y.q, y.dq, y.ctrl, args.gains, model, args.reference, eps)
+            tau = inverse_dynamics(model, y.q, y.dq, acc)
+            ddq = forward_dynamics(args.plant, y.q, y.dq, tau, force)
+            out = LoopOutputs(args.reference(t), tau, ddq - acc, omega_hat)
+            return LoopState(y.dq, ddq, dctrl), out
         tau, dctrl, omega_hat = controller.law(
             t, y.q, y.dq, y.ctrl, args.gains, model, args.reference, eps
         )

@@ -62,7 +62,11 @@ FAMILIES = (*DISTURBANCE_FAMILIES, "model_error", "payload", "initial_state", "n
 # --------------------------------------------------------------------------- forces
 
 
-@pytree_dataclass
+#: The terms of a :class:`ScenarioForce`.
+FORCE_TERMS = ("sinusoid", "multisine", "step")
+
+
+@pytree_dataclass(static=("terms",))
 class ScenarioForce:
     """f(t) = sinusoid + multi-sine + step/pulse, shape (2,) (a pure function of t).
 
@@ -72,6 +76,9 @@ class ScenarioForce:
       step_value: (2,) the step or pulse force [N].
       step_on, step_off: () the force is step_value for step_on ≤ t < step_off
         (step_off = +inf for a step).
+      terms: static, the terms that are evaluated (a subset of
+        :data:`FORCE_TERMS`); the others are zero by construction and cost
+        nothing per step (:func:`draw_scenario` lists the families drawn).
     """
 
     sin_amplitude: Any = (0.0, 0.0)
@@ -83,15 +90,20 @@ class ScenarioForce:
     step_value: Any = (0.0, 0.0)
     step_on: Any = 0.0
     step_off: Any = 0.0
+    terms: tuple = FORCE_TERMS
 
     def __call__(self, t):
-        sin = jnp.asarray(self.sin_amplitude) * jnp.sin(
-            jnp.asarray(self.sin_frequency) * t + jnp.asarray(self.sin_phase))
-        ms = jnp.sum(jnp.asarray(self.ms_amplitude) * jnp.sin(
-            jnp.asarray(self.ms_frequency) * t + jnp.asarray(self.ms_phase)), axis=0)
-        on = (t >= self.step_on) & (t < self.step_off)
-        step = jnp.where(on, jnp.asarray(self.step_value), 0.0)
-        return sin + ms + step
+        f = jnp.zeros_like(jnp.asarray(self.sin_amplitude) * t)
+        if "sinusoid" in self.terms:
+            f = jnp.asarray(self.sin_amplitude) * jnp.sin(
+                jnp.asarray(self.sin_frequency) * t + jnp.asarray(self.sin_phase))
+        if "multisine" in self.terms:
+            f = f + jnp.sum(jnp.asarray(self.ms_amplitude) * jnp.sin(
+                jnp.asarray(self.ms_frequency) * t + jnp.asarray(self.ms_phase)), axis=0)
+        if "step" in self.terms:
+            on = (t >= self.step_on) & (t < self.step_off)
+            f = f + jnp.where(on, jnp.asarray(self.step_value), 0.0)
+        return f
 
 
 def force_amplitude(force: ScenarioForce):
@@ -386,7 +398,10 @@ def draw_scenario(key, config: ScenarioConfig, nominal_arm=None, dtype=None) -> 
                   step_on=u(k[1], (), cfg.step_time), step_off=inf)
     else:
         kw.update(step_value=zeros2, step_on=jnp.zeros((), dtype), step_off=jnp.zeros((), dtype))
-    force = ScenarioForce(**kw)
+    terms = tuple(t for t, on in zip(FORCE_TERMS, (cfg.has("sinusoid"), cfg.has("multisine"),
+                                                    cfg.has("step") or cfg.has("pulse")),
+                                      strict=True) if on)
+    force = ScenarioForce(**kw, terms=terms)
 
     # plant
     from ftdo_jax._pytree import as_arrays
@@ -480,8 +495,10 @@ def scenario_parameters(scenario: Scenario) -> dict:
     traceable, so a study computes them inside its jitted chunk."""
     out = {"q0": scenario.q0, "dq0": scenario.dq0,
            "force_amplitude": force_amplitude(scenario.disturbance)}
-    for f in dataclasses.fields(scenario.disturbance):
-        out[f"force_{f.name}"] = getattr(scenario.disturbance, f.name)
+    force = scenario.disturbance
+    for f in dataclasses.fields(force):
+        if f.name not in getattr(force, "__pytree_static__", ()):
+            out[f"force_{f.name}"] = getattr(force, f.name)
     plant = scenario.plant
     for f in dataclasses.fields(plant):
         if f.name not in getattr(plant, "__pytree_static__", ()):

@@ -503,6 +503,7 @@ def run_chunks(block_fn, args: tuple, n: int, chunk: int, devices: list, block: 
     """
     from concurrent.futures import ThreadPoolExecutor
 
+    from ftdo_jax.executables import compile_on_devices
     from ftdo_jax.progress import compiling, progress_callback
 
     n_dev = len(devices)
@@ -511,16 +512,17 @@ def run_chunks(block_fn, args: tuple, n: int, chunk: int, devices: list, block: 
     mine = [d for d in devices if d.process_index == me]
     placed = {d.id: jax.device_put(args, d) for d in mine}
     progress = progress_callback(progress, n)  # None, True (a tqdm bar) or a callable
+    programs = {}
     if store is None or not all(store.has(c) for c in range(n_chunks)):
-        # compile for each device one after the other: concurrent first calls would
-        # compile in parallel and add their (large) compile-time memory to the peak
+        # one compile, loaded on every device (ftdo_jax.executables): the same binary
+        # everywhere, and no concurrent compiles adding their memory to the peak
         with compiling("the study's block program"):
-            for d in mine:
-                jax.block_until_ready(block_fn(
-                    jax.device_put(np.arange(block, dtype=np.uint32), d), *placed[d.id]))
+            programs = compile_on_devices(block_fn, {
+                d: (jax.device_put(np.arange(block, dtype=np.uint32), d), *placed[d.id])
+                for d in mine})
 
     def run_on(d, starts):
-        return {u: jax.tree_util.tree_map(np.asarray, block_fn(
+        return {u: jax.tree_util.tree_map(np.asarray, programs[d.id](
             jax.device_put(np.arange(s, s + block, dtype=np.uint32), d), *placed[d.id]))
             for u, s in starts}
 

@@ -1,0 +1,108 @@
+"""One compile of a jitted function for several devices of one kind.
+
+``jax.jit`` compiles a function once per device it runs on: a study spread
+over the two host devices of a 2-core machine compiles its block program
+twice, although the machine code is the same. :func:`compile_on_devices`
+compiles it for the first device and loads that executable, serialised, onto
+the others, so every device runs the same binary (its results are bit-identical
+across devices by construction) and the compile is paid once. Loading uses
+JAX's own path for executables from its persistent compilation cache (the
+serialised executable with the compile options of the device it is loaded on).
+If loading fails (another backend, a future JAX), the device compiles as
+``jax.jit`` would.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import threading
+
+import jax
+
+_LOCK = threading.Lock()
+#: (function, device id, argument signature) -> compiled executable; most recent last.
+_CACHE: collections.OrderedDict = collections.OrderedDict()
+_CACHE_SIZE = 64
+
+
+def _signature(args) -> tuple:
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    return tree, tuple((tuple(jax.numpy.shape(x)), str(jax.numpy.result_type(x)))
+                       for x in leaves)
+
+
+@contextlib.contextmanager
+def _load_instead_of_compiling(serialized: bytes):
+    """Within the block, JAX's compile step loads ``serialized`` instead of compiling."""
+    from jax._src import compiler
+
+    original = compiler.compile_or_get_cached
+
+    def load(backend, computation, devices, compile_options, host_callbacks,
+             executable_devices, *args, **kwargs):
+        return backend.deserialize_executable(serialized, executable_devices, compile_options)
+
+    compiler.compile_or_get_cached = load
+    try:
+        yield
+    finally:
+        compiler.compile_or_get_cached = original
+
+
+def _remember(key, compiled):
+    _CACHE[key] = compiled
+    _CACHE.move_to_end(key)
+    while len(_CACHE) > _CACHE_SIZE:
+        _CACHE.popitem(last=False)
+    return compiled
+
+
+def compile_on_devices(fn, args_by_device: dict) -> dict:
+    """Compiled ``fn`` for each device, compiling at most once.
+
+    Args:
+      fn: a ``jax.jit``-wrapped function.
+      args_by_device: ``{device: args}``, each ``args`` a tuple of arguments
+        committed to that device (same shapes and dtypes on every device).
+
+    Returns:
+      ``{device.id: compiled}``; ``compiled(*args)`` runs on that device.
+      Executables are cached per (fn, device, argument shapes).
+    """
+    out, serialized = {}, None
+    with _LOCK:
+        for d, args in args_by_device.items():
+            key = (fn, d.id, _signature(args))
+            if key in _CACHE:
+                _CACHE.move_to_end(key)
+                out[d.id] = _CACHE[key]
+                continue
+            lowered = fn.lower(*args)
+            compiled = None
+            if serialized is None:
+                serialized = _serialized_from(out, d)
+            if serialized is not None:
+                try:
+                    with _load_instead_of_compiling(serialized):
+                        compiled = lowered.compile()
+                except Exception:  # noqa: BLE001 - any failure: compile as jit would
+                    compiled = None
+            if compiled is None:
+                compiled = lowered.compile()
+                serialized = _serialize(compiled, d)
+            out[d.id] = _remember(key, compiled)
+    return out
+
+
+def _serialize(compiled, device):
+    try:
+        return device.client.serialize_executable(compiled._executable.xla_executable)
+    except Exception:  # noqa: BLE001 - not serialisable: every device compiles
+        return None
+
+
+def _serialized_from(done: dict, device):
+    for compiled in done.values():
+        return _serialize(compiled, device)
+    return None
