@@ -9,7 +9,10 @@ across devices by construction) and the compile is paid once. Loading uses
 JAX's own path for executables from its persistent compilation cache (the
 serialised executable with the compile options of the device it is loaded on).
 If loading fails (another backend, a future JAX), the device compiles as
-``jax.jit`` would.
+``jax.jit`` would. Only a freshly compiled executable is passed on: one that
+JAX itself loaded from its persistent compilation cache does not serialise
+again whole (its kernels are not all found after a second load), so then
+every device takes the ordinary path (each hits or fills that cache).
 """
 
 from __future__ import annotations
@@ -21,6 +24,19 @@ import threading
 import jax
 
 _LOCK = threading.Lock()
+_HITS = [0]  # persistent-cache hits seen (JAX's monitoring event)
+_LISTENING = [False]
+
+
+def _on_event(event: str, **kwargs) -> None:
+    if event == "/jax/compilation_cache/cache_hits":
+        _HITS[0] += 1
+
+
+def _listen() -> None:
+    if not _LISTENING[0]:
+        jax.monitoring.register_event_listener(_on_event)
+        _LISTENING[0] = True
 #: (function, device id, argument signature) -> compiled executable; most recent last.
 _CACHE: collections.OrderedDict = collections.OrderedDict()
 _CACHE_SIZE = 64
@@ -72,6 +88,7 @@ def compile_on_devices(fn, args_by_device: dict) -> dict:
     """
     out, serialized = {}, None
     with _LOCK:
+        _listen()
         for d, args in args_by_device.items():
             key = (fn, d.id, _signature(args))
             if key in _CACHE:
@@ -80,8 +97,6 @@ def compile_on_devices(fn, args_by_device: dict) -> dict:
                 continue
             lowered = fn.lower(*args)
             compiled = None
-            if serialized is None:
-                serialized = _serialized_from(out, d)
             if serialized is not None:
                 try:
                     with _load_instead_of_compiling(serialized):
@@ -89,8 +104,10 @@ def compile_on_devices(fn, args_by_device: dict) -> dict:
                 except Exception:  # noqa: BLE001 - any failure: compile as jit would
                     compiled = None
             if compiled is None:
+                hits = _HITS[0]
                 compiled = lowered.compile()
-                serialized = _serialize(compiled, d)
+                if _HITS[0] == hits:  # compiled here, not loaded from JAX's cache
+                    serialized = _serialize(compiled, d)
             out[d.id] = _remember(key, compiled)
     return out
 
@@ -100,9 +117,3 @@ def _serialize(compiled, device):
         return device.client.serialize_executable(compiled._executable.xla_executable)
     except Exception:  # noqa: BLE001 - not serialisable: every device compiles
         return None
-
-
-def _serialized_from(done: dict, device):
-    for compiled in done.values():
-        return _serialize(compiled, device)
-    return None

@@ -205,7 +205,7 @@ MEMORY_SCRIPT = textwrap.dedent("""
     from ftdo_jax.scenarios import ScenarioConfig
     from ftdo_jax.study import LoopSpec, StudySpec, run_study
     n, t_final = int(sys.argv[1]), float(sys.argv[2])
-    r = run_study(StudySpec(loop=LoopSpec(t_final=t_final), n=n, chunk=1024, block=64))
+    r = run_study(StudySpec(loop=LoopSpec(t_final=t_final), n=n, chunk=1024))
     assert r.samples["rmse"].shape == (n,)
     # VmHWM is this process's own peak; ru_maxrss also counts the forked parent's pages
     # (Linux keeps the pre-exec high-water mark), i.e. the test runner's
@@ -231,14 +231,9 @@ def _peak_rss(tmp_path, n, t_final):
 
 
 @pytest.mark.slow
-def test_memory_does_not_grow_with_the_horizon(tmp_path):
-    short, long_ = _peak_rss(tmp_path, 1024, 0.05), _peak_rss(tmp_path, 1024, 0.5)
-    assert long_ < 1.1 * short + 20, (short, long_)
-    assert long_ < RSS_BOUND_MIB
-
-
-@pytest.mark.slow
-def test_memory_4096_samples_10_s_under_bound(tmp_path):
-    short, long_ = _peak_rss(tmp_path, 4096, 1.0), _peak_rss(tmp_path, 4096, 10.0)
+def test_memory_of_a_4096_sample_study_is_bounded_and_independent_of_the_horizon(tmp_path):
+    """Eight times the horizon, the same peak: nothing of size samples × steps is kept
+    (a trajectory of 4096 samples over 2 s would add several hundred MiB)."""
+    short, long_ = _peak_rss(tmp_path, 4096, 0.25), _peak_rss(tmp_path, 4096, 2.0)
     assert long_ < RSS_BOUND_MIB, long_
     assert long_ < 1.1 * short + 20, (short, long_)

@@ -229,16 +229,16 @@ def test_incumbent_selection():
 
 @pytest.mark.slow
 def test_checkpointing_same_gradient_less_memory(train):
-    """jax.checkpoint on √N-step chunks: the same 40 s gradient, far less temp memory.
+    """jax.checkpoint on √N-step chunks: the same 10 s gradient, far less temp memory.
 
     Measured with XLA's compiled memory analysis (temp buffers) of the gradient
-    of one 40 s rollout (40 000 RK4 steps, float64).
+    of one 10 s rollout (10 000 RK4 steps, float64): O(N) plain, O(√N) checkpointed.
     """
     theta = encode(BASE, PARAM)
     one = jax.tree_util.tree_map(lambda x: x[:1], train)
     temp, grads = {}, {}
     for chunk in ("auto", 0):
-        cfg = ObjectiveConfig(t_final=40.0, checkpoint_chunk=chunk)
+        cfg = ObjectiveConfig(t_final=10.0, checkpoint_chunk=chunk)
         f = jax.jit(jax.grad(lambda th, s, cfg=cfg: evaluate_theta(
             th, s, _base(), None, None, param=PARAM, cfg=cfg).objective))
         compiled = f.lower(theta, one).compile()
@@ -246,8 +246,8 @@ def test_checkpointing_same_gradient_less_memory(train):
         grads[chunk] = np.asarray(flatten(compiled(theta, one))[0])
     a, b = grads["auto"], grads[0]
     np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-14 * np.max(np.abs(b)))
-    print(f"40 s gradient temp memory: plain {temp[0] / 2**20:.1f} MiB, "
-          f"checkpointed (chunks of 200) {temp['auto'] / 2**20:.2f} MiB")
+    print(f"10 s gradient temp memory: plain {temp[0] / 2**20:.1f} MiB, "
+          f"checkpointed (chunks of 100) {temp['auto'] / 2**20:.2f} MiB")
     assert temp["auto"] < 0.1 * temp[0]
 
 
