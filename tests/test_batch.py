@@ -114,10 +114,11 @@ def test_gradient_matches_simulate_gradient():
         return jnp.mean(jax.vmap(one)(q0))
 
     g0 = as_arrays(Gains(), jnp.float64)
-    want = jax.grad(slow_cost)(g0)
+    want = jax.jit(jax.grad(slow_cost))(g0)
     for ck in (False, True):
         run = make_batch_rollout(dt=1e-3, n_steps=n, model_is_plant=True, checkpoint=ck)
-        got = jax.grad(lambda g: jnp.mean(run(arm, arm, g, ref, dist, q0, jnp.zeros_like(q0)).ise))(g0)
+        got = jax.jit(jax.grad(
+            lambda g, run=run: jnp.mean(run(arm, arm, g, ref, dist, q0, jnp.zeros_like(q0)).ise)))(g0)
         for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want), strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-14)
 

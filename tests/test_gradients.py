@@ -69,9 +69,9 @@ def test_gradient_finite_when_starting_on_reference():
     q0 = ref(jnp.asarray(0.0))
     dq0 = jax.jvp(ref, (jnp.asarray(0.0),), (jnp.asarray(1.0),))[1]
     g0 = _arrays(Gains())
-    grad = jax.grad(lambda g: tracking_cost(g, 1.0, q0=q0, dq0=dq0))(g0)
+    grad = jax.jit(jax.grad(lambda g: tracking_cost(g, 1.0, q0=q0, dq0=dq0)))(g0)
     for k in NAMES + ("alpha1", "beta1"):
         assert np.all(np.isfinite(np.asarray(getattr(grad, k)))), k
     # exact powers too: the value of the gradient is finite (though not sound)
-    grad0 = jax.grad(lambda g: tracking_cost(g, 0.2, q0=q0, dq0=dq0, eps=0.0))(g0)
+    grad0 = jax.jit(jax.grad(lambda g: tracking_cost(g, 0.2, q0=q0, dq0=dq0, eps=0.0)))(g0)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(grad0))

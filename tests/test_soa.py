@@ -66,8 +66,8 @@ def test_closed_loop_equals_vmap(controller, n_joints):
         args = LoopArgs(s.plant, model, g, ref, s.disturbance)
         return f(0.3, LoopState(s.q0, s.dq0, ctrl.init(g, s.q0, s.dq0)), args)
 
-    want = jax.vmap(one)(scen)
-    got = tree_unbatch(soa_call(one, tree_batched(scen)), B)
+    want = jax.jit(jax.vmap(one))(scen)
+    got = jax.jit(lambda s: tree_unbatch(soa_call(one, tree_batched(s)), B))(scen)
     _leaves_close(got, want, 1e-9)
 
 
