@@ -4,9 +4,10 @@ A study runs one controller over a batch of scenarios and keeps, per sample,
 only its metrics (online accumulators in the scan carry, :mod:`ftdo_jax.online`),
 so memory is O(chunk), not O(chunk × steps). The batch is split into chunks of
 ``chunk`` samples and each chunk into blocks of ``block`` samples; the blocks
-are spread over all the devices JAX sees (every device runs the same jitted,
-vmapped single-device program on its blocks, concurrently, no communication),
-so one command uses all CPU cores, one GPU or many.
+are spread over all the devices JAX sees (every device runs the same
+single-device program on its blocks, concurrently, no communication; it is
+compiled once and loaded on every device, :mod:`ftdo_jax.executables`), so
+one command uses all CPU cores, one GPU or many.
 
 Determinism: sample i is drawn from ``fold_in(key, i)``, and its rollout
 depends on nothing else, and every block runs the same compiled program, so

@@ -1,0 +1,71 @@
+"""One compile for every device: ftdo_jax.executables.compile_on_devices."""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+SCRIPT = textwrap.dedent("""
+    import sys
+    import jax, jax.numpy as jnp, numpy as np
+    from jax._src import compiler
+    jax.config.update("jax_enable_x64", True)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    from ftdo_jax.executables import compile_on_devices
+
+    real = [0]
+    original = compiler.backend_compile_and_load
+    def counting(*a, **k):
+        real[0] += 1
+        return original(*a, **k)
+    compiler.backend_compile_and_load = counting
+
+    @jax.jit
+    def f(x, w):
+        def body(c, _):
+            return jnp.sin(c) * w + jnp.exp(-c * c), None
+        return jax.lax.scan(body, x, None, length=50)[0]
+
+    devs = jax.devices()
+    x = np.linspace(-1.0, 1.0, 64)
+    args = {d: (jax.device_put(x, d), jax.device_put(np.float64(0.7), d)) for d in devs}
+    progs = compile_on_devices(f, args)
+    n_compiles = real[0]
+    outs = [progs[d.id](*args[d]) for d in devs]
+    assert [next(iter(o.devices())) for o in outs] == devs
+    ref = np.asarray(f(x, 0.7))
+    assert all(np.array_equal(np.asarray(o), ref) for o in outs)
+    again = compile_on_devices(f, args)
+    assert all(again[d.id] is progs[d.id] for d in devs)
+    print(len(devs), n_compiles)
+""")
+
+
+def _run(tmp_path, cache=None):
+    script = tmp_path / "exe.py"
+    script.write_text(SCRIPT)
+    env = {**os.environ, "PYTHONPATH": ROOT,
+           "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    if cache is not None:
+        env["JAX_COMPILATION_CACHE_DIR"] = str(cache)
+    out = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True,
+                         timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return [int(v) for v in out.stdout.split()[-2:]]
+
+
+def test_two_devices_compile_once_and_run_the_same_binary(tmp_path):
+    assert _run(tmp_path) == [2, 1]
+
+
+def test_a_program_from_the_persistent_cache_still_runs_on_every_device(tmp_path):
+    """An executable loaded from JAX's cache is not passed on (it would lack kernels
+    when loaded again): the other device compiles or loads its own."""
+    cache = tmp_path / "cache"
+    assert _run(tmp_path, cache) == [2, 1]   # fills the cache for device 0
+    n_dev, compiles = _run(tmp_path, cache)  # device 0 from the cache, device 1 compiles
+    assert n_dev == 2 and compiles <= 1
+    assert _run(tmp_path, cache) == [2, 0]   # both from the cache
