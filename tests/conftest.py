@@ -5,11 +5,18 @@ one folder for every test process (xdist workers and the CLI subprocesses,
 which inherit ``JAX_COMPILATION_CACHE_DIR``): a program that several tests
 compile with the same shapes is compiled once per run. Set
 ``JAX_COMPILATION_CACHE_DIR`` to choose the folder.
+
+``pytest -m "not slow"`` is the quick tier: it leaves out the tests in
+:data:`SLOW` (each took 5 s or more, mostly compiling, in
+``pytest --durations=0`` on a 2-core machine) and those marked
+``@pytest.mark.slow`` in their files. Plain ``pytest`` runs everything.
 """
 
 import os
 import tempfile
 from pathlib import Path
+
+import pytest
 
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       str(Path(tempfile.gettempdir()) / "ftdo-jax-tests-compile-cache"))
@@ -18,3 +25,84 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+
+#: Node ids (relative to tests/; a file, a test function with all its
+#: parametrisations, or one parametrisation) of the tests marked slow here.
+SLOW = (
+    "test_batch.py::test_divergence_freeze_matches_simulate",
+    "test_batch.py::test_equals_simulate_exact_powers",
+    "test_batch.py::test_equals_simulate_paper_case",
+    "test_batch.py::test_gradient_matches_simulate_gradient",
+    "test_batch.py::test_other_controllers_equal_simulate[nstsmc]",
+    "test_batch.py::test_other_controllers_equal_simulate[nstsmc_rate]",
+    "test_batch.py::test_planar_three_links_equal_simulate",
+    "test_bench.py::test_implementations_agree_short_horizon",
+    "test_cli.py::test_float32",
+    "test_cli.py::test_simulate_json_and_config",
+    "test_cli.py::test_simulate_prints_metrics_and_writes_npz_and_plot",
+    "test_distributed.py::test_two_processes_equal_one_process",
+    "test_docs.py::test_bash_blocks_run[README.md]",
+    "test_docs.py::test_bash_blocks_run[docs/montecarlo.md]",
+    "test_docs.py::test_python_block_runs[README.md:97]",
+    "test_docs.py::test_python_block_runs[docs/library.md:109]",
+    "test_docs.py::test_python_block_runs[docs/library.md:80]",
+    "test_docs.py::test_python_block_runs[docs/montecarlo.md:258]",
+    "test_docs.py::test_python_block_runs[docs/planar.md:27]",
+    "test_executables.py::test_a_program_from_the_persistent_cache_still_runs_on_every_device",
+    "test_gradients.py::test_gradient_finite_when_starting_on_reference",
+    "test_gradients.py::test_gradient_matches_fd_2s",
+    "test_gradients.py::test_gradient_matches_fd_40s",
+    "test_hostile.py::test_suspicious_but_legal_values_warn_in_one_line_and_run",
+    "test_metrics.py::test_gains_stack_and_broadcast_batch_simulate",
+    "test_metrics.py::test_metrics_print_as_numbers_and_convert_to_floats",
+    "test_metrics.py::test_online_accumulator_equals_trajectory_metrics_with_a_steady_state_window",
+    "test_montecarlo_cli.py::test_chunk_store_uses_only_verified_chunks_of_its_own_study",
+    "test_montecarlo_cli.py::test_kill_mid_study_then_resume_gives_the_uninterrupted_result",
+    "test_montecarlo_cli.py::test_montecarlo_two_controllers_writes_summary_samples_plots",
+    "test_montecarlo_cli.py::test_refused_different_study_rewrites_nothing_then_resumes",
+    "test_nstsmc.py::test_converges_on_paper_case_through_cli",
+    "test_nstsmc.py::test_nstsmc_runs_on_three_joints",
+    "test_nstsmc_rate.py::test_runs_on_three_joints_and_in_a_study",
+    "test_nstsmc_rate.py::test_sliding_variable_obeys_the_reaching_law_along_a_rollout",
+    "test_nstsmc_rate.py::test_torque_state_is_continuous",
+    "test_paper.py",
+    "test_planar.py::test_bfttc_ftdo_converges_within_T5_on_three_links",
+    "test_planar.py::test_cli_simulate_planar_3",
+    "test_planar.py::test_energy_of_unforced_arm_conserved",
+    "test_scenarios.py::test_draws_lie_in_their_ranges",
+    "test_scenarios.py::test_plain_scenario_equals_simulate_with_the_same_plant_and_force",
+    "test_scenarios.py::test_sample_i_depends_only_on_its_index",
+    "test_scenarios.py::test_switching_a_family_leaves_the_others_draws_alone",
+    "test_scenarios.py::test_wrappers_reduce_to_the_controller_and_do_their_job",
+    "test_simulate.py::test_alpha_v_dot_is_time_derivative",
+    "test_simulate.py::test_converges_before_T5_and_observer_after_T4",
+    "test_simulate.py::test_dtype_follows_input",
+    "test_simulate.py::test_exact_powers_run_and_match_regularised",
+    "test_simulate.py::test_trajectory_shapes_and_save_every",
+    "test_simulate.py::test_vmap_equals_loop_and_jit_equals_no_jit",
+    "test_simulate.py::test_vmap_over_gains_and_disturbance",
+    "test_soa.py::test_closed_loop_equals_vmap",
+    "test_soa.py::test_structural_primitives_equal_vmap",
+    "test_study.py::test_bit_identical_across_1_2_4_devices",
+    "test_study.py::test_bit_identical_across_chunk_sizes_and_resume_after_interrupt",
+    "test_study.py::test_diverged_samples_match_simulate_and_are_kept_out_of_the_statistics",
+    "test_study.py::test_memory_of_a_4096_sample_study_is_bounded_and_independent_of_the_horizon",
+    "test_study.py::test_model_error_observer_on_converges_within_T5_and_off_tracks_worse",
+    "test_study.py::test_study_samples_equal_single_simulate_runs",
+    "test_tune.py::test_baselines_respect_budget_and_never_lose_to_their_start",
+    "test_tune.py::test_checkpointing_same_gradient_less_memory",
+    "test_tune.py::test_cli_pareto_front_is_mutually_non_dominated",
+    "test_tune.py::test_gradient_matches_central_differences",
+    "test_tune.py::test_non_finite_gradient_stops_the_run",
+    "test_tune.py::test_online_terms_equal_trajectory_metrics",
+    "test_tune.py::test_tuner_beats_the_paper_on_held_out_within_constraints",
+    "test_worst_case.py::test_worst_case_found_is_at_least_the_monte_carlo_worst",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        nodeid = item.nodeid.removeprefix("tests/")
+        path, _, rest = nodeid.partition("::")
+        if path in SLOW or nodeid in SLOW or f"{path}::{rest.split('[')[0]}" in SLOW:
+            item.add_marker(pytest.mark.slow)
