@@ -74,21 +74,19 @@ def make_vector_field(controller, eps: float, *, model_is_plant: bool = False):
     def f(t, y, args):
         model = args.plant if model_is_plant else args.model
         force = args.disturbance(t)
-        if model_is_plant and controller.accel is not None:
-            acc, dctrl, omega_hat = controller.accel(
-                t, y.q, y.dq, y.ctrl, args.gains, model, args.reference, eps)
-            jf = matvec(jnp.swapaxes(jacobian(args.plant, y.q), 0, 1), force)
-            omega = -solve_small(mass_matrix(args.plant, y.q), jf)
-            tau = inverse_dynamics(model, y.q, y.dq, acc)
-            out = LoopOutputs(args.reference(t), tau, omega, omega_hat)
-            return LoopState(y.dq, acc + omega, dctrl), out
         if controller.accel is not None:
-            # τ = M_c a + C_c q̇ + G_c, so M_c⁻¹(τ − C_c q̇ − G_c) = a exactly: ω = q̈ − a
             acc, dctrl, omega_hat = controller.accel(
                 t, y.q, y.dq, y.ctrl, args.gains, model, args.reference, eps)
             tau = inverse_dynamics(model, y.q, y.dq, acc)
-            ddq = forward_dynamics(args.plant, y.q, y.dq, tau, force)
-            out = LoopOutputs(args.reference(t), tau, ddq - acc, omega_hat)
+            if model_is_plant:
+                jf = matvec(jnp.swapaxes(jacobian(args.plant, y.q), 0, 1), force)
+                omega = -solve_small(mass_matrix(args.plant, y.q), jf)
+                ddq = acc + omega
+            else:
+                # τ = M_c a + C_c q̇ + G_c, so M_c⁻¹(τ − C_c q̇ − G_c) = a exactly: ω = q̈ − a
+                ddq = forward_dynamics(args.plant, y.q, y.dq, tau, force)
+                omega = ddq - acc
+            out = LoopOutputs(args.reference(t), tau, omega, omega_hat)
             return LoopState(y.dq, ddq, dctrl), out
         tau, dctrl, omega_hat = controller.law(
             t, y.q, y.dq, y.ctrl, args.gains, model, args.reference, eps

@@ -37,6 +37,8 @@ def _listen() -> None:
     if not _LISTENING[0]:
         jax.monitoring.register_event_listener(_on_event)
         _LISTENING[0] = True
+
+
 #: (function, device id, argument signature) -> compiled executable; most recent last.
 _CACHE: collections.OrderedDict = collections.OrderedDict()
 _CACHE_SIZE = 64
