@@ -119,6 +119,7 @@ def machine_info() -> dict:
         "scipy": scipy.__version__, "backend": jax.default_backend(),
         "devices": [str(d) for d in jax.devices()], "n_devices": jax.device_count(),
         "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
 
 
@@ -527,7 +528,9 @@ def hlo_op_counts(batch: int = 4096) -> dict:
 
 #: XLA CPU flags compared by ``--diagnostics`` (each in a fresh process).
 XLA_FLAG_VARIANTS = {
-    "default": "",
+    "ftdo_default": "--xla_cpu_opt_preset=FAST_COMPILE",
+    "xla_default": "",
+    "preset_fast_runtime": "--xla_cpu_opt_preset=FAST_RUNTIME",
     "thunk_runtime_off": "--xla_cpu_use_thunk_runtime=false",
     "vector_width_512": "--xla_cpu_prefer_vector_width=512",
     "fast_math_honouring_nan_inf": (
@@ -555,24 +558,80 @@ for name, kw in (("nominal", {}), ("model_error", {"model": TwoLinkArm(m2=0.9)})
     cpu = time.process_time() - c0
     out[name] = {"cpu_ns_per_step": cpu / (B * round(T / 1e-3)) * 1e9, "compile_cpu_s": first - cpu,
                  "checksum": float(np.asarray(r.q).sum())}
+from ftdo_jax._pytree import as_arrays
+from ftdo_jax.batch import make_batch_rollout
+from ftdo_jax.controllers import get_controller
+from ftdo_jax.disturbance import as_disturbance
+from ftdo_jax.reference import as_reference
+Bg = max(1, B // 16)
+run = make_batch_rollout(dt=1e-3, n_steps=round(T / 1e-3), checkpoint=True)
+leaves = [as_arrays(x, np.float64) for x in (TwoLinkArm(), TwoLinkArm(m2=0.9),
+          get_controller("bfttc_ftdo").gains_type(), as_reference(None, 2), as_disturbance(None))]
+q0g = jax.numpy.asarray(q0[:Bg])
+grad = jax.jit(jax.grad(lambda g: run(leaves[0], leaves[1], g, *leaves[3:], q0g,
+                                      0 * q0g).ise.mean()))
+c0 = time.process_time()
+jax.block_until_ready(grad(leaves[2]))
+first = time.process_time() - c0
+c0 = time.process_time()
+g = jax.block_until_ready(grad(leaves[2]))
+cpu = time.process_time() - c0
+out["gradient"] = {"batch": Bg, "cpu_ns_per_step": cpu / (Bg * round(T / 1e-3)) * 1e9,
+                   "compile_cpu_s": first - cpu,
+                   "checksum": float(sum(np.sum(x) for x in jax.tree_util.tree_leaves(g)))}
 print(json.dumps(out))
 """
 
 
-def xla_flag_costs(batch: int = 4096, t_final: float = 0.5) -> dict:
+def xla_flag_costs(batch: int = 4096, t_final: float = 0.5, rounds: int = 1, log=None) -> dict:
     """CPU ns per sample-step and compile CPU seconds of ``batch_rollout`` (one
-    device, float64, nominal and with model error) under each of
-    :data:`XLA_FLAG_VARIANTS`, each in a fresh process."""
+    device, float64, nominal and with model error) and of its reverse-mode
+    gradient (checkpointed, model error, batch/16) under each of
+    :data:`XLA_FLAG_VARIANTS`, each in a fresh process.
+
+    With ``rounds`` > 1 the variants run that many times, interleaved (round r
+    starts at the r-th variant), so a machine whose speed drifts biases no
+    variant; each figure is then the median over the rounds (``rounds_cpu_ns``
+    lists them all)."""
     import subprocess
 
+    names = list(XLA_FLAG_VARIANTS)
+    runs = {name: [] for name in names}
+    for r in range(rounds):
+        for name in names[r % len(names):] + names[:r % len(names)]:
+            env = dict(os.environ, XLA_FLAGS=XLA_FLAG_VARIANTS[name], JAX_PLATFORMS="cpu")
+            p = subprocess.run([sys.executable, "-c", _FLAG_PROBE, str(batch), str(t_final)],
+                               env=env, capture_output=True, text=True)
+            runs[name].append(json.loads(p.stdout.strip().splitlines()[-1]) if p.returncode == 0
+                              else {"error": p.stderr.strip().splitlines()[-1:]})
+            if log:
+                log(f"  XLA_FLAGS {name} round {r + 1}/{rounds}")
     out = {}
-    for name, flags in XLA_FLAG_VARIANTS.items():
-        env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
-        p = subprocess.run([sys.executable, "-c", _FLAG_PROBE, str(batch), str(t_final)],
-                           env=env, capture_output=True, text=True)
-        out[name] = (json.loads(p.stdout.strip().splitlines()[-1]) if p.returncode == 0
-                     else {"error": p.stderr.strip().splitlines()[-1:]})
+    for name, rs in runs.items():
+        ok = [x for x in rs if "error" not in x]
+        if not ok:
+            out[name] = rs[0]
+            continue
+        out[name] = {case: {"cpu_ns_per_step": float(np.median([x[case]["cpu_ns_per_step"]
+                                                                for x in ok])),
+                            "compile_cpu_s": float(np.median([x[case]["compile_cpu_s"]
+                                                              for x in ok])),
+                            "rounds_cpu_ns": [x[case]["cpu_ns_per_step"] for x in ok],
+                            "checksum": ok[0][case]["checksum"]} for case in ok[0]}
     return out
+
+
+def format_flag_costs(costs: dict) -> str:
+    """One line per variant of :func:`xla_flag_costs`."""
+    lines = []
+    for k, v in costs.items():
+        if "error" in v:
+            lines.append(f"XLA_FLAGS {k}: {v['error']}")
+            continue
+        lines.append(f"XLA_FLAGS {k:<28} " + ", ".join(
+            f"{case} {r['cpu_ns_per_step']:.0f} CPU ns/step (compile {r['compile_cpu_s']:.1f} s)"
+            for case, r in v.items()))
+    return "\n".join(lines)
 
 
 # ----------------------------------------------------------------- report
@@ -692,6 +751,12 @@ def register(sub, common) -> None:
     p.add_argument("--diagnostics", action="store_true",
                    help="also time float64 exp/log/sin/tanh in XLA and NumPy, count the ops "
                         "in the compiled batched rollout, and compare XLA CPU flags")
+    p.add_argument("--xla-flags", action="store_true",
+                   help="only compare XLA CPU flags (the compile presets, the thunk runtime, "
+                        "vector width, fast math, fusion emitters) on the batched rollout and "
+                        "its gradient, each in a fresh process, --rounds times interleaved")
+    p.add_argument("--rounds", type=int, default=3,
+                   help="rounds of --xla-flags (default 3; medians are reported)")
     p.set_defaults(func=run)
 
 
@@ -700,6 +765,18 @@ def run(args) -> int:
 
     if args.out and os.path.isdir(args.out):
         raise ConfigError("out", args.out, "must be a file path, not a directory")
+    if args.rounds < 1:
+        raise ConfigError("rounds", args.rounds, "must be an integer >= 1")
+    if args.xla_flags:
+        report = {"machine": machine_info(), "batch": 4096, "t_final": 0.5,
+                  "rounds": args.rounds, "xla_flags": xla_flag_costs(
+                      rounds=args.rounds, log=lambda s: print(s, file=sys.stderr, flush=True))}
+        print(format_flag_costs(report["xla_flags"]))
+        if args.out:
+            with open(args.out, "w") as fh:
+                json.dump(report, fh, indent=2, default=float)
+            print(f"wrote {args.out}")
+        return 0
     import importlib.util
 
     if importlib.util.find_spec("scipy") is None:
@@ -717,10 +794,7 @@ def run(args) -> int:
             print(f"float64 {k:<5} CPU ns/element: XLA {v['xla_ns']:.2f}, NumPy {v['numpy_ns']:.2f}")
         print("compiled batched rollout (static counts):", {k: v for k, v in report["hlo_op_counts"].items()
                                                          if k != "note"})
-        for k, v in report["xla_flags"].items():
-            print(f"XLA_FLAGS {k:<28} " + ", ".join(
-                f"{case} {r['cpu_ns_per_step']:.0f} CPU ns/step (compile {r['compile_cpu_s']:.1f} s)"
-                for case, r in v.items()) if "error" not in v else f"XLA_FLAGS {k}: {v['error']}")
+        print(format_flag_costs(report["xla_flags"]))
     print(f"total {report['total_s']:.0f} s")
     if args.out:
         with open(args.out, "w") as fh:

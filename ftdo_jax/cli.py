@@ -15,6 +15,8 @@ import os
 import sys
 import warnings
 
+from ftdo_jax.runtime import configure_xla
+
 #: Modules that add subcommands, loaded when present.
 PLUGINS = (
     "ftdo_jax.experiments.paper",
@@ -26,14 +28,6 @@ PLUGINS = (
     "ftdo_jax.tune.worst_case",
     "ftdo_jax.experiments.replot",
 )
-
-
-def use_all_cpu_cores() -> None:
-    """Expose every CPU core as a JAX host device (before the backend starts)."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags:
-        n = os.cpu_count() or 1
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
 
 
 def setup_dtype(dtype: str) -> None:
@@ -341,7 +335,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    use_all_cpu_cores()
+    # Every CPU core a host device, and XLA's fast-compile CPU preset
+    # (ftdo_jax.runtime), before anything starts JAX's backend.
+    configure_xla(host_devices=0)
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -6,6 +6,10 @@ which inherit ``JAX_COMPILATION_CACHE_DIR``): a program that several tests
 compile with the same shapes is compiled once per run. Set
 ``JAX_COMPILATION_CACHE_DIR`` to choose the folder.
 
+Tests compile with the CPU preset ``ftdo`` itself uses
+(:func:`ftdo_jax.runtime.configure_xla`; ``XLA_FLAGS`` is inherited by the
+subprocesses), so they check the programs users run.
+
 ``pytest -m "not slow"`` is the quick tier: it leaves out the tests in
 :data:`SLOW` (each took 5 s or more, mostly compiling, in
 ``pytest --durations=0`` on a 2-core machine) and those marked
@@ -20,6 +24,10 @@ import pytest
 
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       str(Path(tempfile.gettempdir()) / "ftdo-jax-tests-compile-cache"))
+
+from ftdo_jax.runtime import configure_xla  # noqa: E402
+
+configure_xla()
 
 import jax  # noqa: E402
 

@@ -116,3 +116,35 @@ def test_signed_powers_share_log_in_compiled_kernel():
     counts = bench.hlo_op_counts(batch=8)
     assert counts["log"] == 2 * 6
     assert counts["exponential"] == 2 * 12
+
+
+def test_flag_comparison_interleaves_rounds_and_reports_medians(monkeypatch):
+    """``ftdo bench --xla-flags``: round r starts at the r-th variant; medians per case."""
+    import json
+    import subprocess
+    import types
+
+    order = []
+    names = list(bench.XLA_FLAG_VARIANTS)
+
+    def fake_run(cmd, env, **kw):
+        name = next(k for k in names if bench.XLA_FLAG_VARIANTS[k] == env["XLA_FLAGS"])
+        order.append(name)
+        if name == "fusion_emitters_off":
+            return types.SimpleNamespace(returncode=1, stdout="", stderr="boom\nUnknown flag")
+        v = float(len(order))
+        case = {"cpu_ns_per_step": v, "compile_cpu_s": v / 10, "checksum": 1.0}
+        return types.SimpleNamespace(returncode=0, stdout=json.dumps({"nominal": case}),
+                                     stderr="")
+
+    monkeypatch.setattr(subprocess, "run", fake_run)
+    out = bench.xla_flag_costs(rounds=3)
+    k = len(names)
+    assert order[:k] == names and order[k:2 * k] == names[1:] + names[:1]
+    assert order[2 * k:] == names[2:] + names[:2]
+    first = names[0]
+    calls = [i + 1 for i, n in enumerate(order) if n == first]
+    assert out[first]["nominal"]["rounds_cpu_ns"] == calls
+    assert out[first]["nominal"]["cpu_ns_per_step"] == float(np.median(calls))
+    assert out["fusion_emitters_off"] == {"error": ["Unknown flag"]}
+    assert "XLA_FLAGS fusion_emitters_off: ['Unknown flag']" in bench.format_flag_costs(out)

@@ -10,6 +10,8 @@ import sys
 import numpy as np
 import pytest
 
+from ftdo_jax.runtime import configure_xla
+
 ARGS = ["montecarlo", "--n", "24", "--t-final", "0.02", "--chunk", "8", "--block", "4",
         "--no-plots"]
 
@@ -21,8 +23,9 @@ def _free_port() -> int:
 
 
 def _ftdo(args, devices: int):
-    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
-               JAX_PLATFORMS="cpu")
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env.pop("XLA_FLAGS", None)
+    configure_xla(host_devices=devices, environ=env)
     return subprocess.Popen([sys.executable, "-m", "ftdo_jax", *args], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -37,12 +40,16 @@ def _without_timings(summary: dict) -> dict:
 
 @pytest.mark.slow
 def test_two_processes_equal_one_process(tmp_path):
-    port = _free_port()
     multi, single = tmp_path / "multi", tmp_path / "single"
+    # the one-process study first: its block program reaches the two processes
+    # through the persistent compilation cache
+    one = _ftdo([*ARGS, "--out", str(single)], devices=2)
+    outs = [one.communicate(timeout=900)]
+    port = _free_port()
     procs = [_ftdo([*ARGS, "--out", str(multi), "--coordinator", f"127.0.0.1:{port}",
                     "--num-processes", "2", "--process-id", str(i)], devices=1) for i in (0, 1)]
-    procs.append(_ftdo([*ARGS, "--out", str(single)], devices=2))
-    outs = [p.communicate(timeout=900) for p in procs]
+    outs = [p.communicate(timeout=900) for p in procs] + outs
+    procs.append(one)
     for p, (_, err) in zip(procs, outs, strict=True):
         assert p.returncode == 0, err[-3000:]
     assert "process 1 of 2: done" in outs[1][0]

@@ -5,6 +5,8 @@ import subprocess
 import sys
 import textwrap
 
+from ftdo_jax.runtime import configure_xla
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 SCRIPT = textwrap.dedent("""
@@ -46,8 +48,9 @@ SCRIPT = textwrap.dedent("""
 def _run(tmp_path, cache=None):
     script = tmp_path / "exe.py"
     script.write_text(SCRIPT)
-    env = {**os.environ, "PYTHONPATH": ROOT,
-           "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    env = {**os.environ, "PYTHONPATH": ROOT}
+    env.pop("XLA_FLAGS", None)
+    configure_xla(host_devices=2, environ=env)
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     if cache is not None:
         env["JAX_COMPILATION_CACHE_DIR"] = str(cache)

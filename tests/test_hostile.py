@@ -464,6 +464,8 @@ CASES = [
     ("bench-out-suffix", ["bench", "--out", E + "/b.txt"], ["out", "b.txt", ".json"]),
     ("bench-dtype", ["bench", "--dtype", "float16"], ["--dtype", "float16"]),
     ("bench-unknown-flag", ["bench", "--fast"], ["--fast"]),
+    ("bench-rounds-zero", ["bench", "--xla-flags", "--rounds", "0"], ["rounds", "0", ">= 1"]),
+    ("bench-rounds-float", ["bench", "--xla-flags", "--rounds", "1.5"], ["--rounds", "1.5"]),
 ]
 
 #: jitted programs of the package that must never compile for refused input

@@ -16,6 +16,7 @@ import pytest
 from ftdo_jax import Gains, fixed_time_bounds, trajectory_metrics
 from ftdo_jax.metrics import Metrics
 from ftdo_jax.online import accumulate, finalize, init_accumulator
+from ftdo_jax.runtime import configure_xla
 from ftdo_jax.scenarios import ScenarioConfig, draw_scenarios, simulate_scenario
 from ftdo_jax.simulate import Trajectory
 from ftdo_jax.study import LoopSpec, StudySpec, run_study, summarize
@@ -159,14 +160,18 @@ DEVICE_SCRIPT = textwrap.dedent("""
 """)
 
 
-@pytest.mark.slow  # two subprocesses that each compile the study (~40-60 s on 2 shared cores)
+@pytest.mark.slow  # two subprocesses with 2 and 4 host devices
 def test_bit_identical_across_1_2_4_devices(tmp_path):
+    # one device first: its block program, the same for every device count, then
+    # reaches the subprocesses through the persistent compilation cache
+    one_device = _digest(run_study(SPEC, devices=jax.devices()[:1]).samples)
     script = tmp_path / "dev.py"
     script.write_text(DEVICE_SCRIPT)
     procs = []
     for n_dev, chunk in ((2, 4), (4, 8)):
-        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n_dev}",
-               "PYTHONPATH": ROOT}
+        env = {**os.environ, "PYTHONPATH": ROOT}
+        env.pop("XLA_FLAGS", None)
+        configure_xla(host_devices=n_dev, environ=env)
         procs.append(subprocess.Popen([sys.executable, str(script), str(chunk)], env=env,
                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
     outs = []
@@ -175,7 +180,6 @@ def test_bit_identical_across_1_2_4_devices(tmp_path):
         assert p.returncode == 0, err[-2000:]
         outs.append(out.split())
     assert [o[0] for o in outs] == ["2", "4"]
-    one_device = _digest(run_study(SPEC, devices=jax.devices()[:1]).samples)
     assert outs[0][1] == outs[1][1] == one_device
 
 
@@ -223,7 +227,9 @@ RSS_BOUND_MIB = 1500
 def _peak_rss(tmp_path, n, t_final):
     script = tmp_path / "mem.py"
     script.write_text(MEMORY_SCRIPT)
-    env = {**os.environ, "PYTHONPATH": ROOT, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    env = {**os.environ, "PYTHONPATH": ROOT}
+    env.pop("XLA_FLAGS", None)
+    configure_xla(host_devices=2, environ=env)
     out = subprocess.run([sys.executable, str(script), str(n), str(t_final)], env=env,
                          capture_output=True, text=True, timeout=1800)
     assert out.returncode == 0, out.stderr[-2000:]
