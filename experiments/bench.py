@@ -760,6 +760,13 @@ def register(sub, common) -> None:
     p.set_defaults(func=run)
 
 
+def _write(report: dict, out: str | None) -> None:
+    if out:
+        with open(out, "w") as fh:
+            json.dump(report, fh, indent=2, default=float)
+        print(f"wrote {out}")
+
+
 def run(args) -> int:
     from ftdo_jax.errors import ConfigError
 
@@ -772,10 +779,7 @@ def run(args) -> int:
                   "rounds": args.rounds, "xla_flags": xla_flag_costs(
                       rounds=args.rounds, log=lambda s: print(s, file=sys.stderr, flush=True))}
         print(format_flag_costs(report["xla_flags"]))
-        if args.out:
-            with open(args.out, "w") as fh:
-                json.dump(report, fh, indent=2, default=float)
-            print(f"wrote {args.out}")
+        _write(report, args.out)
         return 0
     import importlib.util
 
@@ -796,8 +800,5 @@ def run(args) -> int:
                                                          if k != "note"})
         print(format_flag_costs(report["xla_flags"]))
     print(f"total {report['total_s']:.0f} s")
-    if args.out:
-        with open(args.out, "w") as fh:
-            json.dump(report, fh, indent=2, default=float)
-        print(f"wrote {args.out}")
+    _write(report, args.out)
     return 0 if report["agreement"]["ok"] else 1

@@ -6,13 +6,12 @@ these functions edit the environment and must run before that (``ftdo`` calls
 operation). Nothing here imports JAX.
 
 The CPU compile preset ``--xla_cpu_opt_preset=FAST_COMPILE`` (jaxlib ≥ 0.10)
-spends less of XLA's LLVM pipeline on each program. On the closed loop it
-costs nothing at run time: in one ``ftdo bench --quick`` pair (2-core CPU,
-float64) the study row read 1750 against 1815 CPU ns per sample-step, the
-reverse-mode gradient 12.4 against 15.8 µs, and the whole bench took 189 s
-against 229 s (see ``docs/performance.md``). ``ftdo`` therefore sets it
-unless ``XLA_FLAGS`` already names a preset; ``--xla_cpu_opt_preset=DEFAULT``
-in ``XLA_FLAGS`` keeps XLA's own.
+spends less of XLA's optimisation pipeline on each program. On the closed
+loop it costs nothing at run time and makes the reverse-mode gradient
+cheaper to compile and to run (``ftdo bench --xla-flags``; the figures are in
+``docs/performance.md``). ``ftdo`` therefore sets it unless ``XLA_FLAGS``
+already names a preset; ``--xla_cpu_opt_preset=DEFAULT`` in ``XLA_FLAGS``
+keeps XLA's own.
 """
 
 from __future__ import annotations

@@ -44,13 +44,12 @@ def test_two_processes_equal_one_process(tmp_path):
     # the one-process study first: its block program reaches the two processes
     # through the persistent compilation cache
     one = _ftdo([*ARGS, "--out", str(single)], devices=2)
-    outs = [one.communicate(timeout=900)]
+    one_out = one.communicate(timeout=900)
     port = _free_port()
     procs = [_ftdo([*ARGS, "--out", str(multi), "--coordinator", f"127.0.0.1:{port}",
                     "--num-processes", "2", "--process-id", str(i)], devices=1) for i in (0, 1)]
-    outs = [p.communicate(timeout=900) for p in procs] + outs
-    procs.append(one)
-    for p, (_, err) in zip(procs, outs, strict=True):
+    outs = [p.communicate(timeout=900) for p in procs]
+    for p, (_, err) in zip([*procs, one], [*outs, one_out], strict=True):
         assert p.returncode == 0, err[-3000:]
     assert "process 1 of 2: done" in outs[1][0]
     a, b = np.load(multi / "samples.npz"), np.load(single / "samples.npz")
