@@ -41,7 +41,8 @@ def test_preset_only_where_jaxlib_has_it(monkeypatch):
 @pytest.mark.skipif(not runtime.preset_supported(), reason="jaxlib < 0.10 has no CPU preset")
 def test_the_cli_runs_with_the_preset_and_the_backend_accepts_it():
     code = ("import os, sys; from ftdo_jax.cli import main; "
-            "rc = main(['bounds']); print(os.environ['XLA_FLAGS']); sys.exit(rc)")
+            "rc = main(['bounds']); import jax; jax.devices(); "
+            "print(os.environ['XLA_FLAGS']); sys.exit(rc)")
     env = dict(os.environ)
     env.pop("XLA_FLAGS", None)
     p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
