@@ -262,10 +262,8 @@ def _unforced(t, y, arm):
 
 @functools.partial(jax.jit, static_argnames=("dt", "n_steps", "save_every"))
 def _unforced_energy(arm, q0, dq0, *, dt, n_steps, save_every):
-    ys, _, y_fin, div, _ = rollout(_unforced, (q0, dq0), arm, dt=dt, n_steps=n_steps,
-                                   save_every=save_every)
-    qs = jnp.concatenate([ys[0], y_fin[0][None]])
-    dqs = jnp.concatenate([ys[1], y_fin[1][None]])
+    (qs, dqs), _, _, div, _ = rollout(_unforced, (q0, dq0), arm, dt=dt, n_steps=n_steps,
+                                      save_every=save_every, include_final=True)
     T = jax.vmap(lambda x, v: kinetic_energy(arm, x, v))(qs, dqs)
     V = jax.vmap(lambda x: potential_energy(arm, x))(qs)
     return qs, T, V, div

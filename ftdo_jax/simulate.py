@@ -114,15 +114,10 @@ def _simulate(plant, model, gains, q0, dq0, reference, disturbance, *,
     f = make_vector_field(controller, eps)
     args = LoopArgs(plant, model, gains, reference, disturbance)
     y0 = LoopState(q0, dq0, controller.init(gains, q0, dq0))
-    ys, outs, y_fin, div, t_div = rollout(
+    ys, outs, _, div, t_div = rollout(
         f, y0, args, dt=dt, n_steps=n_steps, save_every=save_every,
-        bounded=lambda y: jnp.all(jnp.abs(y.q) <= q_bound),
+        bounded=lambda y: jnp.all(jnp.abs(y.q) <= q_bound), include_final=True, compact=True,
     )
-    t_fin = jnp.asarray(n_steps * dt, dtype=q0.dtype)
-    _, out_fin = f(t_fin, y_fin, args)
-    cat = lambda a, b: jnp.concatenate([a, b[None]], axis=0)  # noqa: E731
-    ys = jax.tree_util.tree_map(cat, ys, y_fin)
-    outs = jax.tree_util.tree_map(cat, outs, out_fin)
     n_samples = n_steps // save_every
     t = jnp.arange(n_samples + 1, dtype=q0.dtype) * (dt * save_every)
     return Trajectory(t, ys.q, ys.dq, outs.q_ref, outs.tau, outs.omega, outs.omega_hat,
