@@ -205,10 +205,11 @@ class _Acc(NamedTuple):
     out_conv: Any = 0.0
 
 
-def _accumulate(acc: _Acc, e1, tau, dt, temp, weight=1.0, t=None, conv=None) -> _Acc:
+def _accumulate(acc: _Acc, e1, tau, dt, temp, weight=1.0, t=None, conv=None, first=None) -> _Acc:
     """Add the sample (e1, τ) at one instant; ``weight`` = 1 for samples 0 … N−1
     (the rectangle rule), 0 for the last sample N (peak and chattering only).
-    ``t`` and ``conv`` = (tol, s) add the sample to the convergence times."""
+    ``t`` and ``conv`` = (tol, s) add the sample to the convergence times;
+    ``first`` (sample 0) adds no |Δτ| (there is no previous torque)."""
     a = jnp.abs(tau)
     t_conv, out_conv = acc.t_conv, acc.out_conv
     if conv is not None:
@@ -217,10 +218,13 @@ def _accumulate(acc: _Acc, e1, tau, dt, temp, weight=1.0, t=None, conv=None) -> 
         t_conv = jnp.where(err > tol, t, t_conv)
         z = (jnp.log(jnp.maximum(err, jnp.finfo(err.dtype).tiny)) - math.log(tol)) / sharp
         out_conv = out_conv + weight * dt * jax.nn.sigmoid(z)
+    dtau = jnp.sum(jnp.abs(tau - acc.tau_prev))
+    if first is not None:
+        dtau = jnp.where(first, jnp.zeros_like(dtau), dtau)
     return _Acc(
         ise=acc.ise + weight * dt * jnp.sum(e1**2),
         tau2=acc.tau2 + weight * dt * jnp.sum(tau**2),
-        abs_dtau=acc.abs_dtau + jnp.sum(jnp.abs(tau - acc.tau_prev)),
+        abs_dtau=acc.abs_dtau + dtau,
         peak=jnp.maximum(acc.peak, jnp.max(a)),
         lse=jnp.logaddexp(acc.lse, jax.nn.logsumexp(a / temp)),
         tau_prev=tau,
@@ -230,19 +234,23 @@ def _accumulate(acc: _Acc, e1, tau, dt, temp, weight=1.0, t=None, conv=None) -> 
 
 
 def _scan_steps(step, carry, n_steps: int, chunk: int):
-    """Run ``step(carry, k) -> (carry, None)`` for k = 0 … n_steps−1, in
-    ``jax.checkpoint``-ed chunks of ``chunk`` steps (0: one plain scan)."""
-    ks = jnp.arange(n_steps)
+    """Run ``step(carry, k) -> (carry, None)`` for k = 0 … n_steps (one more
+    than the steps: the last iteration records the final sample), in
+    ``jax.checkpoint``-ed chunks of ``chunk`` steps (0: one plain scan). With
+    chunks, the last chunk runs past k = n_steps; ``step`` must leave the
+    carry alone there."""
     if chunk <= 0 or chunk >= n_steps:
-        carry, _ = lax.scan(step, carry, ks)
+        carry, _ = lax.scan(step, carry, jnp.arange(n_steps + 1))
         return carry
+    n_chunks = n_steps // chunk + 1
+    ks = jnp.arange(n_chunks * chunk)
 
     @jax.checkpoint
     def run_chunk(c, kk):
         c, _ = lax.scan(step, c, kk)
         return c, None
 
-    carry, _ = lax.scan(run_chunk, carry, ks.reshape(n_steps // chunk, chunk))
+    carry, _ = lax.scan(run_chunk, carry, ks.reshape(n_chunks, chunk))
     return carry
 
 
@@ -281,30 +289,37 @@ def batch_terms(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=No
 
     def loop_init(s, args):
         y0 = LoopState(s.q0, s.dq0, ctrl.init(args.gains, s.q0, s.dq0))
-        _, out0 = f(jnp.zeros((), dtype), y0, args)
         zero = jnp.zeros((), dtype)
         ninf = jnp.asarray(-jnp.inf, dtype)
-        return y0, _Acc(zero, zero, zero, zero, ninf, out0.tau, zero, zero)
+        return y0, _Acc(zero, zero, zero, zero, ninf, jnp.zeros_like(s.q0), zero, zero)
 
-    def record(acc, y, out, t, weight):
-        return _accumulate(acc, y.q - out.q_ref, out.tau, dt, temp, weight, t=t, conv=conv)
+    def record(acc, y, out, t, k):
+        # samples 0 … N − 1 by the rectangle rule, the final sample N with weight 0;
+        # iterations past N (the padding of the last checkpointed chunk) add nothing
+        weight = (k < n_steps).astype(dtype)
+        new = _accumulate(acc, y.q - out.q_ref, out.tau, dt, temp, weight, t=t, conv=conv,
+                          first=k == 0)
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(k > n_steps, a, b), acc, new)
 
     def vector_field(t, y, args):
         return soa_call(f, t, y, args, spread=True)
 
     def step(carry, k):
+        # k = N only records the final sample: its step is discarded (one copy of
+        # the closed loop in the program, none outside the loop)
         y, acc = carry
         t = k.astype(dtype) * dt
         y_next, out = rk4_step(vector_field, t, y, dt, args)
-        return (y_next, soa_call(record, acc, y, out, t, 1.0, spread=True)), None
+        y_next = jax.tree_util.tree_map(lambda a, b: jnp.where(k >= n_steps, a, b), y, y_next)
+        return (y_next, soa_call(record, acc, y, out, t, k, spread=True)), None
 
+    n_steps = cfg.n_steps
     scen = tree_batched(scenarios)
     args = soa_call(loop_args, scen)
     y0, acc0 = soa_call(loop_init, scen, args, spread=True)
-    y_fin, acc = _scan_steps(step, (y0, acc0), cfg.n_steps, cfg.chunk)
-    t_fin = jnp.asarray(cfg.n_steps * dt, dtype)
-    _, out_fin = vector_field(t_fin, y_fin, args)
-    acc = tree_unbatch(soa_call(record, acc, y_fin, out_fin, t_fin, 0.0), b)
+    _, acc = _scan_steps(step, (y0, acc0), n_steps, cfg.chunk)
+    t_fin = jnp.asarray(n_steps * dt, dtype)
+    acc = tree_unbatch(acc, b)
     return RolloutTerms(acc.ise, acc.tau2, acc.abs_dtau / t_fin, acc.peak, temp * acc.lse,
                         acc.t_conv, acc.out_conv)
 
