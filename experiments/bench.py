@@ -526,6 +526,82 @@ def hlo_op_counts(batch: int = 4096) -> dict:
                     "RK4 stage, the scanned body of stages 2-4, and the work outside them"}
 
 
+def rk4_layout_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 5) -> dict:
+    """The two layouts of :func:`ftdo_jax.integrate.rk4_step` side by side, in one
+    process, float64: ``peeled`` (the first stage outside the stage scan, the
+    batched engines' default) and ``compact`` (all four stages in the scan, as
+    ``simulate`` runs).
+
+    * ``compile_cpu_s``: compile CPU seconds of a 1 s rollout of the paper's
+      closed loop (``integrate.rollout`` with ``include_final``, as ``simulate``
+      compiles it);
+    * ``study_cpu_ns``: CPU ns per sample-step of the study engine's step
+      (:func:`ftdo_jax.study.batch_metrics`, default families, ``batch``
+      samples, ``t_final``) built with each layout; the runs alternate between
+      the layouts, and the figure is the median of ``repeats``.
+    """
+    import functools
+
+    import jax
+    import jax.numpy as jnp
+
+    import ftdo_jax.study as study
+    from ftdo_jax import Gains, TwoLinkArm
+    from ftdo_jax._pytree import as_arrays
+    from ftdo_jax.closed_loop import LoopArgs, LoopState, make_vector_field
+    from ftdo_jax.controllers import get_controller
+    from ftdo_jax.disturbance import as_disturbance
+    from ftdo_jax.integrate import rk4_step, rollout
+    from ftdo_jax.reference import as_reference
+    from ftdo_jax.scenarios import ScenarioConfig, draw_scenarios
+
+    set_dtype("float64")
+    jax.config.update("jax_enable_compilation_cache", False)  # compile, never load
+    f64 = jnp.float64
+    ctrl = get_controller("bfttc_ftdo")
+    arm, gains = as_arrays(TwoLinkArm(), f64), as_arrays(Gains(), f64)
+    ref, dist = as_arrays(as_reference(None), f64), as_arrays(as_disturbance(None), f64)
+    q0 = jnp.array([0.2, 0.2])
+    y0 = LoopState(q0, jnp.zeros(2), ctrl.init(gains, q0, jnp.zeros(2)))
+    scen = draw_scenarios(jax.random.PRNGKey(SEED), batch, ScenarioConfig())
+    spec = study.LoopSpec(t_final=t_final, dt=DT, eps=EPS)
+    out, runs = {}, {}
+    for name, compact in (("peeled", False), ("compact", True)):
+        one = jax.jit(lambda a, g, r, d, y, compact=compact: rollout(
+            make_vector_field(ctrl, EPS), y, LoopArgs(a, a, g, r, d), dt=DT, n_steps=1000,
+            include_final=True, compact=compact))
+        lowered = one.lower(arm, gains, ref, dist, y0)
+        c0 = time.process_time()
+        lowered.compile()
+        out[name] = {"compile_cpu_s": time.process_time() - c0}
+        step_fn = study.rk4_step
+        study.rk4_step = functools.partial(rk4_step, compact=compact)
+        try:  # the study's step is traced (and compiled) with this layout
+            fn = jax.jit(lambda s, g, m, r: study.batch_metrics(s, g, m, r, spec))
+            jax.block_until_ready(fn(scen, gains, arm, ref))
+        finally:
+            study.rk4_step = step_fn
+        runs[name] = (fn, [])
+    for _ in range(repeats):
+        for fn, cpus in runs.values():
+            c0 = time.process_time()
+            jax.block_until_ready(fn(scen, gains, arm, ref))
+            cpus.append(time.process_time() - c0)
+    steps = batch * round(t_final / DT)
+    for name, (_, cpus) in runs.items():
+        out[name]["study_cpu_ns"] = statistics.median(cpus) / steps * 1e9
+        out[name]["study_rounds_cpu_ns"] = [c / steps * 1e9 for c in cpus]
+    return {"batch": batch, "t_final": t_final, "repeats": repeats, **out}
+
+
+def format_layout_costs(costs: dict) -> str:
+    """One line per layout of :func:`rk4_layout_costs`."""
+    return "\n".join(
+        f"rk4_step {k:<8} compile {costs[k]['compile_cpu_s']:.2f} CPU s (1 s rollout), study "
+        f"{costs[k]['study_cpu_ns']:.0f} CPU ns/step (B={costs['batch']}, {costs['t_final']} s)"
+        for k in ("peeled", "compact"))
+
+
 #: XLA CPU flags compared by ``--diagnostics`` (each in a fresh process).
 XLA_FLAG_VARIANTS = {
     "ftdo_default": "--xla_cpu_opt_preset=FAST_COMPILE",
@@ -755,8 +831,14 @@ def register(sub, common) -> None:
                    help="only compare XLA CPU flags (the compile presets, the thunk runtime, "
                         "vector width, fast math, fusion emitters) on the batched rollout and "
                         "its gradient, each in a fresh process, --rounds times interleaved")
+    p.add_argument("--rk4-layouts", action="store_true",
+                   help="only compare the two layouts of rk4_step (first stage peeled, the "
+                        "batched engines'; all stages in one scan, simulate's): compile time "
+                        "of a rollout and the study's CPU per sample-step, --rounds repeats "
+                        "alternated in one process")
     p.add_argument("--rounds", type=int, default=3,
-                   help="rounds of --xla-flags (default 3; medians are reported)")
+                   help="rounds of --xla-flags and repeats of --rk4-layouts (default 3; "
+                        "medians are reported)")
     p.set_defaults(func=run)
 
 
@@ -779,6 +861,11 @@ def run(args) -> int:
                   "rounds": args.rounds, "xla_flags": xla_flag_costs(
                       rounds=args.rounds, log=lambda s: print(s, file=sys.stderr, flush=True))}
         print(format_flag_costs(report["xla_flags"]))
+        _write(report, args.out)
+        return 0
+    if args.rk4_layouts:
+        report = {"machine": machine_info(), "rk4_layouts": rk4_layout_costs(repeats=args.rounds)}
+        print(format_layout_costs(report["rk4_layouts"]))
         _write(report, args.out)
         return 0
     import importlib.util

@@ -33,10 +33,10 @@ def rk4_step(f, t, y, dt, args, *, compact: bool = False):
 
     ``compact=True`` runs all four stages in the scan (stage 1 as
     y + 0·0 at t + 0, the sum started from 0 + k1: the same values), so XLA
-    compiles ``f`` once. That roughly halves the compile time of a rollout, at
-    the price of evaluating ``aux`` at every stage and of a loop XLA runs
-    slower: 13–19 % more CPU per sample-step in a batched study (measured
-    side by side in one process), so the batched engines keep the default.
+    compiles ``f`` once: a rollout compiles faster, but ``aux`` is evaluated
+    at every stage and the loop runs slower. ``simulate`` (compile-bound) uses
+    it; the batched engines (run-time-bound) keep the default.
+    ``ftdo bench --rk4-layouts`` measures both (docs/performance.md).
     ``f`` must return a derivative with the shapes of ``y``, as any ODE's does.
     """
     dtype = jax.tree_util.tree_leaves(y)[0].dtype

@@ -2,8 +2,9 @@
 
 Compiled programs are shared through JAX's persistent compilation cache, in
 one folder for every test process (xdist workers and the CLI subprocesses,
-which inherit ``JAX_COMPILATION_CACHE_DIR``): a program that several tests
-compile with the same shapes is compiled once per run. Set
+which inherit ``JAX_COMPILATION_CACHE_DIR``), and every program is kept,
+however fast it compiled: a program that several tests compile with the same
+shapes is compiled once, and later runs load it instead of compiling it. Set
 ``JAX_COMPILATION_CACHE_DIR`` to choose the folder.
 
 Tests compile with the CPU preset ``ftdo`` itself uses
@@ -24,6 +25,9 @@ import pytest
 
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       str(Path(tempfile.gettempdir()) / "ftdo-jax-tests-compile-cache"))
+# every program is cached, also those that compile in under a second (JAX's default
+# threshold), so short rollouts compiled by several tests or processes compile once
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 from ftdo_jax.runtime import configure_xla  # noqa: E402
 
@@ -33,6 +37,8 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                  float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
 
 #: Node ids (relative to tests/; a file, a test function with all its
 #: parametrisations, or one parametrisation) of the tests marked slow here.

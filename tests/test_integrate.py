@@ -1,0 +1,67 @@
+"""RK4 and the scan rollout: both stage layouts are classical RK4, and the final
+sample recorded inside the loop is the one evaluated after it."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ftdo_jax.integrate import rk4_step, rollout
+
+
+def pendulum(t, y, args):
+    """A forced pendulum, y = (q, v), with an output (its energy-like aux)."""
+    q, v = y
+    dv = -args * jnp.sin(q) + jnp.cos(2.0 * t)
+    return (v, dv), {"e": 0.5 * v**2 - args * jnp.cos(q), "t": t}
+
+
+def rk4_by_hand(f, t, y, dt, args):
+    add = lambda a, b, c: jax.tree_util.tree_map(lambda x, k: x + c * k, a, b)  # noqa: E731
+    k1, _ = f(t, y, args)
+    k2, _ = f(t + dt / 2, add(y, k1, dt / 2), args)
+    k3, _ = f(t + dt / 2, add(y, k2, dt / 2), args)
+    k4, _ = f(t + dt, add(y, k3, dt), args)
+    return jax.tree_util.tree_map(lambda x, a, b, c, d: x + dt / 6 * (a + 2 * b + 2 * c + d),
+                                  y, k1, k2, k3, k4)
+
+
+@pytest.mark.parametrize("compact", [False, True])
+def test_rk4_step_is_classical_rk4_in_either_layout(compact):
+    y = (jnp.asarray(0.7), jnp.asarray(-0.2))
+    got, aux = jax.jit(lambda y: rk4_step(pendulum, 0.3, y, 0.05, 9.81, compact=compact))(y)
+    want = rk4_by_hand(pendulum, 0.3, y, 0.05, 9.81)
+    np.testing.assert_allclose(np.array(got), np.array(want), rtol=1e-15, atol=1e-15)
+    np.testing.assert_allclose(aux["e"], pendulum(0.3, y, 9.81)[1]["e"], rtol=1e-15)
+    assert float(aux["t"]) == 0.3  # the first stage's output, at (t, y)
+
+
+@pytest.mark.parametrize("save_every", [1, 4])
+def test_include_final_records_the_final_sample_in_the_loop(save_every):
+    y0 = (jnp.asarray(1.0), jnp.asarray(0.0))
+    kw = dict(dt=0.01, n_steps=40, save_every=save_every)
+    ys, auxs, y_fin, div, _ = rollout(pendulum, y0, 9.81, **kw)
+    ys_f, auxs_f, y_fin_f, div_f, _ = rollout(pendulum, y0, 9.81, include_final=True,
+                                              compact=True, **kw)
+    assert ys_f[0].shape == (40 // save_every + 1,)
+    for a, b in zip(ys + (auxs["e"],), ys_f + (auxs_f["e"],), strict=True):
+        np.testing.assert_allclose(b[:-1], a, rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(np.array([ys_f[0][-1], ys_f[1][-1]]), np.array(y_fin), rtol=1e-14)
+    np.testing.assert_allclose(auxs_f["e"][-1], pendulum(0.4, y_fin, 9.81)[1]["e"], rtol=1e-14)
+    np.testing.assert_allclose(auxs_f["t"][-1], 0.4, rtol=1e-14)
+    np.testing.assert_allclose(np.array(y_fin_f), np.array(y_fin), rtol=1e-14)
+    assert not bool(div) and not bool(div_f)
+
+
+def test_discarded_final_step_never_counts_as_divergence():
+    """y' = 1 reaches the bound y ≤ 1 exactly at t_final; the loop's extra
+    iteration (whose step would pass it) is not a divergence, a real step is."""
+    ramp = lambda t, y, args: (jnp.ones_like(y), y)  # noqa: E731
+    kw = dict(dt=0.125, n_steps=8, bounded=lambda y: y <= 1.0 + 1e-12, include_final=True)
+    ys, auxs, y_fin, div, t_div = rollout(ramp, jnp.asarray(0.0), None, **kw)
+    assert not bool(div) and float(t_div) == np.inf
+    np.testing.assert_allclose(ys, np.arange(9) * 0.125, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(auxs, ys, rtol=0, atol=0)
+    ys, _, _, div, t_div = rollout(ramp, jnp.asarray(0.25), None, **kw)
+    assert bool(div) and float(t_div) == pytest.approx(0.875)
+    assert float(ys[-1]) == pytest.approx(1.0)  # frozen at the last good state
