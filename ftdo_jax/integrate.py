@@ -109,13 +109,11 @@ def rollout(f, y0, args, *, dt: float, n_steps: int, save_every: int = 1, bounde
         ok = _finite(y_new)
         if bounded is not None:
             ok = ok & bounded(y_new)
-        if include_final:
-            ok = ok | (k >= n_steps)
-        newly = (~ok) & (~div)
+        past = k >= n_steps  # include_final's extra iterations: they record, never step
+        newly = (~ok) & (~div) & (~past)
         t_div = jnp.where(newly, t + dt, t_div)
-        div = div | (~ok)
-        keep = (div | (k >= n_steps)) if include_final else div
-        y_next = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), y, y_new)
+        div = div | newly
+        y_next = jax.tree_util.tree_map(lambda a, b: jnp.where(div | past, a, b), y, y_new)
         return (y_next, div, t_div), (y, aux)
 
     def block(carry, b):
