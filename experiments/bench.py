@@ -602,6 +602,74 @@ def format_layout_costs(costs: dict) -> str:
         for k in ("peeled", "compact"))
 
 
+def threefry_lowering_costs(repeats: int = 3, batch: int = 1024, t_final: float = 0.5) -> dict:
+    """JAX's two CPU lowerings of the threefry PRNG (``ftdo_jax.runtime.set_threefry_lowering``)
+    side by side in one process: the compile CPU time of the study's scenario
+    draw and of its whole block program (draw, closed loop, online metrics; the
+    default families), and the CPU time of one call of each on ``batch``
+    samples (``t_final`` for the block). Every figure is the median of
+    ``repeats`` rounds that alternate between the lowerings; nothing is loaded
+    from the compilation cache."""
+    import jax
+    import jax.numpy as jnp
+
+    from ftdo_jax import Gains, TwoLinkArm, runtime
+    from ftdo_jax._pytree import as_arrays
+    from ftdo_jax.reference import as_reference
+    from ftdo_jax.scenarios import ScenarioConfig, draw_scenario, sample_keys
+    from ftdo_jax.study import DrawSource, LoopSpec, make_block_fn
+
+    set_dtype("float64")
+    jax.config.update("jax_enable_compilation_cache", False)  # compile, never load
+    f64 = jnp.float64
+    cfg = ScenarioConfig()
+    arm, gains = as_arrays(TwoLinkArm(), f64), as_arrays(Gains(), f64)
+    ref = as_arrays(as_reference(None), f64)
+    key, idx = jax.random.PRNGKey(SEED), jnp.arange(batch, dtype=jnp.uint32)
+    spec = LoopSpec(t_final=t_final, dt=DT, eps=EPS)
+    rows = {name: {"draw_compile_cpu_s": [], "draw_cpu_ms": [], "block_compile_cpu_s": [],
+                   "block_cpu_ns_per_step": []} for name in ("loop", "unrolled")}
+
+    def timed(fn, *a):
+        c0 = time.process_time()
+        jax.block_until_ready(fn(*a))
+        return time.process_time() - c0
+
+    try:
+        for _ in range(repeats):
+            for name, r in rows.items():
+                runtime.set_threefry_lowering(name == "unrolled")
+                # new functions each round, so that each is traced, lowered and compiled anew
+                draw = jax.jit(lambda k, i: jax.vmap(lambda kk: draw_scenario(kk, cfg, arm, f64))(
+                    sample_keys(k, i)))
+                block = make_block_fn.__wrapped__(DrawSource(cfg), spec)
+                for fn, args, kc, kr, per in (
+                        (draw, (key, idx), "draw_compile_cpu_s", "draw_cpu_ms", 1e3),
+                        (block, (idx, (key, arm), gains, arm, ref), "block_compile_cpu_s",
+                         "block_cpu_ns_per_step", 1e9 / (batch * spec.n_steps))):
+                    lowered = fn.lower(*args)
+                    c0 = time.process_time()
+                    compiled = lowered.compile()
+                    r[kc].append(time.process_time() - c0)
+                    timed(compiled, *args)
+                    r[kr].append(timed(compiled, *args) * per)
+    finally:
+        runtime.set_threefry_lowering(True)
+    out = {name: {**{k: statistics.median(v) for k, v in r.items()},
+                  "rounds": r} for name, r in rows.items()}
+    return {"batch": batch, "t_final": t_final, "repeats": repeats, **out}
+
+
+def format_threefry_costs(costs: dict) -> str:
+    """One line per lowering of :func:`threefry_lowering_costs`."""
+    return "\n".join(
+        f"threefry {k:<8} draw: compile {c['draw_compile_cpu_s']:.2f} CPU s, "
+        f"{c['draw_cpu_ms']:.2f} CPU ms; study block: compile {c['block_compile_cpu_s']:.2f} "
+        f"CPU s, {c['block_cpu_ns_per_step']:.0f} CPU ns/step "
+        f"(B={costs['batch']}, {costs['t_final']} s)"
+        for k, c in ((k, costs[k]) for k in ("loop", "unrolled")))
+
+
 #: XLA CPU flags compared by ``--diagnostics`` (each in a fresh process).
 XLA_FLAG_VARIANTS = {
     "ftdo_default": "--xla_cpu_opt_preset=FAST_COMPILE",
@@ -836,9 +904,14 @@ def register(sub, common) -> None:
                         "batched engines'; all stages in one scan, simulate's): compile time "
                         "of a rollout and the study's CPU per sample-step, --rounds repeats "
                         "alternated in one process")
+    p.add_argument("--threefry", action="store_true",
+                   help="only compare JAX's two CPU lowerings of the threefry PRNG (a while "
+                        "loop; the rounds unrolled, which ftdo uses) on the study's scenario "
+                        "draw and block program: compile and run CPU time, --rounds repeats "
+                        "alternated in one process")
     p.add_argument("--rounds", type=int, default=3,
-                   help="rounds of --xla-flags and repeats of --rk4-layouts (default 3; "
-                        "medians are reported)")
+                   help="rounds of --xla-flags and repeats of --rk4-layouts and --threefry "
+                        "(default 3; medians are reported)")
     p.set_defaults(func=run)
 
 
@@ -866,6 +939,12 @@ def run(args) -> int:
     if args.rk4_layouts:
         report = {"machine": machine_info(), "rk4_layouts": rk4_layout_costs(repeats=args.rounds)}
         print(format_layout_costs(report["rk4_layouts"]))
+        _write(report, args.out)
+        return 0
+    if args.threefry:
+        report = {"machine": machine_info(),
+                  "threefry": threefry_lowering_costs(repeats=args.rounds)}
+        print(format_threefry_costs(report["threefry"]))
         _write(report, args.out)
         return 0
     import importlib.util

@@ -1,9 +1,9 @@
-"""XLA settings read when JAX's backend starts: host devices and the CPU compile preset.
+"""XLA settings: host devices and the CPU compile preset, and the CPU lowering of the PRNG.
 
 XLA reads ``XLA_FLAGS`` once, when the first computation starts the backend, so
-these functions edit the environment and must run before that (``ftdo`` calls
-:func:`configure_xla` first thing; a script calls it before its first JAX
-operation). Nothing here imports JAX.
+:func:`configure_xla` edits the environment and must run before that (``ftdo``
+calls it first thing; a script calls it before its first JAX operation). It
+does not import JAX.
 
 The CPU compile preset ``--xla_cpu_opt_preset=FAST_COMPILE`` (jaxlib ≥ 0.10)
 spends less of XLA's optimisation pipeline on each program. On the closed
@@ -12,6 +12,14 @@ cheaper to compile and to run (``ftdo bench --xla-flags``; the figures are in
 ``docs/performance.md``). ``ftdo`` therefore sets it unless ``XLA_FLAGS``
 already names a preset; ``--xla_cpu_opt_preset=DEFAULT`` in ``XLA_FLAGS``
 keeps XLA's own.
+
+:func:`unroll_threefry` makes JAX lower its threefry PRNG on CPU with the 20
+rounds written out, as it does on GPU, instead of a five-iteration while loop.
+The random bits are the same; XLA CPU compiles the unrolled form in about a
+third of the time (``ftdo bench --threefry``: the study's scenario draw 4.4 to
+1.7 CPU s, its whole block program 8.2 to 5.4) and runs it faster.
+:mod:`ftdo_jax.scenarios` calls it before it draws scenarios or measurement
+noise, so every study, sweep and tuning run uses it.
 """
 
 from __future__ import annotations
@@ -69,3 +77,35 @@ def configure_xla(*, host_devices: int | None = None, preset: bool = True,
     if flags:
         environ["XLA_FLAGS"] = flags
     return flags
+
+
+
+_THREEFRY_CHOSEN = False
+
+
+def set_threefry_lowering(unrolled: bool = True) -> bool:
+    """Lower ``threefry2x32`` on CPU with its rounds unrolled (JAX's GPU/TPU
+    lowering), or, with ``unrolled=False``, in JAX's own CPU while loop.
+
+    Both compute the same bits (tests/test_runtime.py); programs lowered
+    afterwards use the choice. It uses private JAX names: where this JAX
+    lacks them, nothing changes and False is returned.
+    """
+    global _THREEFRY_CHOSEN
+    try:
+        from jax._src.interpreters import mlir
+        from jax._src.random import threefry2x32 as tf
+
+        rule = tf._threefry2x32_lowering_rule if unrolled else tf._threefry2x32_cpu_lowering_rule
+        mlir.register_lowering(tf.threefry2x32_p, rule, platform="cpu")
+    except (ImportError, AttributeError):
+        return False
+    _THREEFRY_CHOSEN = True
+    return True
+
+
+def unroll_threefry() -> None:
+    """:func:`set_threefry_lowering` ``(True)``, unless a lowering was already
+    chosen (then that choice stands); later calls cost nothing."""
+    if not _THREEFRY_CHOSEN:
+        set_threefry_lowering(True)

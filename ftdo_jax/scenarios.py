@@ -55,6 +55,7 @@ from ftdo_jax.arm import TwoLinkArm
 from ftdo_jax.controllers import Controller, get_controller
 from ftdo_jax.errors import ConfigError
 from ftdo_jax.planar import PlanarArm, n_perturbation_factors, perturb_planar_arm
+from ftdo_jax.runtime import unroll_threefry
 
 DISTURBANCE_FAMILIES = ("sinusoid", "multisine", "step", "pulse")
 FAMILIES = (*DISTURBANCE_FAMILIES, "model_error", "payload", "initial_state", "noise", "saturation")
@@ -446,6 +447,7 @@ def _is_typed_key(k) -> bool:
 
 def sample_keys(key, indices):
     """Per-sample keys: ``fold_in(key, i)`` for each global sample index i."""
+    unroll_threefry()  # the same bits, cheaper to compile (ftdo_jax.runtime)
     return jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.asarray(indices, jnp.uint32))
 
 
@@ -538,6 +540,7 @@ def measurement_noise(t, q, dq, gains: NoisyGains):
     """(q + n_q(t), q̇ + n_q̇(t)): Gaussian noise, piecewise constant in t, step k
     seeded with ``fold_in(key, k)``, k = ⌊t / hold⌋ (with a 1e-6 guard so that
     t = k·hold computed in floating point lands in step k)."""
+    unroll_threefry()  # the same bits, cheaper to compile (ftdo_jax.runtime)
     k = jnp.floor(t / gains.hold + 1e-6).astype(jnp.int32)
     key = jax.random.fold_in(gains.key, k)
     z = jax.random.normal(key, (2,) + q.shape, q.dtype)

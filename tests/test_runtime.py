@@ -49,3 +49,48 @@ def test_the_cli_runs_with_the_preset_and_the_backend_accepts_it():
                        timeout=300)
     assert p.returncode == 0, p.stderr
     assert f"--xla_cpu_opt_preset={runtime.COMPILE_PRESET}" in p.stdout.split()
+
+
+def test_unrolled_threefry_draws_the_same_bits_without_a_loop():
+    """Keys, random bits, the scenario draw and the measurement noise, lowered with
+    JAX's CPU loop and with the unrolled rounds: the same bits (the scenario's
+    floats, computed from them in programs fused differently, to the last bit),
+    and only the first has a while loop."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from ftdo_jax.scenarios import NoisyGains, ScenarioConfig, draw_scenario, measurement_noise
+
+    if not runtime.set_threefry_lowering(False):
+        pytest.skip("this JAX has no threefry lowering to choose")
+    cfg = ScenarioConfig(families=("sinusoid", "multisine", "pulse", "model_error", "payload",
+                                   "initial_state", "noise", "saturation"))
+
+    def bits(keys):
+        k = jax.vmap(lambda k: jax.random.split(k, 3))(keys)
+        return (k, jax.vmap(lambda k: jax.random.fold_in(k, 7))(keys),
+                jax.vmap(lambda k: jax.random.bits(k, (3, 2), jnp.uint64))(keys))
+
+    def draw(keys, t):
+        s = jax.vmap(lambda k: draw_scenario(k, cfg))(keys)
+        g = NoisyGains(inner=None, key=jax.random.wrap_key_data(s.noise_key[0]),
+                       sigma_q=1.0, sigma_dq=1.0)
+        return s, measurement_noise(t, s.q0[0], s.dq0[0], g)
+
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(3), i))(jnp.arange(5))
+    out, text = {}, {}
+    try:
+        for unrolled in (False, True):
+            runtime.set_threefry_lowering(unrolled)
+            # new functions, so that each is lowered anew
+            lowered = jax.jit(lambda k, t: (bits(k), draw(k, t))).lower(keys, 0.0123)
+            text[unrolled] = lowered.as_text()
+            out[unrolled] = lowered.compile()(keys, 0.0123)
+    finally:
+        runtime.set_threefry_lowering(True)
+    assert "stablehlo.while" in text[False] and "stablehlo.while" not in text[True]
+    for a, b in zip(*(jax.tree_util.tree_leaves(out[u][0]) for u in (False, True)), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for a, b in zip(*(jax.tree_util.tree_leaves(out[u][1]) for u in (False, True)), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-16, atol=0)
