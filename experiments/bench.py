@@ -32,6 +32,7 @@ the final state.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import platform
@@ -602,72 +603,99 @@ def format_layout_costs(costs: dict) -> str:
         for k in ("peeled", "compact"))
 
 
-def threefry_lowering_costs(repeats: int = 3, batch: int = 1024, t_final: float = 0.5) -> dict:
-    """JAX's two CPU lowerings of the threefry PRNG (``ftdo_jax.runtime.set_threefry_lowering``)
-    side by side in one process: the compile CPU time of the study's scenario
-    draw and of its whole block program (draw, closed loop, online metrics; the
-    default families), and the CPU time of one call of each on ``batch``
-    samples (``t_final`` for the block). Every figure is the median of
-    ``repeats`` rounds that alternate between the lowerings; nothing is loaded
-    from the compilation cache."""
+def compile_costs(repeats: int = 3, batch: int = 1024, t_final: float = 0.5,
+                  sim_t_final: float = 10.0) -> dict:
+    """Two compile-time choices side by side in one process, each against its
+    alternative, the median of ``repeats`` rounds that alternate between them;
+    nothing is loaded from the compilation cache.
+
+    - ``threefry``: JAX's two CPU lowerings of the threefry PRNG
+      (``ftdo_jax.runtime.set_threefry_lowering``: a while loop, or the rounds
+      unrolled): the compile CPU time of the study's scenario draw and of its
+      whole block program (draw, closed loop, online metrics; the default
+      families), and the CPU time of one call of each on ``batch`` samples
+      (``t_final`` for the block).
+    - ``simulate``: one paper-case rollout of ``sim_t_final`` compiled with XLA's
+      default CPU fusion emitters and with ``simulate``'s
+      ``SINGLE_ROLLOUT_OPTIONS``: compile CPU time and the CPU time of one call.
+    """
+    import importlib
+
     import jax
     import jax.numpy as jnp
 
     from ftdo_jax import Gains, TwoLinkArm, runtime
     from ftdo_jax._pytree import as_arrays
+    from ftdo_jax.controllers import get_controller
+    from ftdo_jax.disturbance import as_disturbance
     from ftdo_jax.reference import as_reference
     from ftdo_jax.scenarios import ScenarioConfig, draw_scenario, sample_keys
     from ftdo_jax.study import DrawSource, LoopSpec, make_block_fn
 
+    sim = importlib.import_module("ftdo_jax.simulate")
     set_dtype("float64")
     jax.config.update("jax_enable_compilation_cache", False)  # compile, never load
     f64 = jnp.float64
     cfg = ScenarioConfig()
     arm, gains = as_arrays(TwoLinkArm(), f64), as_arrays(Gains(), f64)
-    ref = as_arrays(as_reference(None), f64)
+    ref, dist = as_arrays(as_reference(None), f64), as_arrays(as_disturbance(None), f64)
     key, idx = jax.random.PRNGKey(SEED), jnp.arange(batch, dtype=jnp.uint32)
     spec = LoopSpec(t_final=t_final, dt=DT, eps=EPS)
-    rows = {name: {"draw_compile_cpu_s": [], "draw_cpu_ms": [], "block_compile_cpu_s": [],
-                   "block_cpu_ns_per_step": []} for name in ("loop", "unrolled")}
+    q0 = jnp.array([0.2, 0.2])
+    sim_args = (arm, arm, gains, q0, jnp.zeros(2), ref, dist)
+    sim_static = dict(controller=get_controller("bfttc_ftdo"), eps=EPS, dt=DT,
+                      n_steps=round(sim_t_final / DT), save_every=1, q_bound=100.0)
+    tf = {name: {"draw_compile_cpu_s": [], "draw_cpu_ms": [], "block_compile_cpu_s": [],
+                 "block_cpu_ns_per_step": []} for name in ("loop", "unrolled")}
+    sm = {name: {"compile_cpu_s": [], "run_cpu_ms": []} for name in ("default", "single")}
 
-    def timed(fn, *a):
+    def measure(fn, args, row, kc, kr, per):
+        lowered = fn.lower(*args)
         c0 = time.process_time()
-        jax.block_until_ready(fn(*a))
-        return time.process_time() - c0
+        compiled = lowered.compile()
+        row[kc].append(time.process_time() - c0)
+        jax.block_until_ready(compiled(*args))
+        c0 = time.process_time()
+        jax.block_until_ready(compiled(*args))
+        row[kr].append((time.process_time() - c0) * per)
 
     try:
         for _ in range(repeats):
-            for name, r in rows.items():
+            for name, row in tf.items():
                 runtime.set_threefry_lowering(name == "unrolled")
                 # new functions each round, so that each is traced, lowered and compiled anew
                 draw = jax.jit(lambda k, i: jax.vmap(lambda kk: draw_scenario(kk, cfg, arm, f64))(
                     sample_keys(k, i)))
-                block = make_block_fn.__wrapped__(DrawSource(cfg), spec)
-                for fn, args, kc, kr, per in (
-                        (draw, (key, idx), "draw_compile_cpu_s", "draw_cpu_ms", 1e3),
-                        (block, (idx, (key, arm), gains, arm, ref), "block_compile_cpu_s",
-                         "block_cpu_ns_per_step", 1e9 / (batch * spec.n_steps))):
-                    lowered = fn.lower(*args)
-                    c0 = time.process_time()
-                    compiled = lowered.compile()
-                    r[kc].append(time.process_time() - c0)
-                    timed(compiled, *args)
-                    r[kr].append(timed(compiled, *args) * per)
+                measure(draw, (key, idx), row, "draw_compile_cpu_s", "draw_cpu_ms", 1e3)
+                measure(make_block_fn.__wrapped__(DrawSource(cfg), spec),
+                        (idx, (key, arm), gains, arm, ref), row, "block_compile_cpu_s",
+                        "block_cpu_ns_per_step", 1e9 / (batch * spec.n_steps))
+            for name, row in sm.items():
+                opts = sim.SINGLE_ROLLOUT_OPTIONS if name == "single" else None
+                fn = jax.jit(functools.partial(sim._simulate_impl, **sim_static),
+                             compiler_options=opts)
+                measure(fn, sim_args, row, "compile_cpu_s", "run_cpu_ms", 1e3)
     finally:
         runtime.set_threefry_lowering(True)
-    out = {name: {**{k: statistics.median(v) for k, v in r.items()},
-                  "rounds": r} for name, r in rows.items()}
-    return {"batch": batch, "t_final": t_final, "repeats": repeats, **out}
+
+    def medians(rows):
+        return {name: {**{k: statistics.median(v) for k, v in r.items()}, "rounds": r}
+                for name, r in rows.items()}
+
+    return {"repeats": repeats, "threefry": {"batch": batch, "t_final": t_final, **medians(tf)},
+            "simulate": {"t_final": sim_t_final, **medians(sm)}}
 
 
-def format_threefry_costs(costs: dict) -> str:
-    """One line per lowering of :func:`threefry_lowering_costs`."""
-    return "\n".join(
-        f"threefry {k:<8} draw: compile {c['draw_compile_cpu_s']:.2f} CPU s, "
-        f"{c['draw_cpu_ms']:.2f} CPU ms; study block: compile {c['block_compile_cpu_s']:.2f} "
-        f"CPU s, {c['block_cpu_ns_per_step']:.0f} CPU ns/step "
-        f"(B={costs['batch']}, {costs['t_final']} s)"
-        for k, c in ((k, costs[k]) for k in ("loop", "unrolled")))
+def format_compile_costs(costs: dict) -> str:
+    """One line per alternative of :func:`compile_costs`."""
+    t, s = costs["threefry"], costs["simulate"]
+    lines = [f"threefry {k:<8} draw: compile {t[k]['draw_compile_cpu_s']:.2f} CPU s, "
+             f"{t[k]['draw_cpu_ms']:.2f} CPU ms; study block: compile "
+             f"{t[k]['block_compile_cpu_s']:.2f} CPU s, {t[k]['block_cpu_ns_per_step']:.0f} CPU "
+             f"ns/step (B={t['batch']}, {t['t_final']} s)" for k in ("loop", "unrolled")]
+    lines += [f"simulate {k:<8} compile {s[k]['compile_cpu_s']:.2f} CPU s, one {s['t_final']} s "
+              f"rollout {s[k]['run_cpu_ms']:.0f} CPU ms" for k in ("default", "single")]
+    return "\n".join(lines)
 
 
 #: XLA CPU flags compared by ``--diagnostics`` (each in a fresh process).
@@ -904,13 +932,15 @@ def register(sub, common) -> None:
                         "batched engines'; all stages in one scan, simulate's): compile time "
                         "of a rollout and the study's CPU per sample-step, --rounds repeats "
                         "alternated in one process")
-    p.add_argument("--threefry", action="store_true",
-                   help="only compare JAX's two CPU lowerings of the threefry PRNG (a while "
-                        "loop; the rounds unrolled, which ftdo uses) on the study's scenario "
-                        "draw and block program: compile and run CPU time, --rounds repeats "
-                        "alternated in one process")
+    p.add_argument("--compile", action="store_true",
+                   help="only compare two compile-time choices with their alternatives: JAX's "
+                        "two CPU lowerings of the threefry PRNG (a while loop; the rounds "
+                        "unrolled, which ftdo uses) on the study's scenario draw and block "
+                        "program, and simulate's single-rollout XLA options against the "
+                        "defaults; compile and run CPU time, --rounds repeats alternated in "
+                        "one process")
     p.add_argument("--rounds", type=int, default=3,
-                   help="rounds of --xla-flags and repeats of --rk4-layouts and --threefry "
+                   help="rounds of --xla-flags and repeats of --rk4-layouts and --compile "
                         "(default 3; medians are reported)")
     p.set_defaults(func=run)
 
@@ -941,10 +971,9 @@ def run(args) -> int:
         print(format_layout_costs(report["rk4_layouts"]))
         _write(report, args.out)
         return 0
-    if args.threefry:
-        report = {"machine": machine_info(),
-                  "threefry": threefry_lowering_costs(repeats=args.rounds)}
-        print(format_threefry_costs(report["threefry"]))
+    if args.compile:
+        report = {"machine": machine_info(), "compile": compile_costs(repeats=args.rounds)}
+        print(format_compile_costs(report["compile"]))
         _write(report, args.out)
         return 0
     import importlib.util

@@ -105,12 +105,23 @@ def _check_settings(t_final, dt, save_every, eps):
     return n_steps
 
 
-@functools.partial(
-    jax.jit,
-    static_argnames=("controller", "eps", "dt", "n_steps", "save_every", "q_bound"),
-)
-def _simulate(plant, model, gains, q0, dq0, reference, disturbance, *,
-              controller, eps, dt, n_steps, save_every, q_bound):
+_STATIC = ("controller", "eps", "dt", "n_steps", "save_every", "q_bound")
+
+#: XLA CPU options for one rollout called with concrete arrays (no vmap, jit or
+#: grad around it). Such a program is compile-bound, and XLA's older fusion
+#: emitters compile it in about half the CPU time at the same run speed
+#: (``ftdo bench --compile``); batched programs keep the default emitters,
+#: which run them faster.
+SINGLE_ROLLOUT_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+#: Up to this many steps a single rollout uses :data:`SINGLE_ROLLOUT_OPTIONS`
+#: (beyond it, a run-time difference of a few per cent could outweigh the
+#: compile time saved).
+SINGLE_ROLLOUT_MAX_STEPS = 200_000
+
+
+def _simulate_impl(plant, model, gains, q0, dq0, reference, disturbance, *,
+                   controller, eps, dt, n_steps, save_every, q_bound):
     f = make_vector_field(controller, eps)
     args = LoopArgs(plant, model, gains, reference, disturbance)
     y0 = LoopState(q0, dq0, controller.init(gains, q0, dq0))
@@ -122,6 +133,21 @@ def _simulate(plant, model, gains, q0, dq0, reference, disturbance, *,
     t = jnp.arange(n_samples + 1, dtype=q0.dtype) * (dt * save_every)
     return Trajectory(t, ys.q, ys.dq, outs.q_ref, outs.tau, outs.omega, outs.omega_hat,
                       ys.ctrl, div, t_div)
+
+
+_simulate = jax.jit(_simulate_impl, static_argnames=_STATIC)
+
+
+@functools.cache
+def _single_rollout_jit():
+    """``_simulate`` compiled with :data:`SINGLE_ROLLOUT_OPTIONS` where they apply
+    (a CPU backend whose XLA knows them), else ``_simulate`` itself."""
+    from ftdo_jax.runtime import preset_supported
+
+    if jax.default_backend() != "cpu" or not preset_supported():
+        return _simulate
+    return jax.jit(_simulate_impl, static_argnames=_STATIC,
+                   compiler_options=SINGLE_ROLLOUT_OPTIONS)
 
 
 def simulate(arm, gains=None, q0=(0.2, 0.2), dq0=None, *, t_final: float, dt: float = 1e-3,
@@ -189,7 +215,9 @@ def simulate(arm, gains=None, q0=(0.2, 0.2), dq0=None, *, t_final: float, dt: fl
                     f"too large for RK4 stability with these gains and eps = {eps}: "
                     f"the fastest rate is {fastest_rate(gains, eps):.4g}/s, use dt <= {dt_max:.3g}",
                 )
-    traj = _simulate(
+    inputs = (arm, model, gains, q0, dq0, reference, disturbance)
+    single = _is_concrete(inputs) and n_steps <= SINGLE_ROLLOUT_MAX_STEPS
+    traj = (_single_rollout_jit() if single else _simulate)(
         as_arrays(arm, dtype), as_arrays(model, dtype), as_arrays(gains, dtype), q0, dq0,
         as_arrays(as_reference(reference, n), dtype), as_arrays(as_disturbance(disturbance), dtype),
         controller=ctrl, eps=float(eps), dt=float(dt), n_steps=n_steps,

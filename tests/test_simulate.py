@@ -19,6 +19,7 @@ from ftdo_jax import (
     fixed_time_bounds,
     get_controller,
     make_vector_field,
+    runtime,
     simulate,
     trajectory_metrics,
 )
@@ -151,6 +152,29 @@ def test_vmap_over_gains_and_disturbance():
     one = simulate(ARM, GAINS.replace(k1=30.0), jnp.array([0.2, 0.2]), t_final=0.3,
                    disturbance=SinusoidForce(amplitude=(0.5, 0.1)))
     np.testing.assert_allclose(tr.q[1], one.q, atol=1e-13)
+
+
+def test_single_rollout_options_change_neither_value_nor_path():
+    """A call with concrete arrays compiles with SINGLE_ROLLOUT_OPTIONS (XLA's other
+    CPU fusion emitters), a traced one (under vmap, jit, grad) does not; the
+    program with the options and the one without give the same trajectory bit
+    for bit (paper case, 0.3 s)."""
+    import importlib
+
+    sim = importlib.import_module("ftdo_jax.simulate")
+    single = sim._single_rollout_jit()
+    if jax.default_backend() == "cpu" and runtime.preset_supported():
+        assert single is not sim._simulate
+    calls, out = [], {}
+    q0 = jnp.array([0.2, 0.2])
+    with pytest.MonkeyPatch.context() as mp:
+        for name, fn in (("options", single), ("default", sim._simulate)):
+            mp.setattr(sim, "_single_rollout_jit", lambda fn=fn: calls.append(1) or fn)
+            out[name] = simulate(ARM, GAINS, q0, t_final=0.3)
+        jax.vmap(lambda q: simulate(ARM, GAINS, q, t_final=0.3))(q0[None])
+    assert len(calls) == 2  # not the vmapped call
+    for a, b in zip(*(jax.tree_util.tree_leaves(out[k]) for k in out), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_trajectory_shapes_and_save_every():
