@@ -618,6 +618,9 @@ def compile_costs(repeats: int = 3, batch: int = 1024, t_final: float = 0.5,
     - ``simulate``: one paper-case rollout of ``sim_t_final`` compiled with XLA's
       default CPU fusion emitters and with ``simulate``'s
       ``SINGLE_ROLLOUT_OPTIONS``: compile CPU time and the CPU time of one call.
+    - ``trajectory_metrics``: the CPU time of its first call on a 1 s
+      trajectory of a new length, op by op (each operation compiled on its
+      own) and as the one jitted program it is.
     """
     import importlib
 
@@ -633,6 +636,9 @@ def compile_costs(repeats: int = 3, batch: int = 1024, t_final: float = 0.5,
     from ftdo_jax.study import DrawSource, LoopSpec, make_block_fn
 
     sim = importlib.import_module("ftdo_jax.simulate")
+    metrics_mod = importlib.import_module("ftdo_jax.metrics")
+    from ftdo_jax import simulate
+
     set_dtype("float64")
     jax.config.update("jax_enable_compilation_cache", False)  # compile, never load
     f64 = jnp.float64
@@ -648,6 +654,7 @@ def compile_costs(repeats: int = 3, batch: int = 1024, t_final: float = 0.5,
     tf = {name: {"draw_compile_cpu_s": [], "draw_cpu_ms": [], "block_compile_cpu_s": [],
                  "block_cpu_ns_per_step": []} for name in ("loop", "unrolled")}
     sm = {name: {"compile_cpu_s": [], "run_cpu_ms": []} for name in ("default", "single")}
+    mt = {name: [] for name in ("op_by_op", "one_program")}
 
     def measure(fn, args, row, kc, kr, per):
         lowered = fn.lower(*args)
@@ -675,6 +682,15 @@ def compile_costs(repeats: int = 3, batch: int = 1024, t_final: float = 0.5,
                 fn = jax.jit(functools.partial(sim._simulate_impl, **sim_static),
                              compiler_options=opts)
                 measure(fn, sim_args, row, "compile_cpu_s", "run_cpu_ms", 1e3)
+            for name, rows in mt.items():
+                # a trajectory of a length not seen before, so that every operation compiles
+                traj = simulate(TwoLinkArm(), Gains(), q0, t_final=1.0 + DT * (len(rows) * 2
+                                                                               + len(mt["op_by_op"])))
+                fn = metrics_mod._trajectory_metrics
+                fn = fn.__wrapped__ if name == "op_by_op" else fn
+                c0 = time.process_time()
+                jax.block_until_ready(fn(traj, 1e-3, 0.0, 1.0))
+                rows.append(time.process_time() - c0)
     finally:
         runtime.set_threefry_lowering(True)
 
@@ -683,7 +699,9 @@ def compile_costs(repeats: int = 3, batch: int = 1024, t_final: float = 0.5,
                 for name, r in rows.items()}
 
     return {"repeats": repeats, "threefry": {"batch": batch, "t_final": t_final, **medians(tf)},
-            "simulate": {"t_final": sim_t_final, **medians(sm)}}
+            "simulate": {"t_final": sim_t_final, **medians(sm)},
+            "trajectory_metrics": {"t_final": 1.0, **{k: {"first_call_cpu_s": statistics.median(v),
+                                                          "rounds": v} for k, v in mt.items()}}}
 
 
 def format_compile_costs(costs: dict) -> str:
@@ -695,6 +713,9 @@ def format_compile_costs(costs: dict) -> str:
              f"ns/step (B={t['batch']}, {t['t_final']} s)" for k in ("loop", "unrolled")]
     lines += [f"simulate {k:<8} compile {s[k]['compile_cpu_s']:.2f} CPU s, one {s['t_final']} s "
               f"rollout {s[k]['run_cpu_ms']:.0f} CPU ms" for k in ("default", "single")]
+    m = costs["trajectory_metrics"]
+    lines += [f"trajectory_metrics {k:<11} first call {m[k]['first_call_cpu_s']:.2f} CPU s "
+              f"({m['t_final']} s trajectory)" for k in ("op_by_op", "one_program")]
     return "\n".join(lines)
 
 

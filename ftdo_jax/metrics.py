@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -100,6 +101,13 @@ def trajectory_metrics(traj, tol=DEFAULT_TOL, t_obs=0.0, t_ss=DEFAULT_T_SS) -> M
       >>> m.to_dict()["peak_torque"] > 0
       True
     """
+    return _trajectory_metrics(traj, tol, t_obs, t_ss)
+
+
+@jax.jit
+def _trajectory_metrics(traj, tol, t_obs, t_ss) -> Metrics:
+    # one program per trajectory shape: op by op, the ~30 operations here would
+    # each compile on their own the first time (2.4 s against 0.6 s, 1 s rollout)
     t = traj.t
     h = t[1] - t[0]
     e1 = traj.q - traj.q_ref

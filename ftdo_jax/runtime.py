@@ -16,8 +16,8 @@ keeps XLA's own.
 :func:`unroll_threefry` makes JAX lower its threefry PRNG on CPU with the 20
 rounds written out, as it does on GPU, instead of a five-iteration while loop.
 The random bits are the same; XLA CPU compiles the unrolled form in about a
-third of the time (``ftdo bench --compile``: the study's scenario draw 4.3 to
-1.6 CPU s, its whole block program 7.9 to 5.0) and runs it faster.
+third of the time (``ftdo bench --compile``: the study's scenario draw 3.8 to
+1.5 CPU s, its whole block program 6.8 to 4.4).
 :mod:`ftdo_jax.scenarios` calls it before it draws scenarios or measurement
 noise, so every study, sweep and tuning run uses it.
 """

@@ -652,6 +652,7 @@ def test_eps_zero_under_grad_warns(monkeypatch):
 
     sim = importlib.import_module("ftdo_jax.simulate")
     monkeypatch.setattr(sim, "_simulate", stop)
+    monkeypatch.setattr(sim, "_single_rollout_jit", lambda: stop)
 
     def cost(g):
         return sim.simulate(TwoLinkArm(), g, t_final=0.01, eps=0.0).q[-1, 0]
