@@ -603,6 +603,66 @@ def format_layout_costs(costs: dict) -> str:
         for k in ("peeled", "compact"))
 
 
+def trig_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dict:
+    """The two-link arm's sin and cos side by side, in one process, float64: the
+    study's block program (``ftdo montecarlo``'s, on one device) with
+    sin(q1 + q2) and cos(q1 + q2) by the angle-addition formulas
+    (``ftdo_jax.arm.two_link_trig``, four sin/cos evaluations per state) and
+    evaluated directly (``direct``, six), on the default families and without
+    model error (sinusoid and initial state). CPU ns per sample-step, the
+    median of ``repeats`` runs that alternate between the programs."""
+    import jax
+    import jax.numpy as jnp
+
+    import ftdo_jax.arm as arm_mod
+    from ftdo_jax import Gains, TwoLinkArm
+    from ftdo_jax._pytree import as_arrays
+    from ftdo_jax.reference import as_reference
+    from ftdo_jax.scenarios import ScenarioConfig
+    from ftdo_jax.study import DrawSource, LoopSpec, make_block_fn
+
+    def direct_trig(q):
+        return jnp.sin(q[0]), jnp.cos(q[0]), jnp.sin(q[0] + q[1]), jnp.cos(q[0] + q[1])
+
+    set_dtype("float64")
+    jax.config.update("jax_enable_compilation_cache", False)
+    f64 = jnp.float64
+    arm, gains = as_arrays(TwoLinkArm(), f64), as_arrays(Gains(), f64)
+    ref = as_arrays(as_reference(None), f64)
+    args = (jnp.arange(batch, dtype=jnp.uint32), (jax.random.PRNGKey(SEED), arm), gains, arm, ref)
+    runs = {}
+    for fam, cfg in (("default", ScenarioConfig()),
+                     ("nominal", ScenarioConfig(families=("sinusoid", "initial_state")))):
+        spec = LoopSpec(t_final=t_final, dt=DT, eps=EPS, model_is_plant=fam == "nominal")
+        for name, trig in (("direct", direct_trig), ("angle_addition", arm_mod.two_link_trig)):
+            saved = arm_mod.two_link_trig
+            arm_mod.two_link_trig = trig
+            try:  # traced and compiled with this trig
+                fn = make_block_fn.__wrapped__(DrawSource(cfg), spec).lower(*args).compile()
+            finally:
+                arm_mod.two_link_trig = saved
+            jax.block_until_ready(fn(*args))
+            runs[fam, name] = (fn, [])
+    steps = batch * round(t_final / DT)
+    for _ in range(repeats):
+        for fn, cpus in runs.values():
+            c0 = time.process_time()
+            jax.block_until_ready(fn(*args))
+            cpus.append((time.process_time() - c0) / steps * 1e9)
+    out = {fam: {} for fam, _ in runs}
+    for (fam, name), (_, cpus) in runs.items():
+        out[fam][name] = {"cpu_ns_per_step": statistics.median(cpus), "rounds_cpu_ns": cpus}
+    return {"batch": batch, "t_final": t_final, "repeats": repeats, **out}
+
+
+def format_trig_costs(costs: dict) -> str:
+    """One line per scenario set of :func:`trig_costs`."""
+    return "\n".join(
+        f"study {fam:<8} B={costs['batch']}, {costs['t_final']} s: sin/cos direct "
+        f"{costs[fam]['direct']['cpu_ns_per_step']:.0f} CPU ns/step, angle addition "
+        f"{costs[fam]['angle_addition']['cpu_ns_per_step']:.0f}" for fam in ("default", "nominal"))
+
+
 def compile_costs(repeats: int = 3, batch: int = 1024, t_final: float = 0.5,
                   sim_t_final: float = 10.0) -> dict:
     """Two compile-time choices side by side in one process, each against its
@@ -960,8 +1020,13 @@ def register(sub, common) -> None:
                         "program, and simulate's single-rollout XLA options against the "
                         "defaults; compile and run CPU time, --rounds repeats alternated in "
                         "one process")
+    p.add_argument("--trig", action="store_true",
+                   help="only compare the two-link arm's sin(q1 + q2), cos(q1 + q2) by angle "
+                        "addition (ftdo's) and evaluated directly, in the study's block "
+                        "program: CPU per sample-step, --rounds repeats alternated in one "
+                        "process")
     p.add_argument("--rounds", type=int, default=3,
-                   help="rounds of --xla-flags and repeats of --rk4-layouts and --compile "
+                   help="rounds of --xla-flags and repeats of --rk4-layouts, --compile and --trig "
                         "(default 3; medians are reported)")
     p.set_defaults(func=run)
 
@@ -990,6 +1055,11 @@ def run(args) -> int:
     if args.rk4_layouts:
         report = {"machine": machine_info(), "rk4_layouts": rk4_layout_costs(repeats=args.rounds)}
         print(format_layout_costs(report["rk4_layouts"]))
+        _write(report, args.out)
+        return 0
+    if args.trig:
+        report = {"machine": machine_info(), "trig": trig_costs(repeats=args.rounds)}
+        print(format_trig_costs(report["trig"]))
         _write(report, args.out)
         return 0
     if args.compile:

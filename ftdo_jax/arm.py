@@ -109,11 +109,18 @@ def two_link_coriolis_entries(arm: TwoLinkArm, q, dq):
     return -h * dq[1], -h * (dq[0] + dq[1]), h * dq[0], jnp.zeros_like(h)
 
 
+def two_link_trig(q):
+    """(sin q1, cos q1, sin(q1 + q2), cos(q1 + q2)), the last two by the angle-addition
+    formulas from sin q2 and cos q2: four evaluations of sin and cos per state
+    instead of six, since M and C need sin q2 and cos q2 anyway."""
+    s1, c1, s2, c2 = jnp.sin(q[0]), jnp.cos(q[0]), jnp.sin(q[1]), jnp.cos(q[1])
+    return s1, c1, s1 * c2 + c1 * s2, c1 * c2 - s1 * s2
+
+
 def two_link_gravity_entries(arm: TwoLinkArm, q):
     """(G1, G2) of eq. (44), corrected (docs/paper-notes.md, erratum 1): the first term is
     (m1 r1 + m2 l1) g cos q1, not (m1 r2 + m2 l1) g cos q1."""
-    c1 = jnp.cos(q[0])
-    c12 = jnp.cos(q[0] + q[1])
+    _, c1, _, c12 = two_link_trig(q)
     g2 = arm.m2 * arm.r2 * arm.g * c12
     g1 = (arm.m1 * arm.r1 + arm.m2 * arm.l1) * arm.g * c1 + g2
     return g1, g2
@@ -121,8 +128,7 @@ def two_link_gravity_entries(arm: TwoLinkArm, q):
 
 def two_link_jacobian_entries(arm: TwoLinkArm, q):
     """(J11, J12, J21, J22) of eq. (45): Jacobian of the tip (l1 c1 + l2 c12, l1 s1 + l2 s12)."""
-    s1, c1 = jnp.sin(q[0]), jnp.cos(q[0])
-    s12, c12 = jnp.sin(q[0] + q[1]), jnp.cos(q[0] + q[1])
+    s1, c1, s12, c12 = two_link_trig(q)
     return -(arm.l1 * s1 + arm.l2 * s12), -arm.l2 * s12, arm.l1 * c1 + arm.l2 * c12, arm.l2 * c12
 
 
