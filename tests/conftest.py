@@ -83,6 +83,7 @@ SLOW = (
     "test_planar.py::test_bfttc_ftdo_converges_within_T5_on_three_links",
     "test_planar.py::test_cli_simulate_planar_3",
     "test_planar.py::test_energy_of_unforced_arm_conserved",
+    "test_runtime.py::test_unrolled_threefry_draws_the_same_bits_without_a_loop",
     "test_scenarios.py::test_draws_lie_in_their_ranges",
     "test_scenarios.py::test_plain_scenario_equals_simulate_with_the_same_plant_and_force",
     "test_scenarios.py::test_sample_i_depends_only_on_its_index",

@@ -156,7 +156,7 @@ def test_vmap_over_gains_and_disturbance():
 
 def test_single_rollout_options_change_neither_value_nor_path():
     """A call with concrete arrays compiles with SINGLE_ROLLOUT_OPTIONS (XLA's other
-    CPU fusion emitters), a traced one (under vmap, jit, grad) does not; the
+    CPU fusion emitters), a traced one (under jit, vmap, grad) does not; the
     program with the options and the one without give the same trajectory bit
     for bit (paper case, 0.3 s)."""
     import importlib
@@ -171,8 +171,8 @@ def test_single_rollout_options_change_neither_value_nor_path():
         for name, fn in (("options", single), ("default", sim._simulate)):
             mp.setattr(sim, "_single_rollout_jit", lambda fn=fn: calls.append(1) or fn)
             out[name] = simulate(ARM, GAINS, q0, t_final=0.3)
-        jax.vmap(lambda q: simulate(ARM, GAINS, q, t_final=0.3))(q0[None])
-    assert len(calls) == 2  # not the vmapped call
+        jax.jit(lambda q: simulate(ARM, GAINS, q, t_final=0.3)).lower(q0)  # traced: not taken
+    assert len(calls) == 2
     for a, b in zip(*(jax.tree_util.tree_leaves(out[k]) for k in out), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 

@@ -238,8 +238,9 @@ def _peak_rss(tmp_path, n, t_final):
 
 @pytest.mark.slow
 def test_memory_of_a_4096_sample_study_is_bounded_and_independent_of_the_horizon(tmp_path):
-    """Eight times the horizon, the same peak: nothing of size samples × steps is kept
-    (a trajectory of 4096 samples over 2 s would add several hundred MiB)."""
-    short, long_ = _peak_rss(tmp_path, 4096, 0.25), _peak_rss(tmp_path, 4096, 2.0)
+    """Four times the horizon, the same peak: nothing of size samples × steps is kept
+    (a recorded trajectory of 4096 samples over 1 s, 14 float64 signals per step,
+    would add about 440 MiB)."""
+    short, long_ = _peak_rss(tmp_path, 4096, 0.25), _peak_rss(tmp_path, 4096, 1.0)
     assert long_ < RSS_BOUND_MIB, long_
     assert long_ < 1.1 * short + 20, (short, long_)

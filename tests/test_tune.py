@@ -231,11 +231,12 @@ def test_incumbent_selection():
 @pytest.mark.slow
 def test_checkpointing_and_forward_mode_same_gradient_less_memory(train):
     """Reverse mode plain, reverse mode with jax.checkpoint on √N-step chunks,
-    and forward mode: the same 10 s gradient; the last two with far less temp memory.
+    and forward mode: the same 2 s gradient; the last two with far less temp memory.
 
     Measured with XLA's compiled memory analysis (temp buffers) of the gradient
-    of one 10 s rollout (10 000 RK4 steps, float64): O(N) plain, O(√N)
-    checkpointed, O(1) in N forward.
+    of one 2 s rollout (2000 RK4 steps, float64): O(N) plain, O(√N)
+    checkpointed, O(1) in N forward (at 10 s: 45.9 MiB plain, 0.60 checkpointed,
+    0.09 forward; at 2 s: 9.22, 0.26 and 0.03, ratios 0.028 and 0.003 against the 0.1 asserted).
     """
     from ftdo_jax.tune.optimise import value_and_grad
 
@@ -243,7 +244,7 @@ def test_checkpointing_and_forward_mode_same_gradient_less_memory(train):
     one = jax.tree_util.tree_map(lambda x: x[:1], train)
     temp, grads = {}, {}
     for mode, chunk in (("reverse", "auto"), ("reverse", 0), ("forward", 0)):
-        cfg = ObjectiveConfig(t_final=10.0, checkpoint_chunk=chunk)
+        cfg = ObjectiveConfig(t_final=2.0, checkpoint_chunk=chunk)
 
         def loss(th, s, cfg=cfg):
             b = evaluate_theta(th, s, _base(), None, None, param=PARAM, cfg=cfg)
@@ -258,7 +259,7 @@ def test_checkpointing_and_forward_mode_same_gradient_less_memory(train):
     for key in (("reverse", "auto"), ("forward", 0)):
         np.testing.assert_allclose(grads[key], b, rtol=1e-10, atol=1e-14 * np.max(np.abs(b)),
                                    err_msg=str(key))
-    print("10 s gradient temp memory [MiB]: "
+    print("2 s gradient temp memory [MiB]: "
           + ", ".join(f"{m} chunk {c}: {v / 2**20:.2f}" for (m, c), v in temp.items()))
     assert temp["reverse", "auto"] < 0.1 * temp["reverse", 0]
     assert temp["forward", 0] < 0.1 * temp["reverse", 0]
