@@ -64,8 +64,8 @@ def test_unrolled_threefry_draws_the_same_bits_without_a_loop():
 
     if not runtime.set_threefry_lowering(False):
         pytest.skip("this JAX has no threefry lowering to choose")
-    cfg = ScenarioConfig(families=("sinusoid", "multisine", "pulse", "model_error", "payload",
-                                   "initial_state", "noise", "saturation"))
+    # split, fold_in, uniform draws of several shapes, and normal draws (the noise)
+    cfg = ScenarioConfig(families=("sinusoid", "model_error", "initial_state", "noise"))
 
     def bits(keys):
         k = jax.vmap(lambda k: jax.random.split(k, 3))(keys)
