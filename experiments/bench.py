@@ -1038,6 +1038,15 @@ def _write(report: dict, out: str | None) -> None:
         print(f"wrote {out}")
 
 
+#: The side-by-side comparisons ``ftdo bench --rk4-layouts``, ``--trig`` and
+#: ``--compile`` run alone: report key -> (measure(repeats=...), format).
+SIDE_BY_SIDE = {
+    "rk4_layouts": (rk4_layout_costs, format_layout_costs),
+    "trig": (trig_costs, format_trig_costs),
+    "compile": (compile_costs, format_compile_costs),
+}
+
+
 def run(args) -> int:
     from ftdo_jax.errors import ConfigError
 
@@ -1052,21 +1061,12 @@ def run(args) -> int:
         print(format_flag_costs(report["xla_flags"]))
         _write(report, args.out)
         return 0
-    if args.rk4_layouts:
-        report = {"machine": machine_info(), "rk4_layouts": rk4_layout_costs(repeats=args.rounds)}
-        print(format_layout_costs(report["rk4_layouts"]))
-        _write(report, args.out)
-        return 0
-    if args.trig:
-        report = {"machine": machine_info(), "trig": trig_costs(repeats=args.rounds)}
-        print(format_trig_costs(report["trig"]))
-        _write(report, args.out)
-        return 0
-    if args.compile:
-        report = {"machine": machine_info(), "compile": compile_costs(repeats=args.rounds)}
-        print(format_compile_costs(report["compile"]))
-        _write(report, args.out)
-        return 0
+    for name, (measure, show) in SIDE_BY_SIDE.items():
+        if getattr(args, name):
+            report = {"machine": machine_info(), name: measure(repeats=args.rounds)}
+            print(show(report[name]))
+            _write(report, args.out)
+            return 0
     import importlib.util
 
     if importlib.util.find_spec("scipy") is None:

@@ -107,7 +107,7 @@ def trajectory_metrics(traj, tol=DEFAULT_TOL, t_obs=0.0, t_ss=DEFAULT_T_SS) -> M
 @jax.jit
 def _trajectory_metrics(traj, tol, t_obs, t_ss) -> Metrics:
     # one program per trajectory shape: op by op, the ~30 operations here would
-    # each compile on their own the first time (2.4 s against 0.6 s, 1 s rollout)
+    # each compile on their own the first time (ftdo bench --compile)
     t = traj.t
     h = t[1] - t[0]
     e1 = traj.q - traj.q_ref

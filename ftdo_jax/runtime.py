@@ -15,9 +15,9 @@ keeps XLA's own.
 
 :func:`unroll_threefry` makes JAX lower its threefry PRNG on CPU with the 20
 rounds written out, as it does on GPU, instead of a five-iteration while loop.
-The random bits are the same; XLA CPU compiles the unrolled form in about a
-third of the time (``ftdo bench --compile``: the study's scenario draw 3.8 to
-1.5 CPU s, its whole block program 6.8 to 4.4).
+The random bits are the same, and XLA CPU compiles the unrolled form much
+faster (``ftdo bench --compile``: the study's scenario draw in 1.5 CPU s
+against 3.8, its whole block program in 4.4 against 6.8).
 :mod:`ftdo_jax.scenarios` calls it before it draws scenarios or measurement
 noise, so every study, sweep and tuning run uses it.
 """
@@ -77,7 +77,6 @@ def configure_xla(*, host_devices: int | None = None, preset: bool = True,
     if flags:
         environ["XLA_FLAGS"] = flags
     return flags
-
 
 
 _THREEFRY_CHOSEN = False
