@@ -148,3 +148,23 @@ def test_flag_comparison_interleaves_rounds_and_reports_medians(monkeypatch):
     assert out[first]["nominal"]["cpu_ns_per_step"] == float(np.median(calls))
     assert out["fusion_emitters_off"] == {"error": ["Unknown flag"]}
     assert "XLA_FLAGS fusion_emitters_off: ['Unknown flag']" in bench.format_flag_costs(out)
+
+
+def test_compile_profile_report_sums_the_processes(tmp_path):
+    """``python -m ftdo_jax.experiments.compile_profile``: phases and programs summed
+    over the per-worker files, tests ordered by wall time."""
+    import json
+
+    from ftdo_jax.experiments import compile_profile
+
+    backend = "/jax/core/compile/backend_compile_duration"
+    for worker, test, wall in (("gw0", "a", 1.0), ("gw1", "b", 3.0)):
+        (tmp_path / f"compile_profile_{worker}.json").write_text(json.dumps({
+            "phases": {test: {"wall": wall, backend: wall / 2}},
+            "programs": {test: [["jit(block)", wall / 2]]}}))
+    text = compile_profile.report(str(tmp_path), top=5)
+    assert "     2.0  " + backend in text
+    assert "     2.0     2  jit(block)" in text
+    tests = [line.split()[-1] for line in text.splitlines()[-2:]]
+    assert tests == ["b", "a"]
+    assert compile_profile.report(str(tmp_path / "none")).startswith("no compile_profile")
