@@ -33,12 +33,14 @@ the final state.
 from __future__ import annotations
 
 import functools
+import itertools
 import json
 import os
 import platform
 import statistics
 import sys
 import time
+from unittest import mock
 
 import numpy as np
 
@@ -527,6 +529,22 @@ def hlo_op_counts(batch: int = 4096) -> dict:
                     "RK4 stage, the scanned body of stages 2-4, and the work outside them"}
 
 
+def alternating_cpu_ns(fns: dict, args: tuple, steps: int, repeats: int) -> dict:
+    """``repeats`` rounds, each calling every ``fns[name](*args)`` once in turn: the
+    process's CPU nanoseconds per sample-step (``steps`` of them per call) of
+    each call, by name. Alternating spreads the machine's drift over every
+    program alike."""
+    import jax
+
+    out = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            c0 = time.process_time()
+            jax.block_until_ready(fn(*args))
+            out[name].append((time.process_time() - c0) / steps * 1e9)
+    return out
+
+
 def rk4_layout_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 5) -> dict:
     """The two layouts of :func:`ftdo_jax.integrate.rk4_step` side by side, in one
     process, float64: ``peeled`` (the first stage outside the stage scan, the
@@ -575,23 +593,15 @@ def rk4_layout_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 5) 
         c0 = time.process_time()
         lowered.compile()
         out[name] = {"compile_cpu_s": time.process_time() - c0}
-        step_fn = study.rk4_step
-        study.rk4_step = functools.partial(rk4_step, compact=compact)
-        try:  # the study's step is traced (and compiled) with this layout
+        # the study's step is traced (and compiled) with this layout
+        with mock.patch.object(study, "rk4_step", functools.partial(rk4_step, compact=compact)):
             fn = jax.jit(lambda s, g, m, r: study.batch_metrics(s, g, m, r, spec))
             jax.block_until_ready(fn(scen, gains, arm, ref))
-        finally:
-            study.rk4_step = step_fn
-        runs[name] = (fn, [])
-    for _ in range(repeats):
-        for fn, cpus in runs.values():
-            c0 = time.process_time()
-            jax.block_until_ready(fn(scen, gains, arm, ref))
-            cpus.append(time.process_time() - c0)
-    steps = batch * round(t_final / DT)
-    for name, (_, cpus) in runs.items():
-        out[name]["study_cpu_ns"] = statistics.median(cpus) / steps * 1e9
-        out[name]["study_rounds_cpu_ns"] = [c / steps * 1e9 for c in cpus]
+        runs[name] = fn
+    cpus = alternating_cpu_ns(runs, (scen, gains, arm, ref), batch * round(t_final / DT), repeats)
+    for name, ns in cpus.items():
+        out[name]["study_cpu_ns"] = statistics.median(ns)
+        out[name]["study_rounds_cpu_ns"] = ns
     return {"batch": batch, "t_final": t_final, "repeats": repeats, **out}
 
 
@@ -635,23 +645,14 @@ def trig_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dic
                      ("nominal", ScenarioConfig(families=("sinusoid", "initial_state")))):
         spec = LoopSpec(t_final=t_final, dt=DT, eps=EPS, model_is_plant=fam == "nominal")
         for name, trig in (("direct", direct_trig), ("angle_addition", arm_mod.two_link_trig)):
-            saved = arm_mod.two_link_trig
-            arm_mod.two_link_trig = trig
-            try:  # traced and compiled with this trig
+            with mock.patch.object(arm_mod, "two_link_trig", trig):  # traced with this trig
                 fn = make_block_fn.__wrapped__(DrawSource(cfg), spec).lower(*args).compile()
-            finally:
-                arm_mod.two_link_trig = saved
             jax.block_until_ready(fn(*args))
-            runs[fam, name] = (fn, [])
-    steps = batch * round(t_final / DT)
-    for _ in range(repeats):
-        for fn, cpus in runs.values():
-            c0 = time.process_time()
-            jax.block_until_ready(fn(*args))
-            cpus.append((time.process_time() - c0) / steps * 1e9)
+            runs[fam, name] = fn
+    cpus = alternating_cpu_ns(runs, args, batch * round(t_final / DT), repeats)
     out = {fam: {} for fam, _ in runs}
-    for (fam, name), (_, cpus) in runs.items():
-        out[fam][name] = {"cpu_ns_per_step": statistics.median(cpus), "rounds_cpu_ns": cpus}
+    for (fam, name), ns in cpus.items():
+        out[fam][name] = {"cpu_ns_per_step": statistics.median(ns), "rounds_cpu_ns": ns}
     return {"batch": batch, "t_final": t_final, "repeats": repeats, **out}
 
 
@@ -665,7 +666,7 @@ def format_trig_costs(costs: dict) -> str:
 
 def compile_costs(repeats: int = 3, batch: int = 1024, t_final: float = 0.5,
                   sim_t_final: float = 10.0) -> dict:
-    """Two compile-time choices side by side in one process, each against its
+    """Three compile-time choices side by side in one process, each against its
     alternative, the median of ``repeats`` rounds that alternate between them;
     nothing is loaded from the compilation cache.
 
@@ -715,6 +716,7 @@ def compile_costs(repeats: int = 3, batch: int = 1024, t_final: float = 0.5,
                  "block_cpu_ns_per_step": []} for name in ("loop", "unrolled")}
     sm = {name: {"compile_cpu_s": [], "run_cpu_ms": []} for name in ("default", "single")}
     mt = {name: [] for name in ("op_by_op", "one_program")}
+    new_length = itertools.count()
 
     def measure(fn, args, row, kc, kr, per):
         lowered = fn.lower(*args)
@@ -744,8 +746,7 @@ def compile_costs(repeats: int = 3, batch: int = 1024, t_final: float = 0.5,
                 measure(fn, sim_args, row, "compile_cpu_s", "run_cpu_ms", 1e3)
             for name, rows in mt.items():
                 # a trajectory of a length not seen before, so that every operation compiles
-                traj = simulate(TwoLinkArm(), Gains(), q0, t_final=1.0 + DT * (len(rows) * 2
-                                                                               + len(mt["op_by_op"])))
+                traj = simulate(TwoLinkArm(), Gains(), q0, t_final=1.0 + DT * next(new_length))
                 fn = metrics_mod._trajectory_metrics
                 fn = fn.__wrapped__ if name == "op_by_op" else fn
                 c0 = time.process_time()
@@ -1014,12 +1015,12 @@ def register(sub, common) -> None:
                         "of a rollout and the study's CPU per sample-step, --rounds repeats "
                         "alternated in one process")
     p.add_argument("--compile", action="store_true",
-                   help="only compare two compile-time choices with their alternatives: JAX's "
-                        "two CPU lowerings of the threefry PRNG (a while loop; the rounds "
+                   help="only compare three compile-time choices with their alternatives: "
+                        "JAX's two CPU lowerings of the threefry PRNG (a while loop; the rounds "
                         "unrolled, which ftdo uses) on the study's scenario draw and block "
-                        "program, and simulate's single-rollout XLA options against the "
-                        "defaults; compile and run CPU time, --rounds repeats alternated in "
-                        "one process")
+                        "program, simulate's single-rollout XLA options against the defaults, "
+                        "and trajectory_metrics as one program against op by op; compile and "
+                        "run CPU time, --rounds repeats alternated in one process")
     p.add_argument("--trig", action="store_true",
                    help="only compare the two-link arm's sin(q1 + q2), cos(q1 + q2) by angle "
                         "addition (ftdo's) and evaluated directly, in the study's block "
