@@ -9,7 +9,14 @@ shapes is compiled once, and later runs load it instead of compiling it. Set
 
 Tests compile with the CPU preset ``ftdo`` itself uses
 (:func:`ftdo_jax.runtime.configure_xla`; ``XLA_FLAGS`` is inherited by the
-subprocesses), so they check the programs users run.
+subprocesses) plus :data:`TEST_XLA_FLAGS`: XLA's lowest backend optimisation
+level and its other CPU fusion emitters. The programs compute the same
+equations; they compile in about half the time (the suite's compile time
+halves) and run somewhat slower. The tests whose subject is the compiled code
+itself, rather than the numbers it computes, are marked ``shipped_compile``:
+each runs in a child ``pytest`` with the flags ``ftdo`` uses and nothing else
+(and so do the subprocesses those tests start). ``FTDO_TEST_COMPILE=shipped
+pytest`` runs the whole suite that way.
 
 ``pytest -m "not slow"`` is the quick tier: it leaves out the tests in
 :data:`SLOW` (each took 5 s or more, mostly compiling, in
@@ -18,6 +25,9 @@ subprocesses), so they check the programs users run.
 """
 
 import os
+import re
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -29,8 +39,16 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
 # threshold), so short rollouts compiled by several tests or processes compile once
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
-from ftdo_jax.runtime import configure_xla  # noqa: E402
+from ftdo_jax.runtime import configure_xla, preset_supported, with_flag  # noqa: E402
 
+#: Added to ``XLA_FLAGS`` for the test processes (where this jaxlib knows them,
+#: and unless ``FTDO_TEST_COMPILE=shipped``): the programs compile about twice
+#: as fast. Flags already in ``XLA_FLAGS`` win.
+TEST_XLA_FLAGS = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": "false"}
+SHIPPED = os.environ.get("FTDO_TEST_COMPILE", "") == "shipped"
+if not SHIPPED and preset_supported():
+    for _name, _value in TEST_XLA_FLAGS.items():
+        os.environ["XLA_FLAGS"] = with_flag(os.environ.get("XLA_FLAGS", ""), _name, _value)
 configure_xla()
 
 import jax  # noqa: E402
@@ -122,3 +140,43 @@ def pytest_collection_modifyitems(config, items):
         path, _, rest = nodeid.partition("::")
         if path in SLOW or nodeid in SLOW or f"{path}::{rest.split('[')[0]}" in SLOW:
             item.add_marker(pytest.mark.slow)
+
+
+def shipped_environ(environ=os.environ) -> dict:
+    """``environ`` with the XLA flags ``ftdo`` itself uses: :data:`TEST_XLA_FLAGS`
+    taken out of ``XLA_FLAGS``, and ``FTDO_TEST_COMPILE=shipped``."""
+    env = dict(environ, FTDO_TEST_COMPILE="shipped")
+    flags = [f for f in env.get("XLA_FLAGS", "").split()
+             if f.lstrip("-").split("=")[0] not in TEST_XLA_FLAGS]
+    env["XLA_FLAGS"] = " ".join(flags)
+    return env
+
+
+def subprocess_environ(host_devices: int | None = None, environ=os.environ, **extra) -> dict:
+    """The environment for a subprocess of a test: this process's compile flags
+    (``XLA_FLAGS`` less any host device count), ``host_devices`` CPU devices, and
+    ``extra``."""
+    env = dict(environ, **extra)
+    env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split()
+                                if not f.startswith("--xla_force_host_platform_device_count"))
+    configure_xla(host_devices=host_devices, environ=env)
+    return env
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_pyfunc_call(pyfuncitem):
+    """A ``shipped_compile`` test runs in a child pytest with the shipped flags."""
+    if SHIPPED or pyfuncitem.get_closest_marker("shipped_compile") is None:
+        return None
+    root = str(pyfuncitem.config.rootpath)
+    argv = [sys.executable, "-m", "pytest", "-q", "-o", "addopts=", "-p", "no:cacheprovider",
+            pyfuncitem.nodeid]
+    r = subprocess.run(argv, cwd=root, env=shipped_environ(), capture_output=True, text=True,
+                       timeout=900)
+    summary = r.stdout.strip().splitlines()[-1] if r.stdout.strip() else ""
+    if r.returncode == 0 and re.search(r"\b1 skipped\b", summary):
+        pytest.skip(f"with ftdo's XLA flags: {summary}")
+    if r.returncode != 0 or not re.search(r"\b1 passed\b", summary):
+        pytest.fail(f"with ftdo's XLA flags (child pytest, rc {r.returncode}):\n"
+                    f"{r.stdout[-4000:]}{r.stderr[-2000:]}", pytrace=False)
+    return True

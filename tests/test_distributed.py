@@ -2,15 +2,13 @@
 bit for bit: ``ftdo montecarlo --coordinator HOST:PORT --num-processes 2 --process-id I``."""
 
 import json
-import os
 import socket
 import subprocess
 import sys
 
 import numpy as np
 import pytest
-
-from ftdo_jax.runtime import configure_xla
+from conftest import subprocess_environ
 
 ARGS = ["montecarlo", "--n", "24", "--t-final", "0.02", "--chunk", "8", "--block", "4",
         "--no-plots"]
@@ -23,9 +21,7 @@ def _free_port() -> int:
 
 
 def _ftdo(args, devices: int):
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
-    env.pop("XLA_FLAGS", None)
-    configure_xla(host_devices=devices, environ=env)
+    env = subprocess_environ(host_devices=devices, JAX_PLATFORMS="cpu")
     return subprocess.Popen([sys.executable, "-m", "ftdo_jax", *args], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 

@@ -5,7 +5,7 @@ import subprocess
 import sys
 import textwrap
 
-from ftdo_jax.runtime import configure_xla
+from conftest import subprocess_environ
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -48,9 +48,7 @@ SCRIPT = textwrap.dedent("""
 def _run(tmp_path, cache=None):
     script = tmp_path / "exe.py"
     script.write_text(SCRIPT)
-    env = {**os.environ, "PYTHONPATH": ROOT}
-    env.pop("XLA_FLAGS", None)
-    configure_xla(host_devices=2, environ=env)
+    env = subprocess_environ(host_devices=2, PYTHONPATH=ROOT)
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     if cache is not None:
         env["JAX_COMPILATION_CACHE_DIR"] = str(cache)

@@ -94,3 +94,35 @@ def test_unrolled_threefry_draws_the_same_bits_without_a_loop():
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     for a, b in zip(*(jax.tree_util.tree_leaves(out[u][1]) for u in (False, True)), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-16, atol=0)
+
+
+def test_test_processes_compile_with_the_test_flags_and_shipped_ones_without():
+    import conftest
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    names = [f"--{k}=" for k in conftest.TEST_XLA_FLAGS]
+    if conftest.SHIPPED or not runtime.preset_supported():
+        assert not any(n in flags for n in names)
+    else:
+        assert all(n in flags for n in names)
+    env = conftest.shipped_environ({"XLA_FLAGS": f"{flags} --xla_cpu_opt_preset=FAST_COMPILE"})
+    assert env["FTDO_TEST_COMPILE"] == "shipped"
+    assert not any(n in env["XLA_FLAGS"] for n in names)
+    assert "--xla_cpu_opt_preset=FAST_COMPILE" in env["XLA_FLAGS"].split()
+    env = conftest.subprocess_environ(
+        3, {"XLA_FLAGS": "--xla_force_host_platform_device_count=5 --xla_cpu_opt_preset=DEFAULT"},
+        PYTHONPATH="x")
+    assert env["XLA_FLAGS"].split() == ["--xla_cpu_opt_preset=DEFAULT",
+                                        "--xla_force_host_platform_device_count=3"]
+    assert env["PYTHONPATH"] == "x"
+
+
+@pytest.mark.shipped_compile
+def test_a_shipped_compile_test_runs_with_ftdos_flags_only():
+    """Marked ``shipped_compile``: run by a child pytest whose XLA flags are ftdo's."""
+    import conftest
+
+    assert conftest.SHIPPED and os.environ["FTDO_TEST_COMPILE"] == "shipped"
+    flags = os.environ.get("XLA_FLAGS", "")
+    assert not any(f"--{k}=" in flags for k in conftest.TEST_XLA_FLAGS)
+    assert flags.split() == configure_xla(environ={"XLA_FLAGS": flags}).split()

@@ -154,6 +154,7 @@ def test_vmap_over_gains_and_disturbance():
     np.testing.assert_allclose(tr.q[1], one.q, atol=1e-13)
 
 
+@pytest.mark.shipped_compile
 def test_single_rollout_options_change_neither_value_nor_path():
     """A call with concrete arrays compiles with SINGLE_ROLLOUT_OPTIONS (XLA's other
     CPU fusion emitters), a traced one (under jit, vmap, grad) does not; the

@@ -12,11 +12,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import subprocess_environ
 
 from ftdo_jax import Gains, fixed_time_bounds, trajectory_metrics
 from ftdo_jax.metrics import Metrics
 from ftdo_jax.online import accumulate, finalize, init_accumulator
-from ftdo_jax.runtime import configure_xla
 from ftdo_jax.scenarios import ScenarioConfig, draw_scenarios, simulate_scenario
 from ftdo_jax.simulate import Trajectory
 from ftdo_jax.study import LoopSpec, StudySpec, run_study, summarize
@@ -161,6 +161,7 @@ DEVICE_SCRIPT = textwrap.dedent("""
 
 
 @pytest.mark.slow  # two subprocesses with 2 and 4 host devices
+@pytest.mark.shipped_compile
 def test_bit_identical_across_1_2_4_devices(tmp_path):
     # one device first: its block program, the same for every device count, then
     # reaches the subprocesses through the persistent compilation cache
@@ -169,9 +170,7 @@ def test_bit_identical_across_1_2_4_devices(tmp_path):
     script.write_text(DEVICE_SCRIPT)
     procs = []
     for n_dev, chunk in ((2, 4), (4, 8)):
-        env = {**os.environ, "PYTHONPATH": ROOT}
-        env.pop("XLA_FLAGS", None)
-        configure_xla(host_devices=n_dev, environ=env)
+        env = subprocess_environ(host_devices=n_dev, PYTHONPATH=ROOT)
         procs.append(subprocess.Popen([sys.executable, str(script), str(chunk)], env=env,
                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
     outs = []
@@ -227,9 +226,7 @@ RSS_BOUND_MIB = 1500
 def _peak_rss(tmp_path, n, t_final):
     script = tmp_path / "mem.py"
     script.write_text(MEMORY_SCRIPT)
-    env = {**os.environ, "PYTHONPATH": ROOT}
-    env.pop("XLA_FLAGS", None)
-    configure_xla(host_devices=2, environ=env)
+    env = subprocess_environ(host_devices=2, PYTHONPATH=ROOT)
     out = subprocess.run([sys.executable, str(script), str(n), str(t_final)], env=env,
                          capture_output=True, text=True, timeout=1800)
     assert out.returncode == 0, out.stderr[-2000:]
