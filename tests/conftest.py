@@ -152,11 +152,14 @@ def shipped_environ(environ=os.environ) -> dict:
     return env
 
 
-def subprocess_environ(host_devices: int | None = None, environ=os.environ, **extra) -> dict:
+def subprocess_environ(host_devices: int | None = None, environ=None, *, shipped: bool = False,
+                       **extra) -> dict:
     """The environment for a subprocess of a test: this process's compile flags
-    (``XLA_FLAGS`` less any host device count), ``host_devices`` CPU devices, and
-    ``extra``."""
-    env = dict(environ, **extra)
+    (``XLA_FLAGS`` less any host device count), or with ``shipped`` ftdo's own
+    (:func:`shipped_environ`: for a subprocess that runs long rather than
+    compiles much), ``host_devices`` CPU devices, and ``extra``."""
+    environ = os.environ if environ is None else environ
+    env = dict(shipped_environ(environ) if shipped else environ, **extra)
     env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split()
                                 if not f.startswith("--xla_force_host_platform_device_count"))
     configure_xla(host_devices=host_devices, environ=env)

@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 from conftest import subprocess_environ
 
+from ftdo_jax.cli import main
+
 ARGS = ["montecarlo", "--n", "24", "--t-final", "0.02", "--chunk", "8", "--block", "4",
         "--no-plots"]
 
@@ -37,15 +39,14 @@ def _without_timings(summary: dict) -> dict:
 @pytest.mark.slow
 def test_two_processes_equal_one_process(tmp_path):
     multi, single = tmp_path / "multi", tmp_path / "single"
-    # the one-process study first: its block program reaches the two processes
-    # through the persistent compilation cache
-    one = _ftdo([*ARGS, "--out", str(single)], devices=2)
-    one_out = one.communicate(timeout=900)
+    # the one-process study first, in this process: its block program reaches the two
+    # processes through the persistent compilation cache
+    assert main([*ARGS, "--out", str(single)]) == 0
     port = _free_port()
     procs = [_ftdo([*ARGS, "--out", str(multi), "--coordinator", f"127.0.0.1:{port}",
                     "--num-processes", "2", "--process-id", str(i)], devices=1) for i in (0, 1)]
     outs = [p.communicate(timeout=900) for p in procs]
-    for p, (_, err) in zip([*procs, one], [*outs, one_out], strict=True):
+    for p, (_, err) in zip(procs, outs, strict=True):
         assert p.returncode == 0, err[-3000:]
     assert "process 1 of 2: done" in outs[1][0]
     a, b = np.load(multi / "samples.npz"), np.load(single / "samples.npz")
@@ -59,8 +60,6 @@ def test_two_processes_equal_one_process(tmp_path):
 
 
 def test_partial_process_flags_are_refused(capsys):
-    from ftdo_jax.cli import main
-
     assert main(["montecarlo", "--n", "4", "--coordinator", "127.0.0.1:1234"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--num-processes" in err[0]

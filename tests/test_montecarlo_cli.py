@@ -91,16 +91,14 @@ def test_kill_mid_study_then_resume_gives_the_uninterrupted_result(tmp_path):
     if n_done >= 24:
         pytest.skip("the study finished before it could be killed")
     assert n_done >= 1 and not (out / "summary.json").exists()
-    rc = subprocess.run([sys.executable, "-m", "ftdo_jax", "montecarlo", "--resume", str(out)],
-                        env=env, capture_output=True, text=True, timeout=900)
-    assert rc.returncode == 0, rc.stderr[-2000:]
+    # the resumed and the uninterrupted study run in this process (one device, where the
+    # killed one had one per core: the samples do not depend on the device count)
+    assert main(["montecarlo", "--resume", str(out)]) == 0
     resumed = json.loads((out / "summary.json").read_text())
     assert resumed["controllers"]["bfttc_ftdo"]["n_computed"] == 48 - 2 * n_done
 
     full = tmp_path / "full"
-    rc = subprocess.run(argv[:-1] + [str(full)], env=env, capture_output=True, text=True,
-                        timeout=900)
-    assert rc.returncode == 0, rc.stderr[-2000:]
+    assert main([*argv[3:-1], str(full)]) == 0
     want = json.loads((full / "summary.json").read_text())
     assert resumed["controllers"]["bfttc_ftdo"]["metrics"] == want["controllers"]["bfttc_ftdo"]["metrics"]
     a, b = np.load(out / "samples.npz"), np.load(full / "samples.npz")

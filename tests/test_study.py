@@ -226,7 +226,7 @@ RSS_BOUND_MIB = 1500
 def _peak_rss(tmp_path, n, t_final):
     script = tmp_path / "mem.py"
     script.write_text(MEMORY_SCRIPT)
-    env = subprocess_environ(host_devices=2, PYTHONPATH=ROOT)
+    env = subprocess_environ(host_devices=2, shipped=True, PYTHONPATH=ROOT)  # run-bound
     out = subprocess.run([sys.executable, str(script), str(n), str(t_final)], env=env,
                          capture_output=True, text=True, timeout=1800)
     assert out.returncode == 0, out.stderr[-2000:]
