@@ -11,12 +11,14 @@ Tests compile with the CPU preset ``ftdo`` itself uses
 (:func:`ftdo_jax.runtime.configure_xla`; ``XLA_FLAGS`` is inherited by the
 subprocesses) plus :data:`TEST_XLA_FLAGS`: XLA's lowest backend optimisation
 level and its other CPU fusion emitters. The programs compute the same
-equations; they compile in about half the time (the suite's compile time
-halves) and run somewhat slower. The tests whose subject is the compiled code
+equations; XLA compiles them in less than half the time (the suite's backend
+compile, summed by ``pytest -p ftdo_jax.experiments.compile_profile``), and
+they run somewhat slower. The tests whose subject is the compiled code
 itself, rather than the numbers it computes, are marked ``shipped_compile``:
 each runs in a child ``pytest`` with the flags ``ftdo`` uses and nothing else
-(and so do the subprocesses those tests start). ``FTDO_TEST_COMPILE=shipped
-pytest`` runs the whole suite that way.
+(and so do the subprocesses those tests start). Other subprocesses get the
+test process's flags (:func:`subprocess_environ`). ``FTDO_TEST_COMPILE=shipped
+pytest`` runs the whole suite with ``ftdo``'s flags.
 
 ``pytest -m "not slow"`` is the quick tier: it leaves out the tests in
 :data:`SLOW` (each took 5 s or more, mostly compiling, in
