@@ -48,7 +48,10 @@ from ftdo_jax.runtime import configure_xla, preset_supported, with_flag  # noqa:
 #: as fast. Flags already in ``XLA_FLAGS`` win.
 TEST_XLA_FLAGS = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": "false"}
 SHIPPED = os.environ.get("FTDO_TEST_COMPILE", "") == "shipped"
-if not SHIPPED and preset_supported():
+#: Whether this process compiles with :data:`TEST_XLA_FLAGS` (then the
+#: ``shipped_compile`` tests run in a child pytest).
+TEST_FLAGS_ON = not SHIPPED and preset_supported()
+if TEST_FLAGS_ON:
     for _name, _value in TEST_XLA_FLAGS.items():
         os.environ["XLA_FLAGS"] = with_flag(os.environ.get("XLA_FLAGS", ""), _name, _value)
 configure_xla()
@@ -171,13 +174,14 @@ def subprocess_environ(host_devices: int | None = None, environ=None, *, shipped
 @pytest.hookimpl(tryfirst=True)
 def pytest_pyfunc_call(pyfuncitem):
     """A ``shipped_compile`` test runs in a child pytest with the shipped flags."""
-    if SHIPPED or pyfuncitem.get_closest_marker("shipped_compile") is None:
+    if not TEST_FLAGS_ON or pyfuncitem.get_closest_marker("shipped_compile") is None:
         return None
     root = str(pyfuncitem.config.rootpath)
     argv = [sys.executable, "-m", "pytest", "-q", "-o", "addopts=", "-p", "no:cacheprovider",
             pyfuncitem.nodeid]
-    r = subprocess.run(argv, cwd=root, env=shipped_environ(), capture_output=True, text=True,
-                       timeout=900)
+    env = {k: v for k, v in shipped_environ().items()
+           if not k.startswith(("PYTEST_XDIST", "PYTEST_CURRENT_TEST"))}
+    r = subprocess.run(argv, cwd=root, env=env, capture_output=True, text=True, timeout=900)
     summary = r.stdout.strip().splitlines()[-1] if r.stdout.strip() else ""
     if r.returncode == 0 and re.search(r"\b1 skipped\b", summary):
         pytest.skip(f"with ftdo's XLA flags: {summary}")

@@ -101,10 +101,11 @@ def test_test_processes_compile_with_the_test_flags_and_shipped_ones_without():
 
     flags = os.environ.get("XLA_FLAGS", "")
     names = [f"--{k}=" for k in conftest.TEST_XLA_FLAGS]
-    if conftest.SHIPPED or not runtime.preset_supported():
-        assert not any(n in flags for n in names)
-    else:
+    assert conftest.TEST_FLAGS_ON == (not conftest.SHIPPED and runtime.preset_supported())
+    if conftest.TEST_FLAGS_ON:
         assert all(n in flags for n in names)
+    else:
+        assert not any(n in flags for n in names)
     env = conftest.shipped_environ({"XLA_FLAGS": f"{flags} --xla_cpu_opt_preset=FAST_COMPILE"})
     assert env["FTDO_TEST_COMPILE"] == "shipped"
     assert not any(n in env["XLA_FLAGS"] for n in names)
@@ -119,10 +120,12 @@ def test_test_processes_compile_with_the_test_flags_and_shipped_ones_without():
 
 @pytest.mark.shipped_compile
 def test_a_shipped_compile_test_runs_with_ftdos_flags_only():
-    """Marked ``shipped_compile``: run by a child pytest whose XLA flags are ftdo's."""
+    """Marked ``shipped_compile``: run by a child pytest whose XLA flags are ftdo's
+    (where the suite's own flags are on; elsewhere it runs in the test process)."""
     import conftest
 
-    assert conftest.SHIPPED and os.environ["FTDO_TEST_COMPILE"] == "shipped"
+    assert not conftest.TEST_FLAGS_ON
+    assert conftest.SHIPPED or not runtime.preset_supported()
     flags = os.environ.get("XLA_FLAGS", "")
     assert not any(f"--{k}=" in flags for k in conftest.TEST_XLA_FLAGS)
     assert flags.split() == configure_xla(environ={"XLA_FLAGS": flags}).split()
