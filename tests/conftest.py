@@ -147,13 +147,16 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.slow)
 
 
+def _without_flags(flags: str, names) -> str:
+    """``flags`` (an ``XLA_FLAGS`` value) less every ``--name=…`` of ``names``."""
+    return " ".join(f for f in flags.split() if f.lstrip("-").split("=")[0] not in names)
+
+
 def shipped_environ(environ=os.environ) -> dict:
     """``environ`` with the XLA flags ``ftdo`` itself uses: :data:`TEST_XLA_FLAGS`
     taken out of ``XLA_FLAGS``, and ``FTDO_TEST_COMPILE=shipped``."""
     env = dict(environ, FTDO_TEST_COMPILE="shipped")
-    flags = [f for f in env.get("XLA_FLAGS", "").split()
-             if f.lstrip("-").split("=")[0] not in TEST_XLA_FLAGS]
-    env["XLA_FLAGS"] = " ".join(flags)
+    env["XLA_FLAGS"] = _without_flags(env.get("XLA_FLAGS", ""), TEST_XLA_FLAGS)
     return env
 
 
@@ -165,8 +168,8 @@ def subprocess_environ(host_devices: int | None = None, environ=None, *, shipped
     compiles much), ``host_devices`` CPU devices, and ``extra``."""
     environ = os.environ if environ is None else environ
     env = dict(shipped_environ(environ) if shipped else environ, **extra)
-    env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split()
-                                if not f.startswith("--xla_force_host_platform_device_count"))
+    env["XLA_FLAGS"] = _without_flags(env.get("XLA_FLAGS", ""),
+                                      {"xla_force_host_platform_device_count"})
     configure_xla(host_devices=host_devices, environ=env)
     return env
 
