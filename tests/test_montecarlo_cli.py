@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import subprocess_environ
 
 from ftdo_jax.cli import main
 
@@ -79,7 +80,7 @@ def test_kill_mid_study_then_resume_gives_the_uninterrupted_result(tmp_path):
     out = tmp_path / "mc"
     argv = [sys.executable, "-m", "ftdo_jax", "montecarlo", "--n", "48", "--t-final", "1.0",
             "--chunk", "2", "--block", "1", "--seed", "3", "--no-plots", "--out", str(out)]
-    env = {**os.environ, "PYTHONPATH": ROOT}
+    env = subprocess_environ(PYTHONPATH=ROOT)
     p = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     chunks = out / "chunks" / "bfttc_ftdo"
     deadline = time.time() + 900
