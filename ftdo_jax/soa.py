@@ -18,13 +18,17 @@ in the compiled program); sums, products of small matrices and cumulative sums
 become explicit sums of entries. Any other primitive (a gather, a solve, a
 random draw, a custom derivative) runs whole, under ``jax.vmap``, on arrays
 stacked from its entries and unstacked again: correct for every function,
-fast for the ones written with elementwise arithmetic.
+fast for the ones written with elementwise arithmetic. Float64 ``sin`` and
+``cos`` of a batched entry are evaluated by :func:`ftdo_jax.trig.sincos`
+(both from one evaluation; XLA's own cost a quarter of a batched rollout's
+time on the CPU), equal to ``jnp.sin`` and ``jnp.cos`` to one unit in the
+last place.
 
 Values are :class:`Soa` pytrees (entries as children, the per-sample shape as
 static data), so they travel through ``lax.scan`` carries, ``jax.grad`` and
 ``jax.jit`` like any pytree. ``soa_call(f, *args)`` equals
-``jax.vmap(f)(*args)`` up to floating-point summation order
-(``tests/test_soa.py``).
+``jax.vmap(f)(*args)`` up to floating-point summation order and the last
+place of sin and cos (``tests/test_soa.py``).
 """
 
 from __future__ import annotations
@@ -36,6 +40,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 from jax.extend import core as jcore
+
+from ftdo_jax.trig import sincos
 
 
 @jax.tree_util.register_pytree_node_class
@@ -157,6 +163,9 @@ reduce_precision rem round rsqrt select_n shift_left shift_right_arithmetic shif
 sign sin sinh sqrt square stop_gradient sub tan tanh xor population_count clz
 """.split())
 
+#: sin and cos: the index of each in the pair that :func:`ftdo_jax.trig.sincos` returns.
+_SINCOS = {"sin": 0, "cos": 1}
+
 _REDUCERS = {
     "reduce_sum": lambda a, b: a + b,
     "reduce_prod": lambda a, b: a * b,
@@ -184,8 +193,10 @@ def _const_grid(value) -> np.ndarray:
 
 
 def _bcast(entries, b):
-    """Entries of one elementwise op with equal shapes: broadcast shared ones if any is batched."""
-    if b is None or all(jnp.ndim(e) for e in entries):
+    """Entries of one elementwise op with equal shapes: broadcast shared ones if any is
+    batched (an op on shared entries only stays shared: computed once, not per sample)."""
+    batched = [bool(jnp.ndim(e)) for e in entries]
+    if b is None or all(batched) or not any(batched):
         return entries
     return [e if jnp.ndim(e) else _spread(e, b) for e in entries]
 
@@ -198,6 +209,7 @@ def _spread(e, b):
 class _Interpreter:
     def __init__(self, batch):
         self.batch = batch
+        self.sincos = {}  # id(entry) -> (entry, (sin, cos)): one evaluation per entry
 
     # -- helpers
     def read(self, env, v):
@@ -211,8 +223,20 @@ class _Interpreter:
         out = np.empty(shape, dtype=object)
         for idx in np.ndindex(shape):
             ents = _bcast([g[idx] for g in grids], self.batch)
-            out[idx] = prim.bind(*ents, **params)
+            out[idx] = self.bind(prim, ents, params)
         return out
+
+    def bind(self, prim, ents, params):
+        """One elementwise op on entries; float64 sin and cos of a batched entry come
+        from :func:`ftdo_jax.trig.sincos`, both from one evaluation per entry."""
+        if (prim.name in _SINCOS and params.get("accuracy") is None and jnp.ndim(ents[0])
+                and ents[0].dtype == jnp.float64):
+            x = ents[0]
+            hit = self.sincos.get(id(x))
+            if hit is None or hit[0] is not x:
+                hit = self.sincos[id(x)] = (x, sincos(x))
+            return hit[1][_SINCOS[prim.name]]
+        return prim.bind(*ents, **params)
 
     def fallback(self, eqn, grids):
         """Run one equation whole (vmapped over the batch when an operand is batched)."""

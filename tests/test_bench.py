@@ -116,6 +116,8 @@ def test_signed_powers_share_log_in_compiled_kernel():
     counts = bench.hlo_op_counts(batch=8)
     assert counts["log"] == 2 * 6
     assert counts["exponential"] == 2 * 12
+    # the batched sin and cos are ftdo_jax.trig.sincos's polynomials, not XLA's
+    assert counts["sine"] == counts["cosine"] == 0
 
 
 def test_flag_comparison_interleaves_rounds_and_reports_medians(monkeypatch):

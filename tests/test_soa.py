@@ -87,3 +87,35 @@ def test_gradient_and_jit_equal_vmap():
     np.testing.assert_allclose(jax.grad(loss_soa)(g), jax.grad(loss_vmap)(g), rtol=1e-12)
     np.testing.assert_allclose(jax.jit(loss_soa)(g), loss_vmap(g), rtol=1e-12)
     assert isinstance(soa_call(f, g, batched(x)), Soa)
+
+
+def _batched_ops(fn, *args):
+    """(name, batched?) of every sin and cos in the jaxpr of ``fn(*args)``."""
+    jaxpr = jax.make_jaxpr(fn)(*args)
+    return [(e.primitive.name, bool(e.outvars[0].aval.shape)) for e in jaxpr.eqns
+            if e.primitive.name in ("sin", "cos")]
+
+
+def test_batched_sin_and_cos_are_the_polynomial_and_shared_ops_stay_shared():
+    q = jnp.asarray(np.random.default_rng(0).uniform(-4.0, 4.0, (64, 2)))
+    t = jnp.asarray(0.3)
+
+    def f(t, q):
+        return jnp.sin(q) * jnp.cos(q[::-1]) + jnp.sin(2.0 * t) * jnp.cos(t)
+
+    def g(t, q):
+        return tree_unbatch(soa_call(f, t, batched(q)), 64)
+
+    out = g(t, q)
+    np.testing.assert_allclose(out, jax.vmap(f, in_axes=(None, 0))(t, q), rtol=0, atol=4e-16)
+    # the batched entries' sin and cos are polynomials; sin(2t), cos(t) are computed once
+    assert sorted(_batched_ops(g, t, q)) == [("cos", False), ("sin", False)]
+    grad = jax.grad(lambda x: g(t, x).sum())(q)
+    np.testing.assert_allclose(grad, jax.grad(lambda x: jax.vmap(f, in_axes=(None, 0))(t, x).sum())(q),
+                               rtol=0, atol=1e-14)
+
+
+def test_float32_entries_keep_xla_sin():
+    q = jnp.linspace(-3.0, 3.0, 16, dtype=jnp.float32).reshape(8, 2)
+    ops = _batched_ops(lambda x: tree_unbatch(soa_call(jnp.sin, batched(x)), 8), q)
+    assert ops == [("sin", True), ("sin", True)]
