@@ -615,16 +615,20 @@ def format_layout_costs(costs: dict) -> str:
 
 def trig_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dict:
     """The two-link arm's sin and cos side by side, in one process, float64: the
-    study's block program (``ftdo montecarlo``'s, on one device) with
-    sin(q1 + q2) and cos(q1 + q2) by the angle-addition formulas
-    (``ftdo_jax.arm.two_link_trig``, four sin/cos evaluations per state) and
-    evaluated directly (``direct``, six), on the default families and without
-    model error (sinusoid and initial state). CPU ns per sample-step, the
-    median of ``repeats`` runs that alternate between the programs."""
+    study's block program (``ftdo montecarlo``'s, on one device) with XLA's sin
+    and cos, sin(q1 + q2) and cos(q1 + q2) evaluated directly (``direct``, six
+    evaluations per state) and by the angle-addition formulas
+    (``angle_addition``, ``ftdo_jax.arm.two_link_trig``, four), and with
+    ``ftdo``'s default, angle addition and the polynomial sin and cos of
+    :func:`ftdo_jax.trig.sincos` (``sincos``, two range reductions per state),
+    on the default families and without model error (sinusoid and initial
+    state). CPU ns per sample-step, the median of ``repeats`` runs that
+    alternate between the programs."""
     import jax
     import jax.numpy as jnp
 
     import ftdo_jax.arm as arm_mod
+    import ftdo_jax.soa as soa_mod
     from ftdo_jax import Gains, TwoLinkArm
     from ftdo_jax._pytree import as_arrays
     from ftdo_jax.reference import as_reference
@@ -640,12 +644,16 @@ def trig_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dic
     arm, gains = as_arrays(TwoLinkArm(), f64), as_arrays(Gains(), f64)
     ref = as_arrays(as_reference(None), f64)
     args = (jnp.arange(batch, dtype=jnp.uint32), (jax.random.PRNGKey(SEED), arm), gains, arm, ref)
+    variants = (("direct", direct_trig, {}), ("angle_addition", arm_mod.two_link_trig, {}),
+                ("sincos", arm_mod.two_link_trig, soa_mod._SINCOS))
     runs = {}
     for fam, cfg in (("default", ScenarioConfig()),
                      ("nominal", ScenarioConfig(families=("sinusoid", "initial_state")))):
         spec = LoopSpec(t_final=t_final, dt=DT, eps=EPS, model_is_plant=fam == "nominal")
-        for name, trig in (("direct", direct_trig), ("angle_addition", arm_mod.two_link_trig)):
-            with mock.patch.object(arm_mod, "two_link_trig", trig):  # traced with this trig
+        for name, trig, poly in variants:
+            # traced with this trig; an empty _SINCOS keeps XLA's sin and cos
+            with mock.patch.object(arm_mod, "two_link_trig", trig), \
+                    mock.patch.object(soa_mod, "_SINCOS", poly):
                 fn = make_block_fn.__wrapped__(DrawSource(cfg), spec).lower(*args).compile()
             jax.block_until_ready(fn(*args))
             runs[fam, name] = fn
@@ -659,9 +667,10 @@ def trig_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dic
 def format_trig_costs(costs: dict) -> str:
     """One line per scenario set of :func:`trig_costs`."""
     return "\n".join(
-        f"study {fam:<8} B={costs['batch']}, {costs['t_final']} s: sin/cos direct "
-        f"{costs[fam]['direct']['cpu_ns_per_step']:.0f} CPU ns/step, angle addition "
-        f"{costs[fam]['angle_addition']['cpu_ns_per_step']:.0f}" for fam in ("default", "nominal"))
+        f"study {fam:<8} B={costs['batch']}, {costs['t_final']} s, CPU ns/step: XLA sin/cos "
+        f"direct {costs[fam]['direct']['cpu_ns_per_step']:.0f}, XLA sin/cos angle addition "
+        f"{costs[fam]['angle_addition']['cpu_ns_per_step']:.0f}, polynomial sincos "
+        f"{costs[fam]['sincos']['cpu_ns_per_step']:.0f}" for fam in ("default", "nominal"))
 
 
 def compile_costs(repeats: int = 3, batch: int = 1024, t_final: float = 0.5,
@@ -1022,10 +1031,10 @@ def register(sub, common) -> None:
                         "and trajectory_metrics as one program against op by op; compile and "
                         "run CPU time, --rounds repeats alternated in one process")
     p.add_argument("--trig", action="store_true",
-                   help="only compare the two-link arm's sin(q1 + q2), cos(q1 + q2) by angle "
-                        "addition (ftdo's) and evaluated directly, in the study's block "
-                        "program: CPU per sample-step, --rounds repeats alternated in one "
-                        "process")
+                   help="only compare the two-link arm's sin and cos in the study's block "
+                        "program: XLA's, with sin(q1 + q2), cos(q1 + q2) evaluated directly "
+                        "and by angle addition, and ftdo's polynomial sincos: CPU per "
+                        "sample-step, --rounds repeats alternated in one process")
     p.add_argument("--rounds", type=int, default=3,
                    help="rounds of --xla-flags and repeats of --rk4-layouts, --compile and --trig "
                         "(default 3; medians are reported)")
