@@ -20,8 +20,8 @@ random draw, a custom derivative) runs whole, under ``jax.vmap``, on arrays
 stacked from its entries and unstacked again: correct for every function,
 fast for the ones written with elementwise arithmetic. Float64 ``sin`` and
 ``cos`` of a batched entry are evaluated by :func:`ftdo_jax.trig.sincos`
-(both from one evaluation; XLA's own cost a quarter of a batched rollout's
-time on the CPU), equal to ``jnp.sin`` and ``jnp.cos`` to one unit in the
+(both from one evaluation; XLA's own took a third of a study step's time on
+the CPU, ``ftdo bench --trig``), equal to ``jnp.sin`` and ``jnp.cos`` to one unit in the
 last place.
 
 Values are :class:`Soa` pytrees (entries as children, the per-sample shape as
@@ -198,7 +198,8 @@ def _bcast(entries, b):
     batched = [bool(jnp.ndim(e)) for e in entries]
     if b is None or all(batched) or not any(batched):
         return entries
-    return [e if jnp.ndim(e) else _spread(e, b) for e in entries]
+    return [e if is_batched else _spread(e, b)
+            for e, is_batched in zip(entries, batched, strict=True)]
 
 
 def _spread(e, b):
