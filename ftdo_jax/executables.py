@@ -12,7 +12,9 @@ If loading fails (another backend, a future JAX), the device compiles as
 ``jax.jit`` would. Only a freshly compiled executable is passed on: one that
 JAX itself loaded from its persistent compilation cache does not serialise
 again whole (its kernels are not all found after a second load), so then
-every device takes the ordinary path (each hits or fills that cache).
+every device takes the ordinary path (each hits or fills that cache). The
+serialised executable is kept with the compiled ones, so a device added later
+(a study on ``devices[:1]``, then on all of them) loads it too.
 """
 
 from __future__ import annotations
@@ -41,6 +43,8 @@ def _listen() -> None:
 
 #: (function, device id, argument signature) -> compiled executable; most recent last.
 _CACHE: collections.OrderedDict = collections.OrderedDict()
+#: (function, argument signature) -> serialised executable of its fresh compile.
+_SERIALIZED: collections.OrderedDict = collections.OrderedDict()
 _CACHE_SIZE = 64
 
 
@@ -68,12 +72,12 @@ def _load_instead_of_compiling(serialized: bytes):
         compiler.compile_or_get_cached = original
 
 
-def _remember(key, compiled):
-    _CACHE[key] = compiled
-    _CACHE.move_to_end(key)
-    while len(_CACHE) > _CACHE_SIZE:
-        _CACHE.popitem(last=False)
-    return compiled
+def _remember(cache, key, value):
+    cache[key] = value
+    cache.move_to_end(key)
+    while len(cache) > _CACHE_SIZE:
+        cache.popitem(last=False)
+    return value
 
 
 def compile_on_devices(fn, args_by_device: dict) -> dict:
@@ -88,11 +92,13 @@ def compile_on_devices(fn, args_by_device: dict) -> dict:
       ``{device.id: compiled}``; ``compiled(*args)`` runs on that device.
       Executables are cached per (fn, device, argument shapes).
     """
-    out, serialized = {}, None
+    out = {}
     with _LOCK:
         _listen()
         for d, args in args_by_device.items():
-            key = (fn, d.id, _signature(args))
+            sig = _signature(args)
+            key = (fn, d.id, sig)
+            serialized = _SERIALIZED.get((fn, sig))
             if key in _CACHE:
                 _CACHE.move_to_end(key)
                 out[d.id] = _CACHE[key]
@@ -110,7 +116,9 @@ def compile_on_devices(fn, args_by_device: dict) -> dict:
                 compiled = lowered.compile()
                 if _HITS[0] == hits:  # compiled here, not loaded from JAX's cache
                     serialized = _serialize(compiled, d)
-            out[d.id] = _remember(key, compiled)
+                    if serialized is not None:
+                        _remember(_SERIALIZED, (fn, sig), serialized)
+            out[d.id] = _remember(_CACHE, key, compiled)
     return out
 
 

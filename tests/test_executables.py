@@ -33,7 +33,10 @@ SCRIPT = textwrap.dedent("""
     devs = jax.devices()
     x = np.linspace(-1.0, 1.0, 64)
     args = {d: (jax.device_put(x, d), jax.device_put(np.float64(0.7), d)) for d in devs}
+    # the first device alone, then all: a device added later loads the same executable
+    first = compile_on_devices(f, {devs[0]: args[devs[0]]})
     progs = compile_on_devices(f, args)
+    assert progs[devs[0].id] is first[devs[0].id]
     n_compiles = real[0]
     outs = [progs[d.id](*args[d]) for d in devs]
     assert [next(iter(o.devices())) for o in outs] == devs

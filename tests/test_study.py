@@ -150,36 +150,38 @@ DEVICE_SCRIPT = textwrap.dedent("""
     from ftdo_jax.study import LoopSpec, StudySpec, run_study
     cfg = ScenarioConfig(families=("sinusoid", "multisine", "pulse", "model_error", "payload",
                                    "initial_state", "noise", "saturation"), tau_max=300.0)
-    spec = StudySpec(loop=LoopSpec(t_final=0.4, t_obs=0.25), scenarios=cfg, n=10, seed=5,
-                     chunk=int(sys.argv[1]), block=2)
-    r = run_study(spec)
-    h = hashlib.sha256()
-    for k in sorted(r.samples):
-        h.update(k.encode()); h.update(np.ascontiguousarray(r.samples[k]).tobytes())
-    print(jax.device_count(), h.hexdigest())
+    for run in sys.argv[1:]:  # DEVICES:CHUNK
+        n_dev, chunk = (int(v) for v in run.split(":"))
+        spec = StudySpec(loop=LoopSpec(t_final=0.4, t_obs=0.25), scenarios=cfg, n=10, seed=5,
+                         chunk=chunk, block=2)
+        r = run_study(spec, devices=jax.devices()[:n_dev])
+        h = hashlib.sha256()
+        for k in sorted(r.samples):
+            h.update(k.encode()); h.update(np.ascontiguousarray(r.samples[k]).tobytes())
+        print(n_dev, h.hexdigest(), flush=True)
 """)
 
 
-@pytest.mark.slow  # two subprocesses with 2 and 4 host devices
-@pytest.mark.shipped_compile
+@pytest.mark.slow  # two subprocesses, with 1 and 4 host devices
 def test_bit_identical_across_1_2_4_devices(tmp_path):
-    # one device first: its block program, the same for every device count, then
-    # reaches the subprocesses through the persistent compilation cache
-    one_device = _digest(run_study(SPEC, devices=jax.devices()[:1]).samples)
+    """The same study on 1, 2 and 4 devices, with ftdo's XLA flags: a process with
+    one device, and one with four that runs it on two of them and then on all."""
     script = tmp_path / "dev.py"
     script.write_text(DEVICE_SCRIPT)
     procs = []
-    for n_dev, chunk in ((2, 4), (4, 8)):
-        env = subprocess_environ(host_devices=n_dev, PYTHONPATH=ROOT)
-        procs.append(subprocess.Popen([sys.executable, str(script), str(chunk)], env=env,
+    for n_dev, runs in ((1, ["1:4"]), (4, ["2:4", "4:8"])):
+        env = subprocess_environ(host_devices=n_dev, shipped=True, PYTHONPATH=ROOT)
+        procs.append(subprocess.Popen([sys.executable, str(script), *runs], env=env,
                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
-    outs = []
+    digests = {}
     for p in procs:
         out, err = p.communicate(timeout=600)
         assert p.returncode == 0, err[-2000:]
-        outs.append(out.split())
-    assert [o[0] for o in outs] == ["2", "4"]
-    assert outs[0][1] == outs[1][1] == one_device
+        for line in out.splitlines():
+            n_dev, digest = line.split()
+            digests[int(n_dev)] = digest
+    assert sorted(digests) == [1, 2, 4]
+    assert digests[1] == digests[2] == digests[4]
 
 
 def test_model_error_observer_on_converges_within_T5_and_off_tracks_worse():
