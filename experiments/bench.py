@@ -633,7 +633,7 @@ def trig_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dic
     from ftdo_jax._pytree import as_arrays
     from ftdo_jax.reference import as_reference
     from ftdo_jax.scenarios import ScenarioConfig
-    from ftdo_jax.study import DrawSource, LoopSpec, make_block_fn
+    from ftdo_jax.study import DrawSource, LoopSpec, loop_values, make_block_fn
 
     def direct_trig(q):
         return jnp.sin(q[0]), jnp.cos(q[0]), jnp.sin(q[0] + q[1]), jnp.cos(q[0] + q[1])
@@ -643,7 +643,8 @@ def trig_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dic
     f64 = jnp.float64
     arm, gains = as_arrays(TwoLinkArm(), f64), as_arrays(Gains(), f64)
     ref = as_arrays(as_reference(None), f64)
-    args = (jnp.arange(batch, dtype=jnp.uint32), (jax.random.PRNGKey(SEED), arm), gains, arm, ref)
+    args = (jnp.arange(batch, dtype=jnp.uint32), (jax.random.PRNGKey(SEED), arm), gains, arm, ref,
+            loop_values(LoopSpec(t_final=t_final, dt=DT, eps=EPS), f64))
     variants = (("direct", direct_trig, {}), ("angle_addition", arm_mod.two_link_trig, {}),
                 ("sincos", arm_mod.two_link_trig, soa_mod._SINCOS))
     runs = {}
@@ -654,7 +655,7 @@ def trig_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dic
             # traced with this trig; an empty _SINCOS keeps XLA's sin and cos
             with mock.patch.object(arm_mod, "two_link_trig", trig), \
                     mock.patch.object(soa_mod, "_SINCOS", poly):
-                fn = make_block_fn.__wrapped__(DrawSource(cfg), spec).lower(*args).compile()
+                fn = make_block_fn(DrawSource(cfg), spec, cached=False).lower(*args).compile()
             jax.block_until_ready(fn(*args))
             runs[fam, name] = fn
     cpus = alternating_cpu_ns(runs, args, batch * round(t_final / DT), repeats)
@@ -703,7 +704,7 @@ def compile_costs(repeats: int = 3, batch: int = 1024, t_final: float = 0.5,
     from ftdo_jax.disturbance import as_disturbance
     from ftdo_jax.reference import as_reference
     from ftdo_jax.scenarios import ScenarioConfig, draw_scenario, sample_keys
-    from ftdo_jax.study import DrawSource, LoopSpec, make_block_fn
+    from ftdo_jax.study import DrawSource, LoopSpec, loop_values, make_block_fn
 
     sim = importlib.import_module("ftdo_jax.simulate")
     metrics_mod = importlib.import_module("ftdo_jax.metrics")
@@ -745,8 +746,8 @@ def compile_costs(repeats: int = 3, batch: int = 1024, t_final: float = 0.5,
                 draw = jax.jit(lambda k, i: jax.vmap(lambda kk: draw_scenario(kk, cfg, arm, f64))(
                     sample_keys(k, i)))
                 measure(draw, (key, idx), row, "draw_compile_cpu_s", "draw_cpu_ms", 1e3)
-                measure(make_block_fn.__wrapped__(DrawSource(cfg), spec),
-                        (idx, (key, arm), gains, arm, ref), row, "block_compile_cpu_s",
+                measure(make_block_fn(DrawSource(cfg), spec, cached=False),
+                        (idx, (key, arm), gains, arm, ref, loop_values(spec, f64)), row, "block_compile_cpu_s",
                         "block_cpu_ns_per_step", 1e9 / (batch * spec.n_steps))
             for name, row in sm.items():
                 opts = sim.SINGLE_ROLLOUT_OPTIONS if name == "single" else None

@@ -36,7 +36,7 @@ import os
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -100,7 +100,41 @@ class LoopSpec:
         return int(round(self.t_final / self.dt))
 
 
-def batch_metrics(scenarios: Scenario, gains, model, reference, spec: LoopSpec) -> dict:
+#: The :class:`LoopSpec` fields a compiled block takes as arguments
+#: (:class:`LoopValues`), not as part of its program.
+VALUE_FIELDS = ("t_final", "tol", "t_obs", "t_ss", "q_bound")
+
+
+class LoopValues(NamedTuple):
+    """The numbers of a :class:`LoopSpec` that the closed loop reads as values:
+    its number of steps, tolerance, window starts and divergence bound.
+
+    A study's block program takes them as arguments, so one compile serves
+    every horizon and tolerance (:func:`make_block_fn`).
+    """
+
+    n_steps: Any
+    tol: Any
+    t_obs: Any
+    t_ss: Any
+    q_bound: Any
+
+
+def loop_values(spec: LoopSpec, dtype) -> LoopValues:
+    """The :class:`LoopValues` of ``spec`` as arrays (int32 steps, ``dtype`` numbers)."""
+    return LoopValues(np.int32(spec.n_steps), *(np.asarray(getattr(spec, f), dtype)
+                                                for f in ("tol", "t_obs", "t_ss", "q_bound")))
+
+
+def program_spec(spec: LoopSpec) -> LoopSpec:
+    """``spec`` with its :data:`VALUE_FIELDS` at their defaults: what the block
+    program depends on (controller, step, ``eps``, plant = model)."""
+    default = LoopSpec()
+    return dataclasses.replace(spec, **{f: getattr(default, f) for f in VALUE_FIELDS})
+
+
+def batch_metrics(scenarios: Scenario, gains, model, reference, spec: LoopSpec,
+                  values: LoopValues | None = None) -> dict:
     """Metrics of a batch of scenarios (leading axis B), with no per-step outputs.
 
     Every sample runs the closed loop of ``simulate``: ``rk4_step`` of
@@ -116,6 +150,10 @@ def batch_metrics(scenarios: Scenario, gains, model, reference, spec: LoopSpec) 
     Steps k = 0 … N − 1 advance the state; the extra iteration k = N only
     records the final sample (its step is discarded).
 
+    ``values`` (default: those of ``spec``) gives N, the tolerance, the window
+    starts and the divergence bound; traced values make the loop a
+    ``lax.while_loop`` of N + 1 iterations, so the program does not depend on them.
+
     Returns:
       A dict of (B,) arrays: the :class:`~ftdo_jax.metrics.Metrics` fields,
       ``diverged`` and ``t_diverged``.
@@ -123,7 +161,9 @@ def batch_metrics(scenarios: Scenario, gains, model, reference, spec: LoopSpec) 
     b = int(scenarios.q0.shape[0])
     n = int(scenarios.q0.shape[-1])
     dtype = scenarios.q0.dtype
-    dt, n_steps = spec.dt, spec.n_steps
+    dt = spec.dt
+    values = loop_values(spec, dtype) if values is None else values
+    n_steps = values.n_steps
     proto = jax.tree_util.tree_map(lambda x: x[0], scenarios)
     ctrl, _ = wrap_for_scenario(spec.controller, gains, proto, dt)
     f = make_vector_field(ctrl, spec.eps, model_is_plant=spec.model_is_plant)
@@ -135,12 +175,12 @@ def batch_metrics(scenarios: Scenario, gains, model, reference, spec: LoopSpec) 
     def loop_init(s, args):
         return LoopState(s.q0, s.dq0, ctrl.init(args.gains, s.q0, s.dq0))
 
-    def record(acc, k, t, last, y, out):
+    def record(acc, k, t, last, y, out, v):
         return accumulate(acc, k, t, y.q - out.q_ref, out.tau, out.omega, out.omega_hat,
-                          last=last, tol=spec.tol, t_obs=spec.t_obs, t_ss=spec.t_ss)
+                          last=last, tol=v.tol, t_obs=v.t_obs, t_ss=v.t_ss)
 
-    def freeze(y, y_new, div, t_div, t, last):
-        ok = (_finite(y_new) & jnp.all(jnp.abs(y_new.q) <= spec.q_bound)) | last
+    def freeze(y, y_new, div, t_div, t, last, v):
+        ok = (_finite(y_new) & jnp.all(jnp.abs(y_new.q) <= v.q_bound)) | last
         t_div = jnp.where((~ok) & (~div), t + dt, t_div)
         div = div | (~ok)
         y = jax.tree_util.tree_map(lambda u, v: jnp.where(div | last, u, v), y, y_new)
@@ -149,22 +189,23 @@ def batch_metrics(scenarios: Scenario, gains, model, reference, spec: LoopSpec) 
     def vector_field(t, y, args):
         return soa_call(f, t, y, args, spread=True)
 
-    def step(carry, k):
+    def step(k, carry):
         y, div, t_div, acc = carry
         t = k.astype(dtype) * dt
         last = k == n_steps
         y_new, out = rk4_step(vector_field, t, y, dt, args)
-        acc = soa_call(record, acc, k, t, last, y, out, spread=True)
-        y, div, t_div = soa_call(freeze, y, y_new, div, t_div, t, last, spread=True)
-        return (y, div, t_div, acc), None
+        acc = soa_call(record, acc, k, t, last, y, out, values, spread=True)
+        y, div, t_div = soa_call(freeze, y, y_new, div, t_div, t, last, values, spread=True)
+        return y, div, t_div, acc
 
     scen = tree_batched(scenarios)
     args = soa_call(loop_args, scen)
     y0 = soa_call(loop_init, scen, args, spread=True)
     carry0 = spread((y0, shared(jnp.asarray(False)), shared(jnp.asarray(jnp.inf, dtype)),
                      tree_shared(init_accumulator(n, dtype))), b)
-    (_, div, t_div, acc), _ = lax.scan(step, carry0, jnp.arange(n_steps + 1))
-    metrics = soa_call(lambda a: finalize(a, n_samples=n_steps + 1, h=dt, n_joints=n), acc)
+    _, div, t_div, acc = lax.fori_loop(0, n_steps + 1, step, carry0)
+    metrics = soa_call(lambda a, m: finalize(a, n_samples=m, h=dt, n_joints=n), acc,
+                       n_steps + 1)
     return tree_unbatch({**metrics._asdict(), "diverged": div, "t_diverged": t_div}, b)
 
 
@@ -176,13 +217,16 @@ def study_devices(devices=None) -> list:
     return list(jax.devices() if devices is None else devices)
 
 
-@functools.lru_cache(maxsize=32)
-def make_block_fn(source: Callable, spec: LoopSpec):
-    """A jitted ``fn(indices, data, gains, model, reference) -> dict of (block,) arrays``.
+def make_block_fn(source: Callable, spec: LoopSpec, *, cached: bool = True):
+    """A jitted ``fn(indices, data, gains, model, reference, values) -> dict of (block,) arrays``.
 
     ``source(indices, data) -> Scenario`` builds the scenarios of the global
     sample indices (:class:`DrawSource`: random draws; :func:`take_source`: an
-    explicit batch). Cached on (source, spec), so repeated studies compile once.
+    explicit batch). ``values`` is :func:`loop_values` of the study's
+    :class:`LoopSpec`: the program depends only on :func:`program_spec` of
+    ``spec``, so studies that differ in horizon, tolerance, windows or bound
+    run the same compiled program. Cached on (source, program spec), so
+    repeated studies compile once (``cached=False``: a new function).
 
     One call computes one block on one device, and :func:`run_chunks` spreads
     the blocks over the devices (each device runs the same single-device
@@ -195,9 +239,15 @@ def make_block_fn(source: Callable, spec: LoopSpec):
     changed it too.
     """
 
-    def block(idx, data, gains, model, reference):
+    return (_block_fn if cached else _block_fn.__wrapped__)(source, program_spec(spec))
+
+
+@functools.lru_cache(maxsize=32)
+def _block_fn(source: Callable, spec: LoopSpec):
+    def block(idx, data, gains, model, reference, values):
         scen = source(idx, data)
-        return {**batch_metrics(scen, gains, model, reference, spec), **scenario_parameters(scen)}
+        return {**batch_metrics(scen, gains, model, reference, spec, values),
+                **scenario_parameters(scen)}
 
     return jax.jit(block)
 
@@ -647,8 +697,8 @@ def run_study(spec: StudySpec, *, out_dir=None, progress=None, devices=None, dty
                        plan=(spec.n, chunk_plan(spec.n, spec.chunk, len(devices), block)[0])
                        ) if out_dir is not None else None
     key = jax.random.PRNGKey(spec.seed)
-    return run_chunks(fn, ((key, model), gains, model, reference), spec.n, spec.chunk, devices,
-                      block, store=store, progress=progress)
+    return run_chunks(fn, ((key, model), gains, model, reference, loop_values(loop, dtype)),
+                      spec.n, spec.chunk, devices, block, store=store, progress=progress)
 
 
 def default_block() -> int:
@@ -674,8 +724,8 @@ def run_batch(scenarios: Scenario, spec: LoopSpec, *, gains=None, model=None, re
     # an explicit batch (a grid) is not padded beyond the next power of two per device
     block = block or min(default_block(), 1 << max(math.ceil(n / len(devices)) - 1, 0).bit_length())
     fn = make_block_fn(take_source, spec)
-    return run_chunks(fn, (scenarios, gains, model, reference), n, chunk, devices, block,
-                      progress=progress)
+    return run_chunks(fn, (scenarios, gains, model, reference, loop_values(spec, dtype)), n,
+                      chunk, devices, block, progress=progress)
 
 
 # --------------------------------------------------------------------------- summary

@@ -74,6 +74,34 @@ def test_study_samples_equal_single_simulate_runs():
         assert bool(res.samples["diverged"][i]) == bool(traj.diverged)
 
 
+def test_horizon_tolerance_windows_and_bound_are_arguments_of_one_program():
+    """A study that differs from SPEC only in LoopValues runs SPEC's compiled block
+    (nothing is traced again) and still equals simulate with its own values."""
+    run_study(SPEC)
+    loop = LoopSpec(t_final=0.3, tol=2e-3, t_obs=0.1, t_ss=0.2, q_bound=50.0)
+    spec = StudySpec(**{**SPEC.__dict__, "loop": loop})
+    traced = []
+
+    def listen(event, duration, **kw):
+        if event.endswith("jaxpr_trace_duration") and "block" in str(kw.get("fun_name")):
+            traced.append(kw.get("fun_name"))
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        res = run_study(spec)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert traced == []
+    scen = draw_scenarios(jax.random.PRNGKey(SPEC.seed), SPEC.n, RICH)
+    for i in (1, 6):
+        one = jax.tree_util.tree_map(lambda x: x[i], scen)
+        traj = simulate_scenario(one, Gains(), t_final=0.3, q_bound=50.0)
+        m = trajectory_metrics(traj, tol=2e-3, t_obs=0.1, t_ss=0.2)
+        for name in Metrics._fields:
+            np.testing.assert_allclose(res.samples[name][i], float(getattr(m, name)), rtol=1e-10,
+                                       atol=1e-300, err_msg=f"sample {i}: {name}")
+
+
 def test_diverged_samples_match_simulate_and_are_kept_out_of_the_statistics():
     # q2(0) uniform in [0.9, 1.5] with |q| <= 1.2: about half leave the bound at once
     cfg = ScenarioConfig(families=("sinusoid", "initial_state"), q0_low=(0.0, 0.9),
