@@ -9,12 +9,15 @@ across devices by construction) and the compile is paid once. Loading uses
 JAX's own path for executables from its persistent compilation cache (the
 serialised executable with the compile options of the device it is loaded on).
 If loading fails (another backend, a future JAX), the device compiles as
-``jax.jit`` would. Only a freshly compiled executable is passed on: one that
-JAX itself loaded from its persistent compilation cache does not serialise
-again whole (its kernels are not all found after a second load), so then
-every device takes the ordinary path (each hits or fills that cache). The
-serialised executable is kept with the compiled ones, so a device added later
-(a study on ``devices[:1]``, then on all of them) loads it too.
+``jax.jit`` would.
+
+When JAX loads the first device's executable from its persistent compilation
+cache, the other devices load the bytes it read there (the serialisation of
+the compile that filled the cache entry), not a serialisation of the loaded
+executable: that one is not whole (its kernels are not all found after a
+second load). The serialised executable is kept with the compiled ones, so a
+device added later (a study on ``devices[:1]``, then on all of them) loads it
+too.
 """
 
 from __future__ import annotations
@@ -30,6 +33,9 @@ _HITS = [0]  # persistent-cache hits seen (JAX's monitoring event)
 _LISTENING = [False]
 
 
+_READS = threading.local()  # .entries: serialised executables JAX read from its cache
+
+
 def _on_event(event: str, **kwargs) -> None:
     if event == "/jax/compilation_cache/cache_hits":
         _HITS[0] += 1
@@ -38,7 +44,37 @@ def _on_event(event: str, **kwargs) -> None:
 def _listen() -> None:
     if not _LISTENING[0]:
         jax.monitoring.register_event_listener(_on_event)
+        _watch_cache_reads()
         _LISTENING[0] = True
+
+
+def _watch_cache_reads() -> None:
+    """Keep, in the reading thread, each serialised executable JAX reads from its
+    persistent cache while :func:`_cache_reads` is active there."""
+    try:
+        from jax._src import compilation_cache as cc
+
+        original = cc.extract_executable_and_time
+    except (ImportError, AttributeError):
+        return
+
+    def extract(entry):
+        out = original(entry)
+        reads = getattr(_READS, "entries", None)
+        if reads is not None:
+            reads.append(out[0])
+        return out
+
+    cc.extract_executable_and_time = extract
+
+
+@contextlib.contextmanager
+def _cache_reads():
+    _READS.entries = []
+    try:
+        yield _READS.entries
+    finally:
+        _READS.entries = None
 
 
 #: (function, device id, argument signature) -> compiled executable; most recent last.
@@ -113,11 +149,16 @@ def compile_on_devices(fn, args_by_device: dict) -> dict:
                     compiled = None
             if compiled is None:
                 hits = _HITS[0]
-                compiled = lowered.compile()
+                with _cache_reads() as reads:
+                    compiled = lowered.compile()
                 if _HITS[0] == hits:  # compiled here, not loaded from JAX's cache
                     serialized = _serialize(compiled, d)
-                    if serialized is not None:
-                        _remember(_SERIALIZED, (fn, sig), serialized)
+                elif len(reads) == 1:  # loaded: pass on the bytes JAX read
+                    serialized = reads[0]
+                else:
+                    serialized = None
+                if serialized is not None:
+                    _remember(_SERIALIZED, (fn, sig), serialized)
             out[d.id] = _remember(_CACHE, key, compiled)
     return out
 

@@ -66,10 +66,8 @@ def test_two_devices_compile_once_and_run_the_same_binary(tmp_path):
 
 
 def test_a_program_from_the_persistent_cache_still_runs_on_every_device(tmp_path):
-    """An executable loaded from JAX's cache is not passed on (it would lack kernels
-    when loaded again): the other device compiles or loads its own."""
+    """An executable JAX loaded from its cache is not serialised again (it would lack
+    kernels when loaded again): the other device loads the bytes JAX read there."""
     cache = tmp_path / "cache"
-    assert _run(tmp_path, cache) == [2, 1]   # fills the cache for device 0
-    n_dev, compiles = _run(tmp_path, cache)  # device 0 from the cache, device 1 compiles
-    assert n_dev == 2 and compiles <= 1
-    assert _run(tmp_path, cache) == [2, 0]   # both from the cache
+    assert _run(tmp_path, cache) == [2, 1]  # fills the cache for device 0
+    assert _run(tmp_path, cache) == [2, 0]  # device 0 from the cache, device 1 its bytes
