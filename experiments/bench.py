@@ -63,6 +63,8 @@ DIFFRAX = {"quick": (1024, 0.2), "full": (4096, 1.0)}
 VMAP = {"quick": (4096, 0.1), "full": (4096, 0.5)}
 #: gradient of the tracking cost: (batch, horizon)
 GRAD = {"quick": (64, 0.5), "full": (64, 2.0)}
+#: One ``simulate`` and its reverse-mode gradient: horizon [s].
+SIM_GRAD = {"quick": 2.0, "full": 10.0}
 #: NumPy RK4 horizon [s] per batch; SciPy (samples, horizon)
 NUMPY_HORIZON = {"quick": {1: 0.05, 64: 0.05, 1024: 0.02, 4096: 0.01},
                  "full": {1: 0.5, 64: 0.5, 1024: 0.2, 4096: 0.1}}
@@ -391,6 +393,51 @@ def bench_gradient(batch: int, t_final: float, repeats: int) -> list[dict]:
         out.append(_record("jax_grad_checkpoint" if ck else "jax_grad", "float64", batch, n_steps,
                            t_g, cpu, compile_s=max(first - t_g, 0), temp_mib=temp_mib(grad),
                            cost_vs_forward=t_g / t_fwd, finite=finite))
+    return out
+
+
+def bench_simulate_gradient(t_final: float, repeats: int) -> list[dict]:
+    """Reverse-mode gradient of ∫‖e1‖² dt through one ``simulate`` (paper case,
+    q0 = (0.2, 0.2), with respect to every gain) against the forward cost:
+    ``simulate_grad`` with each RK4 step ``jax.checkpoint``-ed (the default of
+    :func:`ftdo_jax.integrate.rollout`), ``simulate_grad_stored`` storing every
+    stage's intermediates (``checkpoint=False``); XLA's temp-buffer size of each."""
+    import functools
+    import importlib
+    from unittest import mock
+
+    import jax
+    import jax.numpy as jnp
+
+    from ftdo_jax import Gains, TwoLinkArm
+    from ftdo_jax._pytree import as_arrays
+    from ftdo_jax.integrate import rollout
+
+    sim = importlib.import_module("ftdo_jax.simulate")  # the module (ftdo_jax.simulate is the function)
+    set_dtype("float64")
+    gains = as_arrays(Gains(), jnp.float64)
+    q0 = jnp.array([0.2, 0.2])
+
+    def cost(g):
+        tr = sim.simulate(TwoLinkArm(), g, q0, t_final=t_final, eps=EPS, save_every=10)
+        return jnp.sum((tr.q - tr.q_ref)[:-1] ** 2) * (tr.t[1] - tr.t[0])
+
+    n_steps = int(round(t_final / DT))
+    fwd = jax.jit(cost)
+    first, t_fwd, _, cpu = time_calls(lambda: fwd(gains), repeats)
+    out = [_record("simulate_forward", "float64", 1, n_steps, t_fwd, cpu,
+                   compile_s=max(first - t_fwd, 0))]
+    for impl, ck in (("simulate_grad", True), ("simulate_grad_stored", False)):
+        jax.clear_caches()  # simulate's jitted rollout is traced again, with this rollout
+        t0 = time.perf_counter()
+        with mock.patch.object(sim, "rollout", functools.partial(rollout, checkpoint=ck)):
+            compiled = jax.jit(jax.grad(cost)).lower(gains).compile()
+        compile_s = time.perf_counter() - t0
+        _, t_g, _, cpu_g = time_calls(lambda c=compiled: c(gains), repeats)
+        mem = compiled.memory_analysis()
+        out.append(_record(impl, "float64", 1, n_steps, t_g, cpu_g, compile_s=compile_s,
+                           cost_vs_forward=t_g / t_fwd,
+                           temp_mib=None if mem is None else mem.temp_size_in_bytes / 2**20))
     return out
 
 
@@ -987,6 +1034,9 @@ def run_bench(quick: bool = True, log=print) -> dict:
     log(f"  jax_vmap B={b}: {res[-1]['steps_per_s']:.4g} steps/s")
     res.extend(bench_gradient(*GRAD[mode], rep))
     log(f"  gradient: {res[-2]['cost_vs_forward']:.2f}x, checkpointed {res[-1]['cost_vs_forward']:.2f}x")
+    res.extend(bench_simulate_gradient(SIM_GRAD[mode], rep))
+    log(f"  simulate gradient: {res[-2]['cost_vs_forward']:.2f}x forward, "
+        f"stored stages {res[-1]['cost_vs_forward']:.2f}x")
     for b in BATCHES:
         res.append(bench_numpy(b, NUMPY_HORIZON[mode][b], 1 if quick else 3))
         log(f"  numpy B={b}: {res[-1]['steps_per_s']:.4g} steps/s")

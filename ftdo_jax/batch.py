@@ -60,7 +60,7 @@ class BatchResult(NamedTuple):
 
 def make_batch_rollout(controller: str = "bfttc_ftdo", eps: float = DEFAULT_EPS, *, dt: float,
                        n_steps: int, q_bound: float = 100.0, model_is_plant: bool = False,
-                       batched: tuple = (), checkpoint: bool = False):
+                       batched: tuple = (), checkpoint: bool = True):
     """A pure function ``run(arm, model, gains, reference, disturbance, q0, dq0) -> BatchResult``.
 
     Jittable and differentiable (``jax.grad`` of ``run(...).ise.mean()`` with
@@ -74,8 +74,11 @@ def make_batch_rollout(controller: str = "bfttc_ftdo", eps: float = DEFAULT_EPS,
       model_is_plant: the controller's model is the plant (``model`` is then
         not read; see :func:`ftdo_jax.closed_loop.make_vector_field`).
       batched: names among :data:`BATCHABLE` whose leaves carry a leading batch axis.
-      checkpoint: wrap each step in ``jax.checkpoint`` (reverse mode keeps one
-        carry per step and recomputes the stages).
+      checkpoint: wrap each step in ``jax.checkpoint`` (the default, as
+        :func:`ftdo_jax.integrate.rollout`: reverse mode keeps one carry per
+        step and recomputes the stages; about half the gradient's cost of
+        storing them, ``ftdo bench`` rows ``jax_grad``, ``jax_grad_checkpoint``).
+        No effect without differentiation.
 
     ``q0`` and ``dq0`` have shape (B, n).
     """

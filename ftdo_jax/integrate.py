@@ -71,7 +71,7 @@ def _finite(tree):
 
 
 def rollout(f, y0, args, *, dt: float, n_steps: int, save_every: int = 1, bounded=None, t0=0.0,
-            include_final: bool = False, compact: bool = False):
+            include_final: bool = False, compact: bool = False, checkpoint: bool = True):
     """Integrate ``f`` with RK4 for ``n_steps`` steps inside ``lax.scan``.
 
     A step whose result is non-finite, or fails ``bounded(y)``, marks the
@@ -92,6 +92,13 @@ def rollout(f, y0, args, *, dt: float, n_steps: int, save_every: int = 1, bounde
         are discarded (one with ``save_every`` = 1, a block of ``save_every``
         otherwise), so the program needs no copy of ``f`` outside the loop.
       compact: one copy of ``f`` in the step (:func:`rk4_step`).
+      checkpoint: ``jax.checkpoint`` each RK4 step (the default): under
+        reverse-mode differentiation the backward pass recomputes a step's
+        stages from the state it started from instead of storing them, so it
+        keeps O(n_steps × state) rather than every stage's intermediates.
+        Without differentiation nothing changes. On the CPU the stored
+        intermediates cost more than the recomputation (``ftdo bench``, rows
+        ``simulate_grad`` and ``simulate_grad_stored``).
 
     Returns:
       ``(ys, auxs, y_final, diverged, t_diverged)``: ``ys`` and ``auxs`` are
@@ -102,10 +109,16 @@ def rollout(f, y0, args, *, dt: float, n_steps: int, save_every: int = 1, bounde
     n_blocks = n_steps // save_every + int(include_final)
     n_iter = n_blocks * save_every
 
+    def advance(t, y, args):
+        return rk4_step(f, t, y, dt, args, compact=compact)
+
+    if checkpoint:
+        advance = jax.checkpoint(advance, prevent_cse=False)
+
     def step(carry, k):
         y, div, t_div = carry
         t = t0 + k.astype(dtype) * dt
-        y_new, aux = rk4_step(f, t, y, dt, args, compact=compact)
+        y_new, aux = advance(t, y, args)
         ok = _finite(y_new)
         if bounded is not None:
             ok = ok & bounded(y_new)

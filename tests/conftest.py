@@ -140,11 +140,24 @@ SLOW = (
 
 
 def pytest_collection_modifyitems(config, items):
+    """Mark the tests of :data:`SLOW`, then run the files with the most slow tests
+    first (each file's tests stay together and in order): with xdist the long
+    tests start early and the run ends on short ones, which the workers share,
+    instead of one worker finishing a long test while the others wait."""
+    n_slow = {}
     for item in items:
         nodeid = item.nodeid.removeprefix("tests/")
         path, _, rest = nodeid.partition("::")
         if path in SLOW or nodeid in SLOW or f"{path}::{rest.split('[')[0]}" in SLOW:
             item.add_marker(pytest.mark.slow)
+        if item.get_closest_marker("slow") is not None:  # parametrisations count once
+            n_slow.setdefault(path, set()).add(rest.split("[")[0])
+    first = {}
+    for i, item in enumerate(items):
+        first.setdefault(item.nodeid.partition("::")[0], i)
+    items.sort(key=lambda item: (
+        -len(n_slow.get(item.nodeid.removeprefix("tests/").partition("::")[0], ())),
+        first[item.nodeid.partition("::")[0]]))
 
 
 def _without_flags(flags: str, names) -> str:

@@ -65,3 +65,29 @@ def test_discarded_final_step_never_counts_as_divergence():
     ys, _, _, div, t_div = rollout(ramp, jnp.asarray(0.25), None, **kw)
     assert bool(div) and float(t_div) == pytest.approx(0.875)
     assert float(ys[-1]) == pytest.approx(1.0)  # frozen at the last good state
+
+
+@pytest.mark.parametrize("compact", [False, True])
+def test_checkpointed_steps_same_values_and_gradient_less_memory(compact):
+    """checkpoint=True (each RK4 step under jax.checkpoint, the default) and False
+    give the same rollout and the same reverse-mode gradient; the checkpointed
+    gradient keeps less: only each step's starting state for the backward pass."""
+    y0 = (jnp.asarray(1.0), jnp.asarray(0.3))
+
+    def cost(g, checkpoint):
+        ys, auxs, _, _, _ = rollout(pendulum, y0, g, dt=0.01, n_steps=400, compact=compact,
+                                    checkpoint=checkpoint)
+        return jnp.sum(ys[0] ** 2) + jnp.sum(auxs["e"])
+
+    vals, grads, temp = {}, {}, {}
+    for ck in (True, False):
+        vals[ck] = float(jax.jit(cost, static_argnums=1)(9.81, ck))
+        grad = jax.jit(jax.grad(cost), static_argnums=1).lower(9.81, ck).compile()
+        grads[ck] = float(grad(9.81))
+        temp[ck] = grad.memory_analysis().temp_size_in_bytes
+    assert vals[True] == vals[False]
+    np.testing.assert_allclose(grads[True], grads[False], rtol=1e-13)
+    h = 1e-6
+    fd = (float(cost(9.81 + h, True)) - float(cost(9.81 - h, True))) / (2 * h)
+    np.testing.assert_allclose(grads[True], fd, rtol=1e-6)
+    assert temp[True] < 0.5 * temp[False], temp
