@@ -231,38 +231,42 @@ def test_incumbent_selection():
 @pytest.mark.slow
 def test_checkpointing_and_forward_mode_same_gradient_less_memory(train):
     """Reverse mode plain, reverse mode with jax.checkpoint on √N-step chunks,
-    and forward mode: the same 2 s gradient; the last two with far less temp memory.
+    and forward mode (the shared update step's): the same 5 s gradient on the
+    training batch; the last two with far less temp memory.
 
-    Measured with XLA's compiled memory analysis (temp buffers) of the gradient
-    of one 2 s rollout (2000 RK4 steps, float64): O(N) plain, O(√N)
-    checkpointed, O(1) in N forward (at 10 s: 45.9 MiB plain, 0.60 checkpointed,
-    0.09 forward; at 2 s: 9.22, 0.26 and 0.03, ratios 0.028 and 0.003 against the 0.1 asserted).
+    Measured with XLA's compiled memory analysis (temp buffers) of each
+    program (5000 RK4 steps, 4 scenarios, float64): O(N) plain, O(√N)
+    checkpointed, O(1) in N forward; the test prints them.
     """
     from ftdo_jax.tune.optimise import value_and_grad
 
     theta = encode(BASE, PARAM)
-    one = jax.tree_util.tree_map(lambda x: x[:1], train)
-    temp, grads = {}, {}
-    for mode, chunk in (("reverse", "auto"), ("reverse", 0), ("forward", 0)):
-        cfg = ObjectiveConfig(t_final=2.0, checkpoint_chunk=chunk)
+    opt_state = make_optimiser(OPT).init(theta)
+    step_args = (theta, opt_state, train, _base(), None, None)
+    step_static = dict(param=PARAM, cfg=CFG, opt_cfg=OPT)
+    _, grads_fwd = _grads(theta, train)  # the update step the other tests compile
+    temp = {"forward": update_step.lower(*step_args, **step_static).compile()
+            .memory_analysis().temp_size_in_bytes}
+    grads = {"forward": np.asarray(flatten(grads_fwd)[0])}
+    for chunk in ("auto", 0):
+        cfg = dataclasses.replace(CFG, checkpoint_chunk=chunk)
 
         def loss(th, s, cfg=cfg):
             b = evaluate_theta(th, s, _base(), None, None, param=PARAM, cfg=cfg)
             return b.objective, b
 
-        f = jax.jit(lambda th, s, loss=loss, mode=mode: value_and_grad(
-            lambda t: loss(t, s), mode)(th)[1])
-        compiled = f.lower(theta, one).compile()
-        temp[mode, chunk] = compiled.memory_analysis().temp_size_in_bytes
-        grads[mode, chunk] = np.asarray(flatten(compiled(theta, one))[0])
-    b = grads["reverse", 0]
-    for key in (("reverse", "auto"), ("forward", 0)):
+        f = jax.jit(lambda th, s, loss=loss: value_and_grad(lambda t: loss(t, s), "reverse")(th)[1])
+        compiled = f.lower(theta, train).compile()
+        temp[chunk] = compiled.memory_analysis().temp_size_in_bytes
+        grads[chunk] = np.asarray(flatten(compiled(theta, train))[0])
+    b = grads[0]
+    for key in ("auto", "forward"):
         np.testing.assert_allclose(grads[key], b, rtol=1e-10, atol=1e-14 * np.max(np.abs(b)),
                                    err_msg=str(key))
-    print("2 s gradient temp memory [MiB]: "
-          + ", ".join(f"{m} chunk {c}: {v / 2**20:.2f}" for (m, c), v in temp.items()))
-    assert temp["reverse", "auto"] < 0.1 * temp["reverse", 0]
-    assert temp["forward", 0] < 0.1 * temp["reverse", 0]
+    print("5 s gradient temp memory [MiB]: "
+          + ", ".join(f"{k}: {v / 2**20:.2f}" for k, v in temp.items()))
+    assert temp["auto"] < 0.1 * temp[0]
+    assert temp["forward"] < 0.1 * temp[0]
 
 
 # --------------------------------------------------------------------------- baselines
