@@ -123,7 +123,7 @@ class LoopValues(NamedTuple):
 def loop_values(spec: LoopSpec, dtype) -> LoopValues:
     """The :class:`LoopValues` of ``spec`` as arrays (int32 steps, ``dtype`` numbers)."""
     return LoopValues(np.int32(spec.n_steps), *(np.asarray(getattr(spec, f), dtype)
-                                                for f in ("tol", "t_obs", "t_ss", "q_bound")))
+                                                for f in LoopValues._fields[1:]))
 
 
 def program_spec(spec: LoopSpec) -> LoopSpec:
