@@ -154,10 +154,13 @@ def pytest_collection_modifyitems(config, items):
             n_slow.setdefault(path, set()).add(rest.split("[")[0])
     first = {}
     for i, item in enumerate(items):
-        first.setdefault(item.nodeid.partition("::")[0], i)
-    items.sort(key=lambda item: (
-        -len(n_slow.get(item.nodeid.removeprefix("tests/").partition("::")[0], ())),
-        first[item.nodeid.partition("::")[0]]))
+        first.setdefault(item.nodeid.removeprefix("tests/").partition("::")[0], i)
+
+    def order(item):
+        path = item.nodeid.removeprefix("tests/").partition("::")[0]
+        return -len(n_slow.get(path, ())), first[path]
+
+    items.sort(key=order)
 
 
 def _without_flags(flags: str, names) -> str:

@@ -244,7 +244,7 @@ def test_checkpointing_and_forward_mode_same_gradient_less_memory(train):
     opt_state = make_optimiser(OPT).init(theta)
     step_args = (theta, opt_state, train, _base(), None, None)
     step_static = dict(param=PARAM, cfg=CFG, opt_cfg=OPT)
-    _, grads_fwd = _grads(theta, train)  # the update step the other tests compile
+    grads_fwd = update_step(*step_args, **step_static)[3]  # the other tests' update step
     temp = {"forward": update_step.lower(*step_args, **step_static).compile()
             .memory_analysis().temp_size_in_bytes}
     grads = {"forward": np.asarray(flatten(grads_fwd)[0])}
