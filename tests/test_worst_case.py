@@ -40,6 +40,7 @@ def test_worst_case_found_is_at_least_the_monte_carlo_worst(metric):
     assert res["monte_carlo"]["n"] == 16
     assert res["worst_found"] >= res["monte_carlo"]["worst"]
     assert res["worst_found"] > max(res["start_values"])  # the ascent moved the starts
+    assert max(res["start_values"]) == res["history"][0]["max"]  # the first step's rollouts
     boxes = scenario_boxes(cfg)
     for f in res["found"]:
         for k, v in f["params"].items():

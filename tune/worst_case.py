@@ -222,6 +222,8 @@ def search(gains, scen_cfg, *, metric: str = "convergence_time", starts: int = 1
                                                boxes, metric=metric, cfg=cfg,
                                                mode=gradient_mode)
         exact = np.asarray(exact, float)
+        if k == 0:  # the metric at the starts, from the first step's own rollouts
+            start_values = exact
         better = exact > best_val
         best_val = np.where(better, exact, best_val)
         best_u = {n: np.where(better.reshape((-1,) + (1,) * (np.ndim(v) - 1)), np.asarray(u[n]), v)
@@ -258,8 +260,7 @@ def search(gains, scen_cfg, *, metric: str = "convergence_time", starts: int = 1
                         "q50": float(np.quantile(mc_vals, 0.5)),
                         "q99": float(np.quantile(mc_vals, 0.99)),
                         "values": mc_vals.tolist()},
-        "start_values": [float(x) for x in np.asarray(
-            evaluate_metric(start, gains, nominal, metric=metric, cfg=cfg))],
+        "start_values": [float(x) for x in start_values],
         "boxes": {k: [np.asarray(boxes.lo[k]).tolist(), np.asarray(boxes.hi[k]).tolist()]
                   for k in boxes.lo},
         "history": history, "search_s": search_s, "monte_carlo_s": mc_s,
