@@ -230,13 +230,14 @@ def test_incumbent_selection():
 
 @pytest.mark.slow
 def test_checkpointing_and_forward_mode_same_gradient_less_memory(train):
-    """Reverse mode plain, reverse mode with jax.checkpoint on √N-step chunks,
-    and forward mode (the shared update step's): the same 5 s gradient on the
-    training batch; the last two with far less temp memory.
+    """Reverse mode in one scan (each step checkpointed), reverse mode with
+    jax.checkpoint on √N-step chunks too, and forward mode (the shared update
+    step's): the same 5 s gradient on the training batch; the last two with far
+    less temp memory.
 
     Measured with XLA's compiled memory analysis (temp buffers) of each
-    program (5000 RK4 steps, 4 scenarios, float64): O(N) plain, O(√N)
-    checkpointed, O(1) in N forward; the test prints them.
+    program (5000 RK4 steps, 4 scenarios, float64): O(N) carries in one scan,
+    O(√N) in chunks, O(1) in N forward; the test prints them.
     """
     from ftdo_jax.tune.optimise import value_and_grad
 
@@ -265,7 +266,7 @@ def test_checkpointing_and_forward_mode_same_gradient_less_memory(train):
                                    err_msg=str(key))
     print("5 s gradient temp memory [MiB]: "
           + ", ".join(f"{k}: {v / 2**20:.2f}" for k, v in temp.items()))
-    assert temp["auto"] < 0.1 * temp[0]
+    assert temp["auto"] < 0.2 * temp[0]  # 2·√N against N carries, N = 5000
     assert temp["forward"] < 0.1 * temp[0]
 
 

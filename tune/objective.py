@@ -20,9 +20,12 @@ that ρ·dt ≤ c·2.785 keeps RK4 inside its real stability interval with margi
 c < 1.
 
 Every quantity is accumulated in the ``lax.scan`` carry: memory is O(B), not
-O(B·N). For reverse-mode gradients the scan runs in chunks of K steps, each
-wrapped in ``jax.checkpoint``, so the residuals kept are one carry per chunk
-plus one chunk's worth of steps: O(N/K + K), ~ √N for K ~ √N.
+O(B·N). For reverse-mode gradients every step is wrapped in
+``jax.checkpoint``: the backward pass recomputes a step's intermediates from
+the carry it started from, so one carry per step is kept (O(N) carries, not
+O(N) steps' intermediates). With chunks of K steps, each chunk wrapped in
+``jax.checkpoint`` too, one carry per chunk plus one chunk's carries are
+kept: O(N/K + K), ~ √N for K ~ √N.
 """
 
 from __future__ import annotations
@@ -67,9 +70,9 @@ class ObjectiveConfig:
       penalty_sharpness: κ of the softplus hinge (relative violation units).
       peak_temperature: T of the smooth peak [N m].
       checkpoint_chunk: K steps per ``jax.checkpoint`` chunk; 0 = no
-        checkpointing (plain scan); "auto" = the divisor of N nearest √N.
-        It bounds the memory of reverse-mode gradients; forward mode and
-        forward evaluation store nothing per step either way.
+        chunks (one scan, each step checkpointed); "auto" = the divisor of
+        N nearest √N. It bounds the memory of reverse-mode gradients; forward
+        mode and forward evaluation store nothing per step either way.
       controller: the controller's registered name.
       lambda_peak: weight λ_p of the smooth peak torque τ̂_peak in the cost
         [rad² s / (N m)].
@@ -235,10 +238,18 @@ def _accumulate(acc: _Acc, e1, tau, dt, temp, weight=1.0, t=None, conv=None, fir
 
 def _scan_steps(step, carry, n_steps: int, chunk: int):
     """Run ``step(carry, k) -> (carry, None)`` for k = 0 … n_steps (one more
-    than the steps: the last iteration records the final sample), in
-    ``jax.checkpoint``-ed chunks of ``chunk`` steps (0: one plain scan). With
-    chunks, the last chunk runs past k = n_steps; ``step`` must leave the
-    carry alone there."""
+    than the steps: the last iteration records the final sample), each step
+    under ``jax.checkpoint`` (reverse mode keeps its starting carry and
+    recomputes the rest), in ``jax.checkpoint``-ed chunks of ``chunk`` steps
+    (0: one scan). With chunks, the last chunk runs past k = n_steps;
+    ``step`` must leave the carry alone there.
+
+    Checkpointing changes no value: forward evaluation and forward mode run
+    the same steps; reverse mode, measured with the default tuner's batch
+    (``ftdo bench``, ``tune_step_reverse``), is faster than storing every
+    step's intermediates, with a small fraction of the memory.
+    """
+    step = jax.checkpoint(step, prevent_cse=False)
     if chunk <= 0 or chunk >= n_steps:
         carry, _ = lax.scan(step, carry, jnp.arange(n_steps + 1))
         return carry

@@ -90,9 +90,10 @@ def value_and_grad(loss: Callable, mode: str = "forward") -> Callable:
     """``theta -> ((value, aux), grads)`` for ``loss(theta) -> (value, aux)``.
 
     Both modes give the same gradient (to round-off). ``"reverse"`` is
-    ``jax.value_and_grad``: one forward pass that stores the rollouts'
-    residuals (``ObjectiveConfig.checkpoint_chunk`` trades them for
-    recomputation), then a backward scan over every step. ``"forward"`` is
+    ``jax.value_and_grad``: one forward pass that stores the carry at every
+    step (``ObjectiveConfig.checkpoint_chunk`` > 0: at every chunk), then a
+    backward scan over every step that recomputes each step's intermediates
+    from its carry. ``"forward"`` is
     ``jax.jacfwd``: a single pass over the steps carrying one tangent per
     scalar of ``theta`` (a dozen gains), vmapped, so nothing is stored and
     no second scan runs; memory is independent of the horizon. With few
