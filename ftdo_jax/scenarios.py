@@ -49,6 +49,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ftdo_jax._pytree import as_arrays, pytree_dataclass
 from ftdo_jax.arm import TwoLinkArm
@@ -457,7 +458,9 @@ def draw_scenarios(key, n: int, config: ScenarioConfig | None = None, nominal_ar
 
     Sample i depends only on ``fold_in(key, i)``: the batch is the same
     whatever n or chunking (``draw_scenarios(key, 10)[7]`` equals
-    ``draw_scenarios(key, 3, start=7)[0]``).
+    ``draw_scenarios(key, 3, start=7)[0]``). The samples are drawn
+    :data:`DRAW_BLOCK` at a time, so one compiled program per configuration
+    and dtype serves every n and start.
 
     Args:
       key: a PRNG key (``jax.random.PRNGKey(seed)`` or ``jax.random.key(seed)``).
@@ -475,8 +478,23 @@ def draw_scenarios(key, n: int, config: ScenarioConfig | None = None, nominal_ar
 
     draw_inputs(n, config, nominal_arm, start, dtype)  # ConfigError for bad input
     config = ScenarioConfig() if config is None else config
-    idx = start + jnp.arange(int(n), dtype=jnp.uint32)
-    return draw_from_indices(key, idx, config, nominal_arm, dtype)
+    n = int(n)
+    if isinstance(key, jax.core.Tracer):  # under a trace: one program of this n
+        idx = start + jnp.arange(n, dtype=jnp.uint32)
+        return draw_from_indices(key, idx, config, nominal_arm, dtype)
+    # blocks of DRAW_BLOCK indices: one compiled draw serves every n (the padding
+    # past n is drawn and dropped; each sample depends only on its own index)
+    blocks = []
+    for first in range(0, max(n, 1), DRAW_BLOCK):
+        idx = np.arange(start + first, start + first + DRAW_BLOCK, dtype=np.uint64)
+        block = draw_from_indices(key, idx.astype(np.uint32), config, nominal_arm, dtype)
+        m = min(DRAW_BLOCK, n - first)
+        blocks.append(jax.tree_util.tree_map(lambda x, m=m: np.asarray(x)[:m], block))
+    return jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.concatenate(xs)), *blocks)
+
+
+#: Scenarios drawn per compiled call by :func:`draw_scenarios`.
+DRAW_BLOCK = 256
 
 
 def draw_from_indices(key, indices, config, nominal_arm=None, dtype=None) -> Scenario:
