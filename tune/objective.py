@@ -245,9 +245,9 @@ def _scan_steps(step, carry, n_steps: int, chunk: int):
     ``step`` must leave the carry alone there.
 
     Checkpointing changes no value: forward evaluation and forward mode run
-    the same steps; reverse mode, measured with the default tuner's batch
-    (``ftdo bench``, ``tune_step_reverse``), is faster than storing every
-    step's intermediates, with a small fraction of the memory.
+    the same steps, and reverse mode stores a carry per step (or chunk)
+    instead of every step's intermediates, as
+    :func:`ftdo_jax.integrate.rollout` does.
     """
     step = jax.checkpoint(step, prevent_cse=False)
     if chunk <= 0 or chunk >= n_steps:
