@@ -452,6 +452,10 @@ def sample_keys(key, indices):
     return jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.asarray(indices, jnp.uint32))
 
 
+#: Scenarios drawn per compiled call by :func:`draw_scenarios`.
+DRAW_BLOCK = 256
+
+
 def draw_scenarios(key, n: int, config: ScenarioConfig | None = None, nominal_arm=None, *,
                    start: int = 0, dtype=None) -> Scenario:
     """A batch of ``n`` scenarios, samples ``start … start + n − 1`` of ``key``.
@@ -486,15 +490,12 @@ def draw_scenarios(key, n: int, config: ScenarioConfig | None = None, nominal_ar
     # past n is drawn and dropped; each sample depends only on its own index)
     blocks = []
     for first in range(0, max(n, 1), DRAW_BLOCK):
-        idx = np.arange(start + first, start + first + DRAW_BLOCK, dtype=np.uint64)
-        block = draw_from_indices(key, idx.astype(np.uint32), config, nominal_arm, dtype)
+        idx = (start + first + np.arange(DRAW_BLOCK, dtype=np.uint64)).astype(np.uint32)
+        block = draw_from_indices(key, idx, config, nominal_arm, dtype)
         m = min(DRAW_BLOCK, n - first)
         blocks.append(jax.tree_util.tree_map(lambda x, m=m: np.asarray(x)[:m], block))
     return jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.concatenate(xs)), *blocks)
 
-
-#: Scenarios drawn per compiled call by :func:`draw_scenarios`.
-DRAW_BLOCK = 256
 
 
 def draw_from_indices(key, indices, config, nominal_arm=None, dtype=None) -> Scenario:
