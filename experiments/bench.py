@@ -70,6 +70,9 @@ NUMPY_HORIZON = {"quick": {1: 0.05, 64: 0.05, 1024: 0.02, 4096: 0.01},
                  "full": {1: 0.5, 64: 0.5, 1024: 0.2, 4096: 0.1}}
 SCIPY = {"quick": (1, 0.2), "full": (4, 1.0)}
 SCIPY_RTOL, SCIPY_ATOL = 1e-6, 1e-9
+#: Rounds (at least) of the side-by-side timing of a gradient and its forward
+#: program, whose per-round ratios give ``cost_vs_forward``.
+RATIO_REPEATS = 5
 #: agreement check: samples, horizon [s], tolerance on the final (q, q̇, Γ)
 AGREE = {"quick": (2, 0.3), "full": (8, 2.0)}
 AGREE_TOL = 1e-6
@@ -105,6 +108,40 @@ def time_calls(fn, repeats: int):
         walls.append(time.perf_counter() - t0)
         cpus.append(time.process_time() - c0)
     return first, statistics.median(walls), walls, statistics.median(cpus)
+
+
+def time_side_by_side(fns: dict, repeats: int) -> dict:
+    """Time several programs in alternating rounds: each is called once (the
+    first call: compile included), then ``repeats`` rounds call every one of
+    them once, in an order that rotates from round to round, so that each round
+    sees the machine in the same state for all of them.
+
+    Returns ``{name: {"first": s, "wall": median s, "walls": [...], "cpu":
+    median CPU s, "cpus": [...]}}``. :func:`paired_ratio` turns two entries
+    into the median of their per-round ratios."""
+    import jax
+
+    out = {}
+    for name, fn in fns.items():
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        out[name] = {"first": time.perf_counter() - t0, "walls": [], "cpus": []}
+    names = list(fns)
+    for r in range(repeats):
+        for name in names[r % len(names):] + names[:r % len(names)]:
+            t0, c0 = time.perf_counter(), time.process_time()
+            jax.block_until_ready(fns[name]())
+            out[name]["walls"].append(time.perf_counter() - t0)
+            out[name]["cpus"].append(time.process_time() - c0)
+    for v in out.values():
+        v["wall"], v["cpu"] = statistics.median(v["walls"]), statistics.median(v["cpus"])
+    return out
+
+
+def paired_ratio(times: dict, num: str, den: str, key: str = "walls") -> float:
+    """Median over the rounds of :func:`time_side_by_side` of ``num``'s time
+    over ``den``'s in the same round (``key`` "walls" or "cpus")."""
+    return statistics.median(a / b for a, b in zip(times[num][key], times[den][key], strict=True))
 
 
 def machine_info() -> dict:
@@ -194,10 +231,11 @@ def bench_study(impl: str, batch: int, t_final: float, *, families=None, arm=Non
                    n_joints=n_joints, diverged=int(np.sum(res.samples["diverged"])))
 
 
-def bench_tune_step(repeats: int) -> list[dict]:
+def bench_tune_step(repeats: int, reverse: bool = True) -> list[dict]:
     """One step of the default tuner (value and gradient of the objective on its
     training batch in the tuner's parameters, then an Adam update) against the
-    forward objective: ``tune_step`` in the default gradient mode (forward),
+    forward objective, timed side by side (:func:`time_side_by_side`):
+    ``tune_step`` in the default gradient mode (forward), and with ``reverse``
     ``tune_step_reverse`` in reverse mode with the default checkpointing."""
     import jax
     import optax
@@ -237,16 +275,23 @@ def bench_tune_step(repeats: int) -> list[dict]:
             return optax.apply_updates(th, upd), st, value
         return step
 
-    first_f, t_f, _, cpu_f = time_calls(lambda: fwd(theta), repeats)
-    n = cfg.n_steps
-    rows = [_record("tune_forward", "float64", b, n, t_f, cpu_f, compile_s=max(first_f - t_f, 0))]
-    for impl, mode in (("tune_step", t["gradient_mode"]), ("tune_step_reverse", "reverse")):
+    modes = {"tune_step": t["gradient_mode"], **({"tune_step_reverse": "reverse"} if reverse else {})}
+    fns = {"tune_forward": lambda: fwd(theta)}
+    for impl, mode in modes.items():
         step = make_step(mode)
-        first_g, t_g, _, cpu_g = time_calls(lambda step=step: step(theta, state)[2], repeats)
-        rows.append(_record(impl, "float64", b, n, t_g, cpu_g, compile_s=max(first_g - t_g, 0),
-                            cost_vs_forward=t_g / t_f, cpu_vs_forward=cpu_g / cpu_f,
-                            gradient_mode=mode,
-                            checkpoint_chunk=cfg.chunk if mode == "reverse" else 0))
+        fns[impl] = lambda step=step: step(theta, state)[2]
+    times = time_side_by_side(fns, max(repeats, RATIO_REPEATS))
+    n = cfg.n_steps
+    rows = []
+    for impl, tm in times.items():
+        extra = {} if impl == "tune_forward" else dict(
+            cost_vs_forward=paired_ratio(times, impl, "tune_forward"),
+            cpu_vs_forward=paired_ratio(times, impl, "tune_forward", "cpus"),
+            gradient_mode=modes[impl],
+            checkpoint_chunk=cfg.chunk if modes[impl] == "reverse" else 0)
+        rows.append(_record(impl, "float64", b, n, tm["wall"], tm["cpu"],
+                            compile_s=max(tm["first"] - tm["wall"], 0), repeats=tm["walls"],
+                            **extra))
     return rows
 
 
@@ -318,20 +363,21 @@ def bench_diffrax(batch: int, t_final: float, repeats: int) -> list[dict]:
         y = run(arm, arm, g, ref, dist, q0, dq0)
         return jnp.mean(jnp.sum((y.q - ref(n_steps * DT)) ** 2, axis=-1))
 
+    jitted = {"diffrax": jax.jit(dfx_cost), "jax_batch": jax.jit(soa_cost),
+              "diffrax_grad": jax.jit(jax.grad(dfx_cost)),
+              "jax_batch_grad": jax.jit(jax.grad(soa_cost))}
+    fns = {impl: lambda f=f: f(gains) for impl, f in jitted.items()}
+    times = time_side_by_side(fns, max(repeats, RATIO_REPEATS))
     out = []
-    walls = {}
-    for impl, fn in (("diffrax", jax.jit(dfx_cost)), ("jax_batch", jax.jit(soa_cost)),
-                     ("diffrax_grad", jax.jit(jax.grad(dfx_cost))),
-                     ("jax_batch_grad", jax.jit(jax.grad(soa_cost)))):
-        first, wall, _, cpu = time_calls(lambda fn=fn: fn(gains), repeats)
-        walls[impl] = wall
-        out.append(_record(impl, "float64", batch, n_steps, wall, cpu,
-                           compile_s=max(first - wall, 0.0), n_devices=1,
+    for impl, tm in times.items():
+        extra = {"cost_vs_forward": paired_ratio(times, impl, impl[:-5])} \
+            if impl.endswith("_grad") else {}
+        out.append(_record(impl, "float64", batch, n_steps, tm["wall"], tm["cpu"],
+                           compile_s=max(tm["first"] - tm["wall"], 0.0), n_devices=1,
+                           repeats=tm["walls"],
                            note="diffrax RK4 tableau, ConstantStepSize, vmapped"
-                           if impl.startswith("diffrax") else "batch_rollout, checkpointed"))
-    for r in out:
-        if r["impl"].endswith("_grad"):
-            r["cost_vs_forward"] = walls[r["impl"]] / walls[r["impl"][:-5]]
+                           if impl.startswith("diffrax") else "batch_rollout, checkpointed",
+                           **extra))
     return out
 
 
@@ -380,19 +426,23 @@ def bench_gradient(batch: int, t_final: float, repeats: int) -> list[dict]:
         mem = jitted.lower(gains).compile().memory_analysis()
         return None if mem is None else mem.temp_size_in_bytes / 2**20
 
-    fwd = jax.jit(cost_fn(False))
-    first, t_fwd, _, cpu = time_calls(lambda: fwd(gains), repeats)
-    out = [_record("jax_forward_cost", "float64", batch, n_steps, t_fwd, cpu,
-                   compile_s=max(first - t_fwd, 0),
-                   temp_mib=temp_mib(fwd), cost=float(fwd(gains)))]
-    for ck in (False, True):
-        grad = jax.jit(jax.grad(cost_fn(ck)))
-        first, t_g, _, cpu = time_calls(lambda: grad(gains), repeats)
-        g = grad(gains)
-        finite = all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(g))
-        out.append(_record("jax_grad_checkpoint" if ck else "jax_grad", "float64", batch, n_steps,
-                           t_g, cpu, compile_s=max(first - t_g, 0), temp_mib=temp_mib(grad),
-                           cost_vs_forward=t_g / t_fwd, finite=finite))
+    jitted = {"jax_forward_cost": jax.jit(cost_fn(False)),
+              "jax_grad": jax.jit(jax.grad(cost_fn(False))),
+              "jax_grad_checkpoint": jax.jit(jax.grad(cost_fn(True)))}
+    times = time_side_by_side({k: lambda f=f: f(gains) for k, f in jitted.items()},
+                              max(repeats, RATIO_REPEATS))
+    out = []
+    for impl, tm in times.items():
+        f = jitted[impl]
+        if impl == "jax_forward_cost":
+            extra = {"cost": float(f(gains))}
+        else:
+            leaves = jax.tree_util.tree_leaves(f(gains))
+            extra = {"cost_vs_forward": paired_ratio(times, impl, "jax_forward_cost"),
+                     "finite": all(bool(jnp.all(jnp.isfinite(x))) for x in leaves)}
+        out.append(_record(impl, "float64", batch, n_steps, tm["wall"], tm["cpu"],
+                           compile_s=max(tm["first"] - tm["wall"], 0), temp_mib=temp_mib(f),
+                           repeats=tm["walls"], **extra))
     return out
 
 
@@ -423,21 +473,26 @@ def bench_simulate_gradient(t_final: float, repeats: int) -> list[dict]:
         return jnp.sum((tr.q - tr.q_ref)[:-1] ** 2) * (tr.t[1] - tr.t[0])
 
     n_steps = int(round(t_final / DT))
-    fwd = jax.jit(cost)
-    first, t_fwd, _, cpu = time_calls(lambda: fwd(gains), repeats)
-    out = [_record("simulate_forward", "float64", 1, n_steps, t_fwd, cpu,
-                   compile_s=max(first - t_fwd, 0))]
+    t0 = time.perf_counter()
+    compiled = {"simulate_forward": jax.jit(cost).lower(gains).compile()}
+    compile_s = {"simulate_forward": time.perf_counter() - t0}
     for impl, ck in (("simulate_grad", True), ("simulate_grad_stored", False)):
         jax.clear_caches()  # simulate's jitted rollout is traced again, with this rollout
         t0 = time.perf_counter()
         with mock.patch.object(sim, "rollout", functools.partial(rollout, checkpoint=ck)):
-            compiled = jax.jit(jax.grad(cost)).lower(gains).compile()
-        compile_s = time.perf_counter() - t0
-        _, t_g, _, cpu_g = time_calls(lambda c=compiled: c(gains), repeats)
-        mem = compiled.memory_analysis()
-        out.append(_record(impl, "float64", 1, n_steps, t_g, cpu_g, compile_s=compile_s,
-                           cost_vs_forward=t_g / t_fwd,
-                           temp_mib=None if mem is None else mem.temp_size_in_bytes / 2**20))
+            compiled[impl] = jax.jit(jax.grad(cost)).lower(gains).compile()
+        compile_s[impl] = time.perf_counter() - t0
+    times = time_side_by_side({k: lambda c=c: c(gains) for k, c in compiled.items()},
+                              max(repeats, RATIO_REPEATS))
+    out = []
+    for impl, tm in times.items():
+        extra = {}
+        if impl != "simulate_forward":
+            mem = compiled[impl].memory_analysis()
+            extra = {"cost_vs_forward": paired_ratio(times, impl, "simulate_forward"),
+                     "temp_mib": None if mem is None else mem.temp_size_in_bytes / 2**20}
+        out.append(_record(impl, "float64", 1, n_steps, tm["wall"], tm["cpu"],
+                           compile_s=compile_s[impl], repeats=tm["walls"], **extra))
     return out
 
 
@@ -749,7 +804,7 @@ for b, t in ((64, 1.0), (4096, 0.25)):
     steps = b * round(t / 1e-3)
     out[f"rollout_B{b}"] = {"cpu_ns_per_step": (time.process_time() - c) / steps * 1e9,
                             "wall_ns_per_step": (time.perf_counter() - w) / steps * 1e9}
-for r in bench.bench_tune_step(3)[:2]:
+for r in bench.bench_tune_step(3, reverse=False):
     out[r["impl"]] = {"cpu_ns_per_step": r["cpu_ns_per_step"],
                       "wall_ns_per_step": r["wall_s"] / (r["batch"] * r["steps"]) * 1e9}
 print("THREADS " + json.dumps(out))

@@ -154,6 +154,21 @@ def test_flag_comparison_interleaves_rounds_and_reports_medians(monkeypatch):
     assert "XLA_FLAGS fusion_emitters_off: ['Unknown flag']" in bench.format_flag_costs(out)
 
 
+def test_side_by_side_rounds_rotate_and_ratios_pair_rounds():
+    """Gradient and forward programs are timed in alternating rounds; a ratio is
+    the median of the per-round ratios, so a slow round slows both sides."""
+    order = []
+    fns = {name: (lambda name=name: order.append(name)) for name in "abc"}
+    times = bench.time_side_by_side(fns, 4)
+    assert order == list("abc") + list("abc") + list("bca") + list("cab") + list("abc")
+    assert all(len(times[k]["walls"]) == len(times[k]["cpus"]) == 4 for k in "abc")
+    synthetic = {"g": {"walls": [2.0, 9.0, 3.0]}, "f": {"walls": [1.0, 3.0, 1.0]}}
+    # rounds 2, 3 and 3 times: median 3; the ratio of the medians would be 3 / 1
+    assert bench.paired_ratio(synthetic, "g", "f") == 3.0
+    synthetic["f"]["walls"] = [1.0, 3.0, 2.0]
+    assert bench.paired_ratio(synthetic, "g", "f") == 2.0  # 2, 3, 1.5; medians give 3 / 2
+
+
 def test_compile_profile_report_sums_the_processes(tmp_path):
     """``python -m ftdo_jax.experiments.compile_profile``: phases and programs summed
     over the per-worker files, tests ordered by wall time."""
