@@ -95,19 +95,10 @@ def set_dtype(dtype: str) -> None:
 
 def time_calls(fn, repeats: int):
     """(first-call seconds, median of ``repeats`` later calls, all of them, median
-    process CPU seconds of those calls, all threads)."""
-    import jax
-
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn())
-    first = time.perf_counter() - t0
-    walls, cpus = [], []
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
-        jax.block_until_ready(fn())
-        walls.append(time.perf_counter() - t0)
-        cpus.append(time.process_time() - c0)
-    return first, statistics.median(walls), walls, statistics.median(cpus)
+    process CPU seconds of those calls, all threads): :func:`time_side_by_side`
+    of one program."""
+    t = time_side_by_side({"fn": fn}, repeats)["fn"]
+    return t["first"], t["wall"], t["walls"], t["cpu"]
 
 
 def time_side_by_side(fns: dict, repeats: int) -> dict:
