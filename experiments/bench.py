@@ -781,7 +781,7 @@ def _child_json(code: str, tag: str, env: dict, *argv: str):
 
 
 _THREADS_PROBE = r"""
-import json, sys, time
+import json, sys
 import jax, numpy as np
 jax.config.update("jax_enable_x64", True)
 from ftdo_jax.batch import batch_rollout
@@ -789,12 +789,10 @@ from ftdo_jax.experiments import bench
 out = {}
 for b, t in ((64, 1.0), (4096, 0.25)):
     q0 = 0.2 + 0.1 * np.random.default_rng(0).standard_normal((b, 2))
-    jax.block_until_ready(batch_rollout(q0=q0, t_final=t).q)
-    w, c = time.perf_counter(), time.process_time()
-    jax.block_until_ready(batch_rollout(q0=q0, t_final=t).q)
+    _, wall, _, cpu = bench.time_calls(lambda: batch_rollout(q0=q0, t_final=t).q, 3)
     steps = b * round(t / 1e-3)
-    out[f"rollout_B{b}"] = {"cpu_ns_per_step": (time.process_time() - c) / steps * 1e9,
-                            "wall_ns_per_step": (time.perf_counter() - w) / steps * 1e9}
+    out[f"rollout_B{b}"] = {"cpu_ns_per_step": cpu / steps * 1e9,
+                            "wall_ns_per_step": wall / steps * 1e9}
 for r in bench.bench_tune_step(3, reverse=False):
     out[r["impl"]] = {"cpu_ns_per_step": r["cpu_ns_per_step"],
                       "wall_ns_per_step": r["wall_s"] / (r["batch"] * r["steps"]) * 1e9}
@@ -969,7 +967,7 @@ XLA_FLAG_VARIANTS = {
 }
 
 _FLAG_PROBE = r"""
-import json, sys, time
+import json, sys
 import jax, numpy as np
 jax.config.update("jax_enable_x64", True)
 from ftdo_jax import TwoLinkArm
