@@ -101,6 +101,13 @@ def time_calls(fn, repeats: int):
     return t["first"], t["wall"], t["walls"], t["cpu"]
 
 
+def rotation(names: list, r: int) -> list:
+    """``names`` in the order of round ``r`` of alternating timings: starting at
+    the r-th (cyclically), so that over the rounds none always runs first."""
+    k = r % len(names)
+    return names[k:] + names[:k]
+
+
 def time_side_by_side(fns: dict, repeats: int) -> dict:
     """Time several programs in alternating rounds: each is called once (the
     first call: compile included), then ``repeats`` rounds call every one of
@@ -119,7 +126,7 @@ def time_side_by_side(fns: dict, repeats: int) -> dict:
         out[name] = {"first": time.perf_counter() - t0, "walls": [], "cpus": []}
     names = list(fns)
     for r in range(repeats):
-        for name in names[r % len(names):] + names[:r % len(names)]:
+        for name in rotation(names, r):
             t0, c0 = time.perf_counter(), time.process_time()
             jax.block_until_ready(fns[name]())
             out[name]["walls"].append(time.perf_counter() - t0)
@@ -815,7 +822,7 @@ def thread_costs(repeats: int = 3) -> dict:
     settings["xla_default_pool"] = default
     rounds = {name: [] for name in settings}
     for r in range(repeats):
-        for name in list(settings)[r % 2:] + list(settings)[:r % 2]:
+        for name in rotation(list(settings), r):
             rounds[name].append(_child_json(_THREADS_PROBE, "THREADS", settings[name]))
     out = {"repeats": repeats, "rounds": rounds}
     for name, rs in rounds.items():
@@ -1024,7 +1031,7 @@ def xla_flag_costs(batch: int = 4096, t_final: float = 0.5, rounds: int = 1, log
     names = list(XLA_FLAG_VARIANTS)
     runs = {name: [] for name in names}
     for r in range(rounds):
-        for name in names[r % len(names):] + names[:r % len(names)]:
+        for name in rotation(names, r):
             env = dict(os.environ, XLA_FLAGS=XLA_FLAG_VARIANTS[name], JAX_PLATFORMS="cpu")
             p = subprocess.run([sys.executable, "-c", _FLAG_PROBE, str(batch), str(t_final)],
                                env=env, capture_output=True, text=True)
