@@ -10,7 +10,10 @@ The B-FTTC + FTDO loop on the paper's case (RK4, dt = 1 ms, eps = 1e-4), timed a
   time per sample-step with and without compilation;
 * one step of the default tuner (``tune_step``: the objective's gradient in
   the tuner's default mode, forward, and an Adam update; ``tune_step_reverse``:
-  the same in reverse mode) against the forward objective;
+  the same in reverse mode) against the forward objective, compiled as the
+  tuner compiles them, and the forward objective and step compiled without the
+  tuner's per-program XLA options (``tune_forward_xla_width``,
+  ``tune_step_xla_width``);
 * diffrax (``diffrax``, ``diffrax_grad``): the same vector field through
   ``diffrax.diffeqsolve`` with a fixed-step classical RK4 tableau, vmapped,
   and its gradient with ``RecursiveCheckpointAdjoint``, beside
@@ -229,17 +232,21 @@ def bench_study(impl: str, batch: int, t_final: float, *, families=None, arm=Non
                    n_joints=n_joints, diverged=int(np.sum(res.samples["diverged"])))
 
 
-def bench_tune_step(repeats: int, reverse: bool = True) -> list[dict]:
+def bench_tune_step(repeats: int, reverse: bool = True, options: bool = True) -> list[dict]:
     """One step of the default tuner (value and gradient of the objective on its
     training batch in the tuner's parameters, then an Adam update) against the
     forward objective, timed side by side (:func:`time_side_by_side`):
     ``tune_step`` in the default gradient mode (forward), and with ``reverse``
-    ``tune_step_reverse`` in reverse mode with the default checkpointing."""
+    ``tune_step_reverse`` in reverse mode with the default checkpointing, all
+    compiled as the tuner compiles them (with
+    :data:`ftdo_jax.runtime.TUNER_COMPILER_OPTIONS`). With ``options``,
+    ``tune_forward_xla_width`` and ``tune_step_xla_width`` are the forward
+    objective and the default step compiled without those options."""
     import jax
     import optax
     from ftdo_jax.tune.cli import DEFAULTS
     from ftdo_jax.tune.objective import ObjectiveConfig, breakdown
-    from ftdo_jax.tune.optimise import value_and_grad
+    from ftdo_jax.tune.optimise import aot_compile, value_and_grad
     from ftdo_jax.tune.params import decode, encode, make_parametrisation
 
     from ftdo_jax import Gains
@@ -263,8 +270,6 @@ def bench_tune_step(repeats: int, reverse: bool = True) -> list[dict]:
         bd = breakdown(decode(th, base, param), scen, cfg)
         return bd.objective, bd
 
-    fwd = jax.jit(lambda th: loss(th)[0])
-
     def make_step(mode):
         @jax.jit
         def step(th, st):
@@ -273,23 +278,38 @@ def bench_tune_step(repeats: int, reverse: bool = True) -> list[dict]:
             return optax.apply_updates(th, upd), st, value
         return step
 
+    # compiled as the tuner compiles its programs (aot_compile: its per-program
+    # XLA options); the *_xla_width pair is the same forward and step without them
     modes = {"tune_step": t["gradient_mode"], **({"tune_step_reverse": "reverse"} if reverse else {})}
-    fns = {"tune_forward": lambda: fwd(theta)}
+    fwd = jax.jit(lambda th: loss(th)[0])
+    fwd_c, compile_s = aot_compile(fwd, theta)
+    fns, forward_of, compile_s = {"tune_forward": lambda: fwd_c(theta)}, {}, {"tune_forward": compile_s}
     for impl, mode in modes.items():
-        step = make_step(mode)
-        fns[impl] = lambda step=step: step(theta, state)[2]
+        step, compile_s[impl] = aot_compile(make_step(mode), theta, state)
+        fns[impl], forward_of[impl] = (lambda step=step: step(theta, state)[2]), "tune_forward"
+    if options:
+        def plain(fn, *args):
+            t0 = time.perf_counter()
+            return fn.lower(*args).compile(), time.perf_counter() - t0
+
+        fwd_plain, compile_s["tune_forward_xla_width"] = plain(fwd, theta)
+        step_plain, compile_s["tune_step_xla_width"] = plain(make_step(t["gradient_mode"]),
+                                                             theta, state)
+        fns["tune_forward_xla_width"] = lambda: fwd_plain(theta)
+        fns["tune_step_xla_width"] = lambda: step_plain(theta, state)[2]
+        forward_of["tune_step_xla_width"] = "tune_forward_xla_width"
+        modes["tune_step_xla_width"] = t["gradient_mode"]
     times = time_side_by_side(fns, max(repeats, RATIO_REPEATS))
     n = cfg.n_steps
     rows = []
     for impl, tm in times.items():
-        extra = {} if impl == "tune_forward" else dict(
-            cost_vs_forward=paired_ratio(times, impl, "tune_forward"),
-            cpu_vs_forward=paired_ratio(times, impl, "tune_forward", "cpus"),
+        extra = {} if impl not in forward_of else dict(
+            cost_vs_forward=paired_ratio(times, impl, forward_of[impl]),
+            cpu_vs_forward=paired_ratio(times, impl, forward_of[impl], "cpus"),
             gradient_mode=modes[impl],
             checkpoint_chunk=cfg.chunk if modes[impl] == "reverse" else 0)
         rows.append(_record(impl, "float64", b, n, tm["wall"], tm["cpu"],
-                            compile_s=max(tm["first"] - tm["wall"], 0), repeats=tm["walls"],
-                            **extra))
+                            compile_s=compile_s[impl], repeats=tm["walls"], **extra))
     return rows
 
 
@@ -800,7 +820,7 @@ for b, t in ((64, 1.0), (4096, 0.25)):
     steps = b * round(t / 1e-3)
     out[f"rollout_B{b}"] = {"cpu_ns_per_step": cpu / steps * 1e9,
                             "wall_ns_per_step": wall / steps * 1e9}
-for r in bench.bench_tune_step(3, reverse=False):
+for r in bench.bench_tune_step(3, reverse=False, options=False):
     out[r["impl"]] = {"cpu_ns_per_step": r["cpu_ns_per_step"],
                       "wall_ns_per_step": r["wall_s"] / (r["batch"] * r["steps"]) * 1e9}
 print("THREADS " + json.dumps(out))
@@ -1136,9 +1156,11 @@ def one_device_rows(mode: str, log=print) -> list[dict]:
         for b in BATCHES:
             res.append(bench_jax(dtype, b, JAX_HORIZON[mode][b], rep))
             log(f"  {res[-1]['impl']} {dtype} B={b}: {res[-1]['steps_per_s']:.4g} steps/s")
-    res.extend(bench_tune_step(rep))
-    log(f"  tune_step: {res[-2]['cost_vs_forward']:.2f}x forward, "
-        f"reverse mode {res[-1]['cost_vs_forward']:.2f}x")
+    tune = {r["impl"]: r for r in bench_tune_step(rep)}
+    res.extend(tune.values())
+    log(f"  tune_step: {tune['tune_step']['cost_vs_forward']:.2f}x forward, "
+        f"reverse mode {tune['tune_step_reverse']['cost_vs_forward']:.2f}x, "
+        f"without the tuner's XLA options {tune['tune_step_xla_width']['cost_vs_forward']:.2f}x")
     res.extend(bench_diffrax(*DIFFRAX[mode], rep))
     b, t = VMAP[mode]
     res.append(bench_jax_vmap(b, t, rep))

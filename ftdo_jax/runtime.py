@@ -27,6 +27,20 @@ the wall time (docs/performance.md). ``configure_xla(threads=1)`` sets
 :mod:`ftdo_jax.cli`) run that way, on one host device; studies run one host
 device per core instead, which keeps every core busy.
 
+The programs the tuner compiles for its loops (``ftdo_jax.tune``: the
+gradient steps, the baselines' population evaluation, the worst-case ascent)
+get :data:`TUNER_COMPILER_OPTIONS`, per program, when they are compiled
+(:func:`tuner_compiler_options`; the jitted functions themselves carry no
+options, so they can still be called inside another ``jit``): LLVM
+vectorises their loops for 512-bit registers where the CPU has them. Their
+arrays are short (a batch of 8 scenarios, times a dozen tangent lanes in
+forward mode); the wider vectors make the forward-mode step about a fifth
+cheaper and the objective a few per cent cheaper, with the same bits
+(``ftdo bench``'s ``tune_*`` rows against the ``tune_*_xla_width`` rows,
+compiled without them). The batched rollouts and studies keep XLA's width:
+at batch 4096 their forward rollouts under ``--xla_cpu_prefer_vector_width=512``
+differ from XLA's default by less than their spread (``ftdo bench --xla-flags``).
+
 :func:`unroll_threefry` makes JAX lower its threefry PRNG on CPU with the 20
 rounds written out, as it does on GPU, instead of a five-iteration while loop.
 The random bits are the same, and XLA CPU compiles the unrolled form much
@@ -105,6 +119,23 @@ def configure_xla(*, host_devices: int | None = None, preset: bool = True,
     if flags:
         environ["XLA_FLAGS"] = flags
     return flags
+
+
+#: Per-program XLA options of the tuner's programs (module docstring).
+TUNER_COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
+
+
+def tuner_compiler_options() -> dict:
+    """The ``compiler_options`` the tuner compiles its programs with
+    (``jax.jit(f).lower(...).compile(tuner_compiler_options())``):
+    :data:`TUNER_COMPILER_OPTIONS` where JAX's default backend is the CPU and
+    the installed jaxlib takes per-program options (as :func:`preset_supported`),
+    else none."""
+    import jax
+
+    if jax.default_backend() != "cpu" or not preset_supported():
+        return {}
+    return dict(TUNER_COMPILER_OPTIONS)
 
 
 _THREEFRY_CHOSEN = False

@@ -26,6 +26,7 @@ from ftdo_jax.tune.params import Parametrisation, decode
 from ftdo_jax._pytree import as_arrays
 from ftdo_jax.errors import ConfigError
 from ftdo_jax.gains import gains_to_dict
+from ftdo_jax.runtime import tuner_compiler_options
 
 _global_norm = getattr(getattr(optax, "tree", None), "norm", None) or optax.global_norm
 
@@ -282,11 +283,17 @@ class Clock:
         return Clock._Pause(self)
 
 
+#: The abstract value of an argument (shape, dtype, weak type).
+_typeof = getattr(jax, "typeof", None) or jax.core.get_aval
+
+
 def aot_compile(fn, *args, **static):
-    """``(compiled, seconds)``: ``fn`` (jitted) lowered and compiled for ``args``;
-    call ``compiled`` with the non-static arguments only."""
+    """``(compiled, seconds)``: ``fn`` (jitted) lowered and compiled for ``args``
+    with the tuner's per-program XLA options
+    (:func:`ftdo_jax.runtime.tuner_compiler_options`); call ``compiled`` with
+    the non-static arguments only."""
     t0 = time.perf_counter()
-    compiled = fn.lower(*args, **static).compile()
+    compiled = fn.lower(*args, **static).compile(tuner_compiler_options())
     return compiled, time.perf_counter() - t0
 
 
@@ -349,12 +356,17 @@ def run_gradient(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfi
     best = Incumbent(select)
     history, curve = [], []
     rollouts = 0
+    programs = {}  # update_step compiled once per batch shape (aot_compile)
     for step in range(opt_cfg.steps):
         scenarios = batch_fn(step)
         bsz = batch_size or int(jax.tree_util.tree_leaves(scenarios)[0].shape[0])
-        new_theta, new_state, b, grads, gnorm = update_step(
-            theta, opt_state, scenarios, base_arr, model, reference,
-            param=param, cfg=cfg, opt_cfg=opt_cfg)
+        args = (theta, opt_state, scenarios, base_arr, model, reference)
+        shapes = (jax.tree_util.tree_structure(args),
+                  tuple(map(_typeof, jax.tree_util.tree_leaves(args))))
+        if shapes not in programs:
+            programs[shapes] = aot_compile(update_step, *args, param=param, cfg=cfg,
+                                           opt_cfg=opt_cfg)[0]
+        new_theta, new_state, b, grads, gnorm = programs[shapes](*args)
         rollouts += bsz
         bad = first_non_finite(grads)
         best.offer(theta, b, cfg, step)

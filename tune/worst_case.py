@@ -187,7 +187,7 @@ def search(gains, scen_cfg, *, metric: str = "convergence_time", starts: int = 1
       Monte Carlo worst and quantiles, T5, the ascent history.
     """
     from ftdo_jax.tune.objective import ObjectiveConfig
-    from ftdo_jax.tune.optimise import GRADIENT_MODES
+    from ftdo_jax.tune.optimise import GRADIENT_MODES, aot_compile
 
     from ftdo_jax._pytree import as_arrays
     from ftdo_jax.arm import TwoLinkArm
@@ -213,14 +213,16 @@ def search(gains, scen_cfg, *, metric: str = "convergence_time", starts: int = 1
     z0 = {k: v for k, v in scenario_params(start, nominal).items() if k in boxes.lo}
     u = jax.vmap(lambda z: to_unit(z, boxes))(z0)
     t0 = time.perf_counter()
+    # compiled once, with the tuner's per-program XLA options
+    step_fn, _ = aot_compile(ascent_step, u, start, jnp.asarray(step0, dtype), gains, nominal,
+                             boxes, metric=metric, cfg=cfg, mode=gradient_mode)
     best_val = np.full(starts, -np.inf)
     best_u = jax.tree_util.tree_map(np.asarray, u)
     history = []
     for k in range(steps):
         eta = step0 * (1.0 - 0.9 * k / max(steps - 1, 1))
-        u_new, exact, smooth, gn = ascent_step(u, start, jnp.asarray(eta, dtype), gains, nominal,
-                                               boxes, metric=metric, cfg=cfg,
-                                               mode=gradient_mode)
+        u_new, exact, smooth, gn = step_fn(u, start, jnp.asarray(eta, dtype), gains, nominal,
+                                           boxes)
         exact = np.asarray(exact, float)
         if k == 0:  # the metric at the starts, from the first step's own rollouts
             start_values = exact
