@@ -12,8 +12,8 @@ The B-FTTC + FTDO loop on the paper's case (RK4, dt = 1 ms, eps = 1e-4), timed a
   the tuner's default mode, forward, and an Adam update; ``tune_step_reverse``:
   the same in reverse mode) against the forward objective, compiled as the
   tuner compiles them, and the forward objective and step compiled without the
-  tuner's per-program XLA options (``tune_forward_xla_width``,
-  ``tune_step_xla_width``);
+  tuner's per-program XLA options (``tune_forward_plain``,
+  ``tune_step_plain``);
 * diffrax (``diffrax``, ``diffrax_grad``): the same vector field through
   ``diffrax.diffeqsolve`` with a fixed-step classical RK4 tableau, vmapped,
   and its gradient with ``RecursiveCheckpointAdjoint``, beside
@@ -240,7 +240,7 @@ def bench_tune_step(repeats: int, reverse: bool = True, options: bool = True) ->
     ``tune_step_reverse`` in reverse mode with the default checkpointing, all
     compiled as the tuner compiles them (with
     :data:`ftdo_jax.runtime.TUNER_COMPILER_OPTIONS`). With ``options``,
-    ``tune_forward_xla_width`` and ``tune_step_xla_width`` are the forward
+    ``tune_forward_plain`` and ``tune_step_plain`` are the forward
     objective and the default step compiled without those options."""
     import jax
     import optax
@@ -279,7 +279,7 @@ def bench_tune_step(repeats: int, reverse: bool = True, options: bool = True) ->
         return step
 
     # compiled as the tuner compiles its programs (aot_compile: its per-program
-    # XLA options); the *_xla_width pair is the same forward and step without them
+    # XLA options); the *_plain pair is the same forward and step without them
     modes = {"tune_step": t["gradient_mode"], **({"tune_step_reverse": "reverse"} if reverse else {})}
     fwd = jax.jit(lambda th: loss(th)[0])
     fwd_c, compile_s = aot_compile(fwd, theta)
@@ -292,13 +292,13 @@ def bench_tune_step(repeats: int, reverse: bool = True, options: bool = True) ->
             t0 = time.perf_counter()
             return fn.lower(*args).compile(), time.perf_counter() - t0
 
-        fwd_plain, compile_s["tune_forward_xla_width"] = plain(fwd, theta)
-        step_plain, compile_s["tune_step_xla_width"] = plain(make_step(t["gradient_mode"]),
+        fwd_plain, compile_s["tune_forward_plain"] = plain(fwd, theta)
+        step_plain, compile_s["tune_step_plain"] = plain(make_step(t["gradient_mode"]),
                                                              theta, state)
-        fns["tune_forward_xla_width"] = lambda: fwd_plain(theta)
-        fns["tune_step_xla_width"] = lambda: step_plain(theta, state)[2]
-        forward_of["tune_step_xla_width"] = "tune_forward_xla_width"
-        modes["tune_step_xla_width"] = t["gradient_mode"]
+        fns["tune_forward_plain"] = lambda: fwd_plain(theta)
+        fns["tune_step_plain"] = lambda: step_plain(theta, state)[2]
+        forward_of["tune_step_plain"] = "tune_forward_plain"
+        modes["tune_step_plain"] = t["gradient_mode"]
     times = time_side_by_side(fns, max(repeats, RATIO_REPEATS))
     n = cfg.n_steps
     rows = []
@@ -1160,7 +1160,7 @@ def one_device_rows(mode: str, log=print) -> list[dict]:
     res.extend(tune.values())
     log(f"  tune_step: {tune['tune_step']['cost_vs_forward']:.2f}x forward, "
         f"reverse mode {tune['tune_step_reverse']['cost_vs_forward']:.2f}x, "
-        f"without the tuner's XLA options {tune['tune_step_xla_width']['cost_vs_forward']:.2f}x")
+        f"without the tuner's XLA options {tune['tune_step_plain']['cost_vs_forward']:.2f}x")
     res.extend(bench_diffrax(*DIFFRAX[mode], rep))
     b, t = VMAP[mode]
     res.append(bench_jax_vmap(b, t, rep))

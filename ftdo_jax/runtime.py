@@ -36,7 +36,7 @@ vectorises their loops for 512-bit registers where the CPU has them. Their
 arrays are short (a batch of 8 scenarios, times a dozen tangent lanes in
 forward mode); the wider vectors make the forward-mode step about a fifth
 cheaper and the objective a few per cent cheaper, with the same bits
-(``ftdo bench``'s ``tune_*`` rows against the ``tune_*_xla_width`` rows,
+(``ftdo bench``'s ``tune_*`` rows against the ``tune_*_plain`` rows,
 compiled without them). The batched rollouts and studies keep XLA's width:
 at batch 4096 their forward rollouts under ``--xla_cpu_prefer_vector_width=512``
 differ from XLA's default by less than their spread (``ftdo bench --xla-flags``).

@@ -276,8 +276,9 @@ def test_tuner_compiler_options_change_no_bit(train):
     compiles it (aot_compile, with TUNER_COMPILER_OPTIONS) and the jitted step
     called directly (no options) give the same theta, breakdown and gradient bit
     for bit (0.2 s, the training batch)."""
-    from ftdo_jax import runtime
     from ftdo_jax.tune.optimise import aot_compile
+
+    from ftdo_jax import runtime
 
     if jax.default_backend() == "cpu" and runtime.preset_supported():
         assert runtime.tuner_compiler_options() == runtime.TUNER_COMPILER_OPTIONS
