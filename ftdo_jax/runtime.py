@@ -19,9 +19,9 @@ host device and the default pool, XLA hands parts of each program to the
 pool's other threads, which cost CPU time between the small kernels of a
 closed-loop step and gain little or no wall time. ``ftdo bench --threads``
 measures both side by side (2-core VM, float64, medians of three alternating
-rounds): the nominal batched rollout costs 2.9 times the CPU time per
-sample-step at batch 64 and 2.1 times at batch 4096 with the default pool,
-and the tuner's step on a batch of 8 3.7 times the CPU time and 1.9 times
+rounds): the nominal batched rollout costs 1.9 times the CPU time per
+sample-step at batch 64 and 1.6 times at batch 4096 with the default pool,
+and the tuner's step on a batch of 8 3.3 times the CPU time and 2.0 times
 the wall time (docs/performance.md). ``configure_xla(threads=1)`` sets
 ``NPROC=1``: ``ftdo``'s one-device commands (``ONE_THREAD_COMMANDS`` in
 :mod:`ftdo_jax.cli`) run that way, on one host device; studies run one host
