@@ -292,6 +292,24 @@ def test_tuner_compiler_options_change_no_bit(train):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_diverged_held_out_rollouts_are_reported_not_printed_as_nan(capsys):
+    """A tuner whose gains diverge on held-out scenarios (non-finite cost) gets
+    'diverged' and the count in both tables and a line on stderr, never a nan."""
+    from ftdo_jax.tune.cli import _print_table, markdown_table
+
+    ok = {"cost": 0.09, "peak": 500.0, "T5": 1.6, "rate_dt": 0.8, "n_bad": 0.0}
+    bad = dict(ok, cost=float("nan"), peak=float("nan"), n_bad=2.0)
+    results = {name: {"train": {"cost": 0.1}, "heldout": h, "rollouts": 64, "seconds": 1.0,
+                      "compile_s": 1.0} for name, h in (("gradient", ok), ("cma", bad))}
+    md = markdown_table(results)
+    _print_table(results)
+    out, err = capsys.readouterr()
+    assert "nan" not in md.lower() and "nan" not in out.lower()
+    assert "| cma | 0.10000 | diverged on 2 scenarios |" in md
+    assert "| gradient | 0.10000 | 0.09000 | 500.0 |" in md
+    assert "diverged (2)" in out and "cma" in err and "2 held-out" in err
+
+
 # --------------------------------------------------------------------------- baselines
 
 

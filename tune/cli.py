@@ -589,20 +589,42 @@ def _write_json(path, obj) -> None:
     Path(path).write_text(json.dumps(obj, indent=2, default=float) + "\n")
 
 
+def _diverged(r: dict) -> int:
+    """How many held-out scenarios of a tuner's result have a non-finite cost (a
+    diverged rollout; 0 for none)."""
+    return int(r["heldout"].get("n_bad", 0) or 0)
+
+
+def _heldout_cells(r: dict) -> tuple[str, str]:
+    """The held-out cost and peak of a result as printed: the numbers, or where
+    rollouts diverged (both are then undefined) how many."""
+    n = _diverged(r)
+    if n:
+        return f"diverged ({n})", "-"
+    h = r["heldout"]
+    return f"{h['cost']:.5g}", f"{h['peak']:.4g}"
+
+
 def _print_table(results: dict) -> None:
-    print(f"{'tuner':<10}{'train cost':>12}{'held-out':>12}{'peak tau':>10}{'T5':>8}"
+    print(f"{'tuner':<10}{'train cost':>12}{'held-out':>14}{'peak tau':>10}{'T5':>8}"
           f"{'rollouts':>10}{'tuning s':>10}{'compile s':>10}")
     for name, r in results.items():
         if "heldout" not in r:
             print(f"{name:<10} {r.get('note', '')}")
             continue
-        print(f"{name:<10}{r['train']['cost']:>12.5g}{r['heldout']['cost']:>12.5g}"
-              f"{r['heldout']['peak']:>10.4g}{r['heldout']['T5']:>8.4g}"
+        cost, peak = _heldout_cells(r)
+        print(f"{name:<10}{r['train']['cost']:>12.5g}{cost:>14}{peak:>10}{r['heldout']['T5']:>8.4g}"
               f"{r['rollouts']:>10d}{r.get('seconds', 0.0):>10.1f}{r.get('compile_s', 0.0):>10.1f}")
+    for name, r in results.items():
+        if "heldout" in r and _diverged(r):
+            print(f"{name}: its gains give a non-finite cost (a diverged rollout) on "
+                  f"{_diverged(r)} held-out scenario(s): held-out cost and peak undefined "
+                  "(result.json: feasible_heldout false)", file=sys.stderr)
 
 
 def markdown_table(results: dict) -> str:
-    """The comparison as a Markdown table (what docs/tuning.md shows)."""
+    """The comparison as a Markdown table (what docs/tuning.md shows); a result
+    whose held-out rollouts diverged shows how many instead of a cost and peak."""
     lines = ["| gains | training cost | held-out cost | held-out peak \\|τ\\| [N m] | T5 bound [s] "
              "| RK4 ρ·dt/2.785 | rollouts | tuning [s] | compile [s] |",
              "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
@@ -611,7 +633,10 @@ def markdown_table(results: dict) -> str:
             lines.append(f"| {name} | {r.get('note', '')} | | | | | {r['rollouts']} | | |")
             continue
         h = r["heldout"]
-        lines.append(f"| {name} | {r['train']['cost']:.5f} | {h['cost']:.5f} | {h['peak']:.1f} | "
+        n = _diverged(r)
+        cost, peak = ((f"diverged on {n} scenario{'s' * (n > 1)}", "–") if n
+                      else (f"{h['cost']:.5f}", f"{h['peak']:.1f}"))
+        lines.append(f"| {name} | {r['train']['cost']:.5f} | {cost} | {peak} | "
                      f"{h['T5']:.3f} | {h['rate_dt']:.3f} | {r['rollouts']} | "
                      f"{r.get('seconds', 0.0):.0f} | {r.get('compile_s', 0.0):.0f} |")
     return "\n".join(lines)
