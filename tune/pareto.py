@@ -12,6 +12,9 @@ member's result (its best feasible candidate) is scored on the held-out set
 (mean ISE, peak |τ| over the set, T5); the points that no other point
 dominates in (ISE, peak |τ|) form the front, written to ``pareto.json`` with
 one gains file per point and drawn in ``pareto.png`` beside the paper's gains.
+A member whose gains give a non-finite cost on a held-out scenario (a diverged
+rollout) is reported on stderr and left out of the front
+(``pareto_result.json`` lists it under ``diverged``).
 """
 
 from __future__ import annotations
@@ -122,14 +125,21 @@ def run_pareto_command(K, theta0, base, param, obj_cfg, opt_cfg, batch_fn, budge
         return 1
     paper_b = scorer(theta0)
     paper = _point(paper_b, cfg.lambda_tau, gains_to_dict(decode(theta0, base, param)))
-    cands = []
+    cands, diverged = [], []
     for k, r in enumerate(res):
         if r.theta is None:
             print(f"pareto: lambda_tau = {lams[k]:.3g}: no feasible candidate found")
             continue
         b = scorer(r.theta, ("pareto", k))
-        cands.append({**_point(b, lams[k], gains_to_dict(decode(r.theta, base, param))),
-                      "member": k, "heldout": breakdown_to_dict(b)})
+        point = {**_point(b, lams[k], gains_to_dict(decode(r.theta, base, param))),
+                 "member": k, "heldout": breakdown_to_dict(b)}
+        if int(b.n_bad):  # a non-finite ISE or peak would be dominated by nothing
+            print(f"pareto: lambda_tau = {lams[k]:.3g}: its gains give a non-finite cost (a "
+                  f"diverged rollout) on {int(b.n_bad)} held-out scenario(s); left out of the "
+                  "front", file=sys.stderr)
+            diverged.append(point)
+            continue
+        cands.append(point)
     keep = non_dominated(cands)
     front, dominated = [], []
     for i, p in enumerate(cands):
@@ -145,7 +155,7 @@ def run_pareto_command(K, theta0, base, param, obj_cfg, opt_cfg, batch_fn, budge
     plot_pareto(front, paper, out / "pareto.png", dominated)
     _write_json(out / "pareto_result.json", {
         "lambda_tau": lams.tolist(), "paper": paper, "front": front,
-        "dominated": dominated, "rollouts": res[0].rollouts, "seconds": res[0].seconds,
+        "dominated": dominated, "diverged": diverged, "rollouts": res[0].rollouts, "seconds": res[0].seconds,
         "compile_s": res[0].compile_s, "history": res[0].history,
         "wall_total_s": time.perf_counter() - t_total})
     print(f"{'lambda_tau':>11}{'ISE':>10}{'peak tau':>10}{'T5':>8}  gains")
