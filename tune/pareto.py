@@ -155,8 +155,8 @@ def run_pareto_command(K, theta0, base, param, obj_cfg, opt_cfg, batch_fn, budge
     plot_pareto(front, paper, out / "pareto.png", dominated)
     _write_json(out / "pareto_result.json", {
         "lambda_tau": lams.tolist(), "paper": paper, "front": front,
-        "dominated": dominated, "diverged": diverged, "rollouts": res[0].rollouts, "seconds": res[0].seconds,
-        "compile_s": res[0].compile_s, "history": res[0].history,
+        "dominated": dominated, "diverged": diverged, "rollouts": res[0].rollouts,
+        "seconds": res[0].seconds, "compile_s": res[0].compile_s, "history": res[0].history,
         "wall_total_s": time.perf_counter() - t_total})
     print(f"{'lambda_tau':>11}{'ISE':>10}{'peak tau':>10}{'T5':>8}  gains")
     print(f"{'paper':>11}{paper['ise']:>10.5f}{paper['peak_torque']:>10.1f}{paper['T5']:>8.3f}")
