@@ -4,8 +4,9 @@ The closed loop is written once, for one sample (``q`` of shape (n,), ``M``
 of shape (n, n), ...). ``jax.vmap`` of it keeps every array whole and adds a
 batch axis, so on the CPU a 2×2 mass matrix becomes a (B, 2, 2) array that is
 stacked, sliced and reduced along its short axes; XLA compiles those into
-strided loops that do not vectorise, 3–5× slower than the same arithmetic on
-one contiguous (B,) array per matrix entry.
+strided loops that do not vectorise, where the same arithmetic on one
+contiguous (B,) array per matrix entry does (docs/performance.md, "What
+makes the closed loop fast", and the ``ftdo bench`` rows measure the two).
 
 :func:`soa_call` evaluates the same per-sample function with that second
 layout, *struct of arrays*: it traces the function once for one sample
@@ -15,14 +16,21 @@ batched value) or a () array (a value shared by the batch, e.g. q_d(t)).
 Elementwise primitives act entry by entry; slicing, reshaping, stacking,
 transposing and concatenating only rearrange entries (no arithmetic, no copy
 in the compiled program); sums, products of small matrices and cumulative sums
-become explicit sums of entries. Any other primitive (a gather, a solve, a
-random draw, a custom derivative) runs whole, under ``jax.vmap``, on arrays
-stacked from its entries and unstacked again: correct for every function,
-fast for the ones written with elementwise arithmetic. Float64 ``sin`` and
-``cos`` of a batched entry are evaluated by :func:`ftdo_jax.trig.sincos`
-(both from one evaluation; XLA's own took a third of a study step's time on
-the CPU, ``ftdo bench --trig``), equal to ``jnp.sin`` and ``jnp.cos`` to one unit in the
-last place.
+become explicit sums of entries; typed PRNG keys are entries too (one key per
+sample), so the noise family's draws keep the layout. Calls of a sub-jaxpr
+(``jit``, ``checkpoint``, ...) are interpreted inside, whatever their name;
+calls with a custom derivative (``jax.custom_jvp``, ``jax.custom_vjp``) run
+whole, so that a gradient through them keeps their rule. Rules are keyed by the primitive
+objects (``lax.sin_p``), so a primitive that a JAX release renames or replaces
+is not matched by a stale name. Any other primitive (a gather, a LAPACK
+solve, a loop) runs whole, under ``jax.vmap``, on arrays stacked from its
+entries and unstacked again: correct for every function, but in the batch
+layout this module avoids; :func:`fallbacks` counts them by name (the tests
+assert that a study's closed loop has none). Float64 ``sin`` and ``cos`` of a
+batched entry are evaluated by :func:`ftdo_jax.trig.sincos` (both from one
+evaluation; XLA's own do not vectorise with the surrounding arithmetic on the
+CPU, ``ftdo bench --trig`` compares them), equal to ``jnp.sin`` and
+``jnp.cos`` to one unit in the last place.
 
 Values are :class:`Soa` pytrees (entries as children, the per-sample shape as
 static data), so they travel through ``lax.scan`` carries, ``jax.grad`` and
@@ -33,6 +41,8 @@ place of sin and cos (``tests/test_soa.py``).
 
 from __future__ import annotations
 
+import collections
+import contextlib
 import functools
 
 import jax
@@ -154,26 +164,129 @@ def _batch_of(entries):
 
 # --------------------------------------------------------------------------- the interpreter
 
-#: Primitives applied entry by entry (their per-sample operands all have one shape).
-_ELEMENTWISE = frozenset("""
-abs acos acosh add add_any and asin asinh atan atan2 atanh cbrt ceil clamp convert_element_type
-copy copy_p cos cosh div eq erf erf_inv erfc exp exp2 expm1 floor ge gt imag integer_pow
-is_finite le lgamma digamma log log1p logistic lt max min mul ne neg nextafter not or pow real
-reduce_precision rem round rsqrt select_n shift_left shift_right_arithmetic shift_right_logical
-sign sin sinh sqrt square stop_gradient sub tan tanh xor population_count clz
-""".split())
+# Every rule is keyed by the primitive object (``lax.sin_p``), not by its name, so
+# a primitive that a JAX release renames or replaces is a visible fallback
+# (:func:`fallbacks`) rather than a rule that silently stops matching.
+
+_DropVar = getattr(jcore, "DropVar", None) or jax.core.DropVar
+
+
+def _optional(*names):
+    """The primitives called ``names`` that this JAX release defines (``lax.<name>_p``,
+    else ``jax.extend.core.primitives.<name>_p``); names it lacks are skipped."""
+    from jax.extend.core import primitives
+
+    found = (getattr(lax, n + "_p", None) or getattr(primitives, n + "_p", None) for n in names)
+    return tuple(p for p in found if p is not None)
+
+
+#: Primitives applied entry by entry (operands broadcast against each other).
+_ELEMENTWISE = frozenset((
+    lax.abs_p, lax.acos_p, lax.acosh_p, lax.add_p, lax.and_p, lax.asin_p, lax.asinh_p,
+    lax.atan_p, lax.atan2_p, lax.atanh_p, lax.cbrt_p, lax.ceil_p, lax.clamp_p, lax.clz_p,
+    lax.convert_element_type_p, lax.copy_p, lax.cos_p, lax.cosh_p, lax.digamma_p, lax.div_p,
+    lax.eq_p, lax.erf_p, lax.erf_inv_p, lax.erfc_p, lax.exp_p, lax.exp2_p, lax.expm1_p,
+    lax.floor_p, lax.ge_p, lax.gt_p, lax.imag_p, lax.integer_pow_p, lax.is_finite_p, lax.le_p,
+    lax.lgamma_p, lax.log_p, lax.log1p_p, lax.logistic_p, lax.lt_p, lax.max_p, lax.min_p,
+    lax.mul_p, lax.ne_p, lax.neg_p, lax.nextafter_p, lax.not_p, lax.or_p,
+    lax.population_count_p, lax.pow_p, lax.real_p, lax.reduce_precision_p, lax.rem_p,
+    lax.round_p, lax.rsqrt_p, lax.select_n_p, lax.shift_left_p, lax.shift_right_arithmetic_p,
+    lax.shift_right_logical_p, lax.sign_p, lax.sin_p, lax.sinh_p, lax.sqrt_p,
+    lax.stop_gradient_p, lax.sub_p, lax.tan_p, lax.tanh_p, lax.xor_p,
+    # newer than the oldest supported JAX, or outside lax (add_any: jax.extend's add_jaxvals_p;
+    # random_fold_in acts key by key: a batch of keys and of messages, one key each)
+    *_optional("square", "add_jaxvals", "random_fold_in"),
+))
 
 #: sin and cos: the index of each in the pair that :func:`ftdo_jax.trig.sincos` returns.
-_SINCOS = {"sin": 0, "cos": 1}
+_SINCOS = {lax.sin_p: 0, lax.cos_p: 1}
 
 _REDUCERS = {
-    "reduce_sum": lambda a, b: a + b,
-    "reduce_prod": lambda a, b: a * b,
-    "reduce_max": lax.max,
-    "reduce_min": lax.min,
-    "reduce_and": lambda a, b: a & b,
-    "reduce_or": lambda a, b: a | b,
+    lax.reduce_sum_p: lambda a, b: a + b,
+    lax.reduce_prod_p: lambda a, b: a * b,
+    lax.reduce_max_p: lax.max,
+    lax.reduce_min_p: lax.min,
+    lax.reduce_and_p: lambda a, b: a & b,
+    lax.reduce_or_p: lambda a, b: a | b,
 }
+
+def _primitive_of(fn, *args):
+    """The primitive of the one equation that ``fn(*args)`` traces to (for a primitive
+    that no public module exports), or None."""
+    try:
+        eqns = jax.make_jaxpr(fn)(*args).eqns
+    except Exception:  # noqa: BLE001 - a JAX without this function: no rule, a fallback
+        return None
+    return eqns[0].primitive if len(eqns) == 1 else None
+
+
+#: ``jax.random.wrap_key_data``'s primitive (key data -> typed key), exported by no public module.
+_RANDOM_WRAP = _primitive_of(lambda d: jax.random.wrap_key_data(d, impl="threefry2x32"),
+                             np.zeros(2, np.uint32))
+
+#: Loops hold a jaxpr too, but run it many times: never inlined as a call.
+_LOOPS = frozenset((lax.scan_p, lax.while_p))
+
+
+def _custom_rule_primitives() -> frozenset:
+    """The primitives of ``jax.custom_jvp`` and ``jax.custom_vjp`` calls (found by
+    tracing one of each: JAX exports no object for them)."""
+    @jax.custom_jvp
+    def f(x):
+        return x
+
+    f.defjvp(lambda p, t: (p[0], t[0]))
+
+    @jax.custom_vjp
+    def g(x):
+        return x
+
+    g.defvjp(lambda x: (x, None), lambda _, ct: (ct,))
+    eqns = jax.make_jaxpr(lambda x: g(f(x)))(1.0).jaxpr.eqns
+    return frozenset(e.primitive for e in eqns)
+
+
+#: Calls with a custom derivative run whole (under vmap), so that a gradient
+#: taken through :func:`soa_call` uses their rule, not their primal's derivative.
+_CUSTOM_RULES = _custom_rule_primitives()
+
+_FALLBACKS: collections.Counter = collections.Counter()
+_COUNTERS: list = []  # the Counters of the active count_fallbacks() blocks
+
+
+def fallbacks() -> collections.Counter:
+    """Equations run whole under ``jax.vmap`` since the last :func:`reset_fallbacks`
+    (or since import), by primitive name.
+
+    They are counted when :func:`soa_call` interprets a trace (once per trace,
+    not per execution of a compiled program). A primitive with no
+    struct-of-arrays rule is correct but keeps the batch layout that
+    :func:`soa_call` exists to avoid, so the closed loop should have none
+    (``tests/test_soa.py``)."""
+    return collections.Counter(_FALLBACKS)
+
+
+def reset_fallbacks() -> None:
+    """Forget the equations :func:`fallbacks` has counted."""
+    _FALLBACKS.clear()
+
+
+@contextlib.contextmanager
+def count_fallbacks():
+    """``with count_fallbacks() as c:`` — ``c`` is a Counter, by primitive name, of the
+    equations run whole under ``jax.vmap`` inside the block (see :func:`fallbacks`)."""
+    counter = collections.Counter()
+    _COUNTERS.append(counter)
+    try:
+        yield counter
+    finally:
+        _COUNTERS.remove(counter)
+
+
+def _count_fallback(name: str) -> None:
+    _FALLBACKS[name] += 1
+    for c in _COUNTERS:
+        c[name] += 1
 
 
 def _obj(entries, shape) -> np.ndarray:
@@ -207,6 +320,36 @@ def _spread(e, b):
     return jnp.broadcast_to(e, (b,))
 
 
+def _sub_jaxpr(eqn):
+    """``(jaxpr, consts)`` of an equation that is a plain call of a sub-jaxpr (``jit``,
+    ``closed_call``, ``checkpoint``/``remat``, any other primitive with one
+    jaxpr-valued parameter), else None.
+
+    A call qualifies when its parameters hold exactly one jaxpr (a ``Jaxpr`` or a
+    ``ClosedJaxpr``) whose inputs and outputs are the equation's, one for one with
+    equal shapes and dtypes, and it is not a loop (``scan``, ``while``), which runs
+    its body many times, nor a call with a custom derivative (:data:`_CUSTOM_RULES`).
+    """
+    if eqn.primitive in _LOOPS or eqn.primitive in _CUSTOM_RULES:
+        return None
+    subs = [v for v in eqn.params.values() if isinstance(v, (jcore.Jaxpr, jcore.ClosedJaxpr))]
+    if len(subs) != 1:
+        return None
+    sub = subs[0]
+    jaxpr, consts = (sub.jaxpr, sub.consts) if isinstance(sub, jcore.ClosedJaxpr) else (sub, ())
+    if len(jaxpr.constvars) != len(consts):
+        return None
+
+    def same(inner, outer):
+        return len(inner) == len(outer) and all(
+            tuple(a.aval.shape) == tuple(b.aval.shape) and a.aval.dtype == b.aval.dtype
+            for a, b in zip(inner, outer, strict=True))
+
+    if not (same(jaxpr.invars, eqn.invars) and same(jaxpr.outvars, eqn.outvars)):
+        return None
+    return jaxpr, consts
+
+
 class _Interpreter:
     def __init__(self, batch):
         self.batch = batch
@@ -230,17 +373,19 @@ class _Interpreter:
     def bind(self, prim, ents, params):
         """One elementwise op on entries; float64 sin and cos of a batched entry come
         from :func:`ftdo_jax.trig.sincos`, both from one evaluation per entry."""
-        if (prim.name in _SINCOS and params.get("accuracy") is None and jnp.ndim(ents[0])
+        if (prim in _SINCOS and params.get("accuracy") is None and jnp.ndim(ents[0])
                 and ents[0].dtype == jnp.float64):
             x = ents[0]
             hit = self.sincos.get(id(x))
             if hit is None or hit[0] is not x:
                 hit = self.sincos[id(x)] = (x, sincos(x))
-            return hit[1][_SINCOS[prim.name]]
+            return hit[1][_SINCOS[prim]]
         return prim.bind(*ents, **params)
 
     def fallback(self, eqn, grids):
-        """Run one equation whole (vmapped over the batch when an operand is batched)."""
+        """Run one equation whole (vmapped over the batch when an operand is batched),
+        counted in :func:`fallbacks`."""
+        _count_fallback(eqn.primitive.name)
         b = self.batch
         args, axes = [], []
         for g, v in zip(grids, eqn.invars, strict=True):
@@ -280,96 +425,136 @@ class _Interpreter:
             res.append(_obj(ents, shape))
         return res
 
-    # -- structural rules, each returning a list of output grids
-    def rule(self, name, eqn, grids, p):
-        if name == "broadcast_in_dim":
-            (x,) = grids[:1]
-            shape, dims = tuple(p["shape"]), tuple(p["broadcast_dimensions"])
-            expanded = [1] * len(shape)
-            for d, size in zip(dims, x.shape, strict=True):
-                expanded[d] = size
-            return [np.broadcast_to(x.reshape(expanded), shape)]
-        if name == "reshape":
-            return [grids[0].reshape(tuple(p["new_sizes"]))]
-        if name == "squeeze":
-            return [np.squeeze(grids[0], axis=tuple(p["dimensions"]))]
-        if name == "expand_dims":
-            return [np.expand_dims(grids[0], tuple(p["dimensions"]))]
-        if name == "transpose":
-            return [np.transpose(grids[0], tuple(p["permutation"]))]
-        if name == "slice":
-            strides = p["strides"] or (1,) * len(p["start_indices"])
-            idx = tuple(slice(s, e, k) for s, e, k in
-                        zip(p["start_indices"], p["limit_indices"], strides, strict=True))
-            return [grids[0][idx]]
-        if name == "rev":
-            return [np.flip(grids[0], axis=tuple(p["dimensions"]))]
-        if name == "concatenate":
-            return [np.concatenate(grids, axis=p["dimension"])]
-        if name == "stack":
-            return [np.stack(grids, axis=p["axis"])]
-        if name == "unstack":
-            x = grids[0]
-            return [np.take(x, i, axis=p["axis"]) for i in range(x.shape[p["axis"]])]
-        if name == "split":
-            x, axis = grids[0], p["axis"]
-            cuts = np.cumsum(p["sizes"])[:-1]
-            return list(np.split(x, cuts, axis=axis))
-        if name == "iota":
-            shape, dim = tuple(p["shape"]), p["dimension"]
-            vals = np.broadcast_to(
-                np.arange(shape[dim]).reshape([-1 if i == dim else 1 for i in range(len(shape))]),
-                shape).astype(p["dtype"])
-            return [_const_grid(vals)]
-        if name == "pad":
-            x, val = grids
-            pv = val.reshape(())[()]
-            cfg = p["padding_config"]
-            if any(i != 0 for _, _, i in cfg) or any(lo < 0 or hi < 0 for lo, hi, _ in cfg):
-                return None
-            out = np.empty(tuple(s + lo + hi for s, (lo, hi, _) in zip(x.shape, cfg, strict=True)), object)
-            out.fill(pv)
-            out[tuple(slice(lo, lo + s) for s, (lo, _, _) in zip(x.shape, cfg, strict=True))] = x
-            return [out]
-        if name in _REDUCERS:
-            x, axes = grids[0], tuple(p["axes"])
-            if any(x.shape[a] == 0 for a in axes):
-                return None
-            op = _REDUCERS[name]
-            keep = [d for d in range(x.ndim) if d not in axes]
-            xt = np.transpose(x, keep + list(axes)).reshape([x.shape[d] for d in keep] + [-1])
-            out = np.empty(xt.shape[:-1], dtype=object)
-            for idx in np.ndindex(out.shape):
-                row = _bcast(list(xt[idx]), self.batch)
-                out[idx] = functools.reduce(op, row)
-            return [out]
-        if name == "cumsum":
-            x, axis = grids[0], p["axis"]
-            if p.get("reverse"):
-                x = np.flip(x, axis)
-            xm = np.moveaxis(x, axis, 0)
-            out = np.empty(xm.shape, dtype=object)
-            for idx in np.ndindex(xm.shape[1:]):
-                acc = None
-                for i in range(xm.shape[0]):
-                    e = xm[(i,) + idx]
-                    acc = e if acc is None else sum(_bcast([acc, e], self.batch))
-                    out[(i,) + idx] = acc
-            out = np.moveaxis(out, 0, axis)
-            return [np.flip(out, axis) if p.get("reverse") else out]
-        if name == "dot_general":
-            return [self.dot_general(grids[0], grids[1], p)]
-        if name in ("jit", "pjit", "closed_call", "core_call", "remat", "checkpoint"):
-            sub = p.get("jaxpr") or p.get("call_jaxpr")
-            if sub is None:
-                return None
-            closed = sub if hasattr(sub, "consts") else None
-            jaxpr = sub.jaxpr if closed is not None else sub
-            consts = [_const_grid(c) for c in closed.consts] if closed is not None else []
-            return self.eval(jaxpr, consts, grids)
-        return None
+    # -- structural rules: (equation, operand grids, params) -> output grids, or None
+    #    (no rule for these params: the equation falls back)
+    def broadcast_in_dim(self, eqn, grids, p):
+        x = grids[0]
+        shape, dims = tuple(p["shape"]), tuple(p["broadcast_dimensions"])
+        if len(grids) != 1:  # a dynamic shape
+            return None
+        expanded = [1] * len(shape)
+        for d, size in zip(dims, x.shape, strict=True):
+            expanded[d] = size
+        return [np.broadcast_to(x.reshape(expanded), shape)]
 
-    def dot_general(self, lhs, rhs, p):
+    def reshape(self, eqn, grids, p):
+        if len(grids) != 1:
+            return None
+        return [grids[0].reshape(tuple(p["new_sizes"]))]
+
+    def squeeze(self, eqn, grids, p):
+        return [np.squeeze(grids[0], axis=tuple(p["dimensions"]))]
+
+    def transpose(self, eqn, grids, p):
+        return [np.transpose(grids[0], tuple(p["permutation"]))]
+
+    def slice(self, eqn, grids, p):
+        strides = p["strides"] or (1,) * len(p["start_indices"])
+        idx = tuple(slice(s, e, k) for s, e, k in
+                    zip(p["start_indices"], p["limit_indices"], strides, strict=True))
+        return [grids[0][idx]]
+
+    def rev(self, eqn, grids, p):
+        return [np.flip(grids[0], axis=tuple(p["dimensions"]))]
+
+    def concatenate(self, eqn, grids, p):
+        return [np.concatenate(grids, axis=p["dimension"])]
+
+    def stack(self, eqn, grids, p):
+        return [np.stack(grids, axis=p["axis"])]
+
+    def unstack(self, eqn, grids, p):
+        x = grids[0]
+        return [np.take(x, i, axis=p["axis"]) for i in range(x.shape[p["axis"]])]
+
+    def split(self, eqn, grids, p):
+        cuts = np.cumsum(p["sizes"])[:-1]
+        return list(np.split(grids[0], cuts, axis=p["axis"]))
+
+    def iota(self, eqn, grids, p):
+        shape, dim = tuple(p["shape"]), p["dimension"]
+        if grids:  # a dynamic shape
+            return None
+        vals = np.broadcast_to(
+            np.arange(shape[dim]).reshape([-1 if i == dim else 1 for i in range(len(shape))]),
+            shape).astype(p["dtype"])
+        return [_const_grid(vals)]
+
+    def bitcast_convert_type(self, eqn, grids, p):
+        """Entry by entry when the bit width is kept (a float64 from a uint64, as
+        ``jax.random.uniform`` builds it); other widths change the shape: no rule."""
+        if eqn.invars[0].aval.dtype.itemsize != eqn.outvars[0].aval.dtype.itemsize:
+            return None
+        return [self.elementwise(eqn.primitive, grids, p)]
+
+    def random_wrap(self, eqn, grids, p):
+        """Typed keys from key data: the data's trailing axes (the key's own shape)
+        stacked under each key's entry, one ``random_wrap`` per key entry."""
+        x = grids[0]
+        n = len(eqn.outvars[0].aval.shape)
+        out = np.empty(x.shape[:n], dtype=object)
+        for idx in np.ndindex(out.shape):
+            ents = _bcast(list(x[idx].reshape(-1)), self.batch)
+            data = jnp.stack(ents, axis=-1).reshape(jnp.shape(ents[0]) + x.shape[n:])
+            out[idx] = eqn.primitive.bind(data, **p)
+        return [out]
+
+    def random_bits(self, eqn, grids, p):
+        """Bits of each key entry: ``random_bits`` of a (B,) batch of keys is (B,) +
+        ``shape``, the batch of each key's bits (as under ``jax.vmap``), split into
+        entries."""
+        keys, shape = grids[0], tuple(p["shape"])
+        out = np.empty(tuple(eqn.outvars[0].aval.shape), dtype=object)
+        for idx in np.ndindex(keys.shape):
+            k = keys[idx]
+            bits = eqn.primitive.bind(k, **p)
+            flat = bits.reshape(jnp.shape(k) + (-1,))
+            for i, sub in enumerate(np.ndindex(shape)):
+                out[idx + sub] = flat[..., i]
+        return [out]
+
+    def pad(self, eqn, grids, p):
+        x, val = grids
+        pv = val.reshape(())[()]
+        cfg = p["padding_config"]
+        if any(i != 0 for _, _, i in cfg) or any(lo < 0 or hi < 0 for lo, hi, _ in cfg):
+            return None
+        out = np.empty(tuple(s + lo + hi for s, (lo, hi, _) in zip(x.shape, cfg, strict=True)),
+                       object)
+        out.fill(pv)
+        out[tuple(slice(lo, lo + s) for s, (lo, _, _) in zip(x.shape, cfg, strict=True))] = x
+        return [out]
+
+    def reduce(self, eqn, grids, p):
+        x, axes = grids[0], tuple(p["axes"])
+        if any(x.shape[a] == 0 for a in axes):
+            return None
+        op = _REDUCERS[eqn.primitive]
+        keep = [d for d in range(x.ndim) if d not in axes]
+        xt = np.transpose(x, keep + list(axes)).reshape([x.shape[d] for d in keep] + [-1])
+        out = np.empty(xt.shape[:-1], dtype=object)
+        for idx in np.ndindex(out.shape):
+            row = _bcast(list(xt[idx]), self.batch)
+            out[idx] = functools.reduce(op, row)
+        return [out]
+
+    def cumsum(self, eqn, grids, p):
+        x, axis = grids[0], p["axis"]
+        if p.get("reverse"):
+            x = np.flip(x, axis)
+        xm = np.moveaxis(x, axis, 0)
+        out = np.empty(xm.shape, dtype=object)
+        for idx in np.ndindex(xm.shape[1:]):
+            acc = None
+            for i in range(xm.shape[0]):
+                e = xm[(i,) + idx]
+                acc = e if acc is None else sum(_bcast([acc, e], self.batch))
+                out[(i,) + idx] = acc
+        out = np.moveaxis(out, 0, axis)
+        return [np.flip(out, axis) if p.get("reverse") else out]
+
+    def dot_general(self, eqn, grids, p):
+        lhs, rhs = grids
         (lc, rc), (lb, rb) = p["dimension_numbers"]
         lf = [d for d in range(lhs.ndim) if d not in lc and d not in lb]
         rf = [d for d in range(rhs.ndim) if d not in rc and d not in rb]
@@ -392,7 +577,7 @@ class _Interpreter:
                     if acc is None:
                         acc = jnp.zeros((), p.get("preferred_element_type") or jnp.float32)
                     out[bi, i, j] = acc
-        return out.reshape(tuple(nb) + tuple(nlf) + tuple(nrf))
+        return [out.reshape(tuple(nb) + tuple(nlf) + tuple(nrf))]
 
     def eval(self, jaxpr, consts, args):
         env = {}
@@ -402,18 +587,46 @@ class _Interpreter:
             env[v] = a
         for eqn in jaxpr.eqns:
             grids = [self.read(env, v) for v in eqn.invars]
-            name = eqn.primitive.name
+            prim = eqn.primitive
             outs = None
-            if name in _ELEMENTWISE and not eqn.primitive.multiple_results:
-                outs = [self.elementwise(eqn.primitive, grids, eqn.params)]
+            if prim in _ELEMENTWISE and not prim.multiple_results:
+                outs = [self.elementwise(prim, grids, eqn.params)]
+            elif prim in _RULES:
+                outs = _RULES[prim](self, eqn, grids, eqn.params)
             else:
-                outs = self.rule(name, eqn, grids, eqn.params)
+                sub = _sub_jaxpr(eqn)
+                if sub is not None:
+                    jx, cs = sub
+                    outs = self.eval(jx, [_const_grid(c) for c in cs], grids)
             if outs is None:
                 outs = self.fallback(eqn, grids)
             for v, o in zip(eqn.outvars, outs, strict=True):
-                if not isinstance(v, jcore.DropVar):
+                if not isinstance(v, _DropVar):
                     env[v] = o
         return [self.read(env, v) for v in jaxpr.outvars]
+
+
+#: Structural rules by primitive: ``rule(interpreter, equation, grids, params)``.
+_RULES = {
+    lax.broadcast_in_dim_p: _Interpreter.broadcast_in_dim,
+    lax.reshape_p: _Interpreter.reshape,
+    lax.squeeze_p: _Interpreter.squeeze,
+    lax.transpose_p: _Interpreter.transpose,
+    lax.slice_p: _Interpreter.slice,
+    lax.rev_p: _Interpreter.rev,
+    lax.concatenate_p: _Interpreter.concatenate,
+    lax.iota_p: _Interpreter.iota,
+    lax.pad_p: _Interpreter.pad,
+    lax.cumsum_p: _Interpreter.cumsum,
+    lax.dot_general_p: _Interpreter.dot_general,
+    **dict.fromkeys(_REDUCERS, _Interpreter.reduce),
+    lax.bitcast_convert_type_p: _Interpreter.bitcast_convert_type,
+    **({_RANDOM_WRAP: _Interpreter.random_wrap} if _RANDOM_WRAP is not None else {}),
+    # newer than the oldest supported JAX, or outside lax
+    **dict.fromkeys(_optional("random_bits"), _Interpreter.random_bits),
+    **{p: rule for name, rule in (("stack", _Interpreter.stack), ("unstack", _Interpreter.unstack),
+                                  ("split", _Interpreter.split)) for p in _optional(name)},
+}
 
 
 def _aval(s):
@@ -463,5 +676,6 @@ def soa_map(f, *, spread: bool = False):
     return functools.wraps(f)(lambda *args: soa_call(f, *args, spread=spread))
 
 
-__all__ = ["Soa", "batched", "shared", "soa_call", "soa_map", "spread", "tree_batched",
-           "tree_shared", "tree_unbatch", "unbatch"]
+__all__ = ["Soa", "batched", "count_fallbacks", "fallbacks", "reset_fallbacks", "shared",
+           "soa_call", "soa_map", "spread", "tree_batched", "tree_shared", "tree_unbatch",
+           "unbatch"]

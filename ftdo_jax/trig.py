@@ -1,10 +1,10 @@
 """sin and cos together, as polynomials that XLA vectorises: the batched layout's trig.
 
 The arm's dynamics need sin and cos of every joint angle at every RK4 stage.
-On the CPU backend, XLA's float64 ``sin`` and ``cos`` are the costliest
-operations of a batched closed loop (about a third of a study step's time),
-where the same values from the polynomials below, fused into the surrounding
-loop, cost little (``ftdo bench --trig`` measures both side by side). The
+On the CPU backend, XLA's float64 ``sin`` and ``cos`` are calls that do not
+vectorise with the surrounding arithmetic of a batched closed loop, where the
+same values from the polynomials below fuse into the surrounding loop
+(``ftdo bench --trig`` measures both side by side; docs/performance.md). The
 struct-of-arrays interpreter (:mod:`ftdo_jax.soa`) therefore evaluates every
 float64 ``sin`` and ``cos`` of a batched entry with :func:`sincos`, both
 from one evaluation; per-sample code (``simulate``) keeps XLA's, which
