@@ -44,13 +44,8 @@ RESUMED = ("controller", "n", "seed", "t_final", "family", "model_error", "chunk
            "config", "arm", "dt", "eps", "tol", "dtype", "plots")
 
 
-def _register_section():
-    from ftdo_jax.config import register_section
-
-    register_section("montecarlo", MONTECARLO_KEYS)
-
-
-_register_section()
+#: The config tables this command adds (``load_toml``'s ``tables``).
+CONFIG_TABLES = {"montecarlo": MONTECARLO_KEYS}
 
 
 def register(sub, common):
@@ -146,7 +141,7 @@ def add_study_options(p):
 def resolve_controllers(args, table: dict, t_final: float):
     """One resolved loop (``cli.resolve_loop``) per ``--controller``."""
     from ftdo_jax import validate
-    from ftdo_jax.cli import resolve_loop
+    from ftdo_jax.commands import resolve_loop
     from ftdo_jax.errors import ConfigError
 
     names = args.controller or table.get("controllers") or DEFAULTS["controllers"]
@@ -168,7 +163,9 @@ def _pick(args, name, table, default):
     return v if v is not None else table.get(name, default)
 
 
-def _bounds(loops):
+def loop_bounds(loops):
+    """The fixed-time bounds T1 … T5 of the first study in ``loops`` that runs
+    :class:`~ftdo_jax.gains.Gains` (None when none does)."""
     from ftdo_jax.bounds import fixed_time_bounds
     from ftdo_jax.gains import Gains
 
@@ -304,13 +301,14 @@ def _prepare(args):
     import numpy as np
 
     from ftdo_jax import validate
+    from ftdo_jax.commands import tables
     from ftdo_jax.config import load_toml
     from ftdo_jax.metrics import DEFAULT_T_SS
     from ftdo_jax.scenarios import ScenarioConfig
     from ftdo_jax.study import ChunkStore, LoopSpec, StudySpec
 
     # ---- everything is checked before the first byte is written
-    cfg = load_toml(args.config) if args.config else {}
+    cfg = load_toml(args.config, tables(args) or CONFIG_TABLES) if args.config else {}
     validate.unused(cfg, {"simulation": (("q0", "dq0", "save_every"), "the scenarios set the "
                                          "initial state; only metrics are kept"),
                           "disturbance": (None, "the scenarios draw the forces")},
@@ -323,7 +321,7 @@ def _prepare(args):
         scen["model_error_percent"] = args.model_error
     scenarios = ScenarioConfig.from_dict(scen)
     loops = resolve_controllers(args, table, float(t_final))
-    bounds = _bounds(loops)
+    bounds = loop_bounds(loops)
     t_obs = bounds["T4"] if bounds else 0.0
     t_ss = bounds["T5"] if bounds else DEFAULT_T_SS
     dtype = np.float64 if args.dtype == "float64" else np.float32
@@ -335,7 +333,7 @@ def _prepare(args):
             scenarios=scenarios, n=n, seed=seed, chunk=chunk, block=block, gains=s.gains,
             model=s.arm, reference=s.reference,
         )
-        specs[name] = validate.study_spec(spec, dtype, n_runs=len(loops))
+        specs[name] = spec.checked(dtype, n_runs=len(loops))
         # a folder holding another study is refused here, before anything is written
         ChunkStore.check(out / "chunks" / name, specs[name].fingerprint(dtype))
     _check_previous_run(args, out)
@@ -349,6 +347,7 @@ def run(args) -> int:
 
     from ftdo_jax import validate
     from ftdo_jax.errors import ConfigError
+    from ftdo_jax.held_warnings import ready
     from ftdo_jax.study import run_study, summarize
 
     start_distributed(args)  # before anything touches a device
@@ -362,15 +361,15 @@ def run(args) -> int:
         raise _restored(exc, Path(args.resume) / "run.json") from None
     specs, loops, bounds, scenarios, dtype, (n, seed, t_final, chunk, block, tol, out) = prep
 
-    validate.ready()
+    ready()
     import jax
 
     if jax.process_index() == 0:  # process 0 writes everything
         out.mkdir(parents=True, exist_ok=True)
         run_json = {k: getattr(args, k, None) for k in RESUMED}
-        from ftdo_jax.study import _atomic_write
+        from ftdo_jax.study import atomic_write
 
-        _atomic_write(out / "run.json", json.dumps(run_json, indent=2).encode())
+        atomic_write(out / "run.json", json.dumps(run_json, indent=2).encode())
 
     results, t_start = {}, time.perf_counter()
     for name, spec in specs.items():

@@ -173,9 +173,9 @@ def two_link_check(n_states: int = N_CHECK_STATES, seed: int = SEED) -> dict:
 
 def plot_energy(t, T, V, v_hang, path, *, n_joints: int) -> str:
     """Kinetic and potential energy of the released arm, and the relative drift of T + V."""
-    from ftdo_jax.plotting import _plt
+    from ftdo_jax.plotting import pyplot
 
-    plt = _plt()
+    plt = pyplot()
     E = T + V
     swing = E[0] - v_hang
     fig, ax = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
@@ -203,9 +203,9 @@ def plot_arm(arm, traj, reference, path, snapshots=SNAPSHOTS) -> str:
     import jax.numpy as jnp
 
     from ftdo_jax.planar import end_effector, joint_positions
-    from ftdo_jax.plotting import _plt
+    from ftdo_jax.plotting import pyplot
 
-    plt = _plt()
+    plt = pyplot()
     t = np.asarray(traj.t)
     q = np.asarray(traj.q)
     tip = np.asarray(jax.vmap(lambda x: end_effector(arm, x))(jnp.asarray(q)))
@@ -235,9 +235,9 @@ def plot_arm(arm, traj, reference, path, snapshots=SNAPSHOTS) -> str:
 
 def plot_starts(t, errors, path, *, t5=None, tol=TOL) -> str:
     """max_j |e1_j|(t) from each initial state (log scale), with T5 and the tolerance."""
-    from ftdo_jax.plotting import _plt
+    from ftdo_jax.plotting import pyplot
 
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4))
     for i, e in enumerate(errors):
         ax.semilogy(t, np.maximum(e, 1e-12), lw=1, color=f"C{i % 10}")
@@ -260,7 +260,7 @@ def plot_starts(t, errors, path, *, t5=None, tol=TOL) -> str:
 
 def register(sub, common) -> None:
     """Add ``ftdo planar-example``."""
-    from ftdo_jax.cli import add_loop_options
+    from ftdo_jax.commands import add_loop_options
 
     p = sub.add_parser(
         "planar-example", parents=[common],
@@ -276,8 +276,8 @@ def register(sub, common) -> None:
 
 
 def run(args) -> int:
-    from ftdo_jax import validate
-    from ftdo_jax.cli import resolve_loop
+    from ftdo_jax import held_warnings, validate
+    from ftdo_jax.commands import resolve_loop, tables
     from ftdo_jax.config import load_toml
     from ftdo_jax.errors import ConfigError
     from ftdo_jax.plotting import plot_trajectory
@@ -286,11 +286,11 @@ def run(args) -> int:
     validate.integer("n_starts", args.n_starts, lo=1, hi=4096)
     validate.output_dir("out", args.out, create_parents=args.out == OUT)
     s = resolve_loop(args, t_final_default=T_FINAL)
-    validate.unused(load_toml(args.config) if args.config else {},
+    validate.unused(load_toml(args.config, tables(args)) if args.config else {},
                     {"simulation": (("q0", "dq0", "save_every"), "the example draws its own "
                                     "initial states and keeps every sample")},
                     "ftdo planar-example")
-    if not (args.config and "reference" in load_toml(args.config)):
+    if not (args.config and "reference" in load_toml(args.config, tables(args))):
         s = type(s)({**s, "reference": None})  # the example's reference unless a config sets one
     dtype = np.float64 if args.dtype == "float64" else np.float32
     validate.check_resources(n_steps=s.n_steps, n_samples=args.n_starts,
@@ -301,7 +301,7 @@ def run(args) -> int:
     if not isinstance(s.arm, PlanarArm):
         raise ConfigError("arm", args.arm, "ftdo planar-example draws a planar chain; allowed: "
                           "planar:N or a FILE.toml with kind = 'planar'")
-    validate.ready()
+    held_warnings.ready()
     res = run_example(s, n_starts=args.n_starts, dtype=dtype)
     os.makedirs(args.out, exist_ok=True)
     summary = res["summary"]

@@ -97,10 +97,10 @@ def grid_scenarios(q1, q2, dq0, nominal, dtype):
 
 def run(args) -> int:
     import numpy as np
-    from ftdo_jax.experiments.montecarlo import _bounds, resolve_controllers, start_distributed
+    from ftdo_jax.experiments.montecarlo import loop_bounds, resolve_controllers, start_distributed
     from tqdm import tqdm
 
-    from ftdo_jax import validate
+    from ftdo_jax import held_warnings, validate
     from ftdo_jax.metrics import DEFAULT_T_SS
     from ftdo_jax.study import LoopSpec, run_batch
 
@@ -110,9 +110,10 @@ def run(args) -> int:
     validate.numbers("dq0", list(args.dq0), shapes=[(2,)], what="two finite numbers")
     out = Path(args.out if args.out is not None else OUT)
     validate.output_dir("out", out, create_parents=args.out is None)
+    from ftdo_jax.commands import tables
     from ftdo_jax.config import load_toml
 
-    cfg = load_toml(args.config) if args.config else {}
+    cfg = load_toml(args.config, tables(args)) if args.config else {}
     validate.unused(cfg, {"simulation": (("q0", "dq0", "save_every"), "the grid sets q(0), "
                                          "--dq0 sets dq(0), only metrics are kept"),
                           "disturbance": (None, "the sweep applies the paper's force"),
@@ -143,11 +144,11 @@ def run(args) -> int:
         validate.integer("chunk", args.chunk, lo=1)
     if args.block is not None:
         validate.check_block(validate.integer("block", args.block, lo=1), 2)
-    bounds = _bounds(loops)
+    bounds = loop_bounds(loops)
     t5 = bounds["T5"] if bounds else None
     tol = validate.tol(args.tol if args.tol is not None else 1e-3)
     dtype = np.float64 if args.dtype == "float64" else np.float32
-    validate.ready()
+    held_warnings.ready()
     import jax
 
     writer = jax.process_index() == 0  # process 0 writes everything

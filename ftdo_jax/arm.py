@@ -12,11 +12,14 @@ study runs on them unchanged.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax.numpy as jnp
 
 from ftdo_jax._pytree import pytree_dataclass
+from ftdo_jax.errors import ConfigError
+from ftdo_jax.tracing import concrete_array
 
 
 @pytree_dataclass
@@ -47,6 +50,16 @@ class TwoLinkArm:
     @property
     def n_joints(self) -> int:
         return 2
+
+    def checked(self, name: str = "arm") -> "TwoLinkArm":
+        """This arm, checked: every field a single number with a physical value
+        (:func:`validate_arm`); traced fields are not checked."""
+        for f in dataclasses.fields(self):
+            a = concrete_array(getattr(self, f.name))
+            if a is not None and a.ndim != 0:
+                raise ConfigError(f"{name}.{f.name}", a.tolist(), "must be a single number")
+        validate_arm(self)
+        return self
 
 
 @functools.singledispatch
@@ -239,11 +252,7 @@ def solve_small(m, b):
 
 def validate_arm(arm) -> None:
     """Raise ConfigError for non-physical parameters (concrete values only)."""
-    import dataclasses
-
     import numpy as np
-
-    from ftdo_jax.errors import ConfigError
 
     for f in dataclasses.fields(arm):
         v = getattr(arm, f.name)
@@ -256,3 +265,16 @@ def validate_arm(arm) -> None:
                 raise ConfigError("arm.g", v, "must be a finite number >= 0")
         elif not np.all(np.isfinite(a)) or np.any(a <= 0):
             raise ConfigError(f"arm.{f.name}", v, "must be a finite number > 0")
+
+
+def check_arm(a, name: str = "arm"):
+    """``a``, checked as an arm: an arm type checks itself through its
+    ``checked(name)`` method (:meth:`TwoLinkArm.checked`,
+    :meth:`ftdo_jax.planar.PlanarArm.checked`); any other object needs at least
+    ``n_joints``."""
+    checked = getattr(a, "checked", None)
+    if callable(checked):
+        return checked(name)
+    if not hasattr(a, "n_joints"):
+        raise ConfigError(name, type(a).__name__, "must be an arm (TwoLinkArm or PlanarArm)")
+    return a

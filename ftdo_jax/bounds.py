@@ -9,6 +9,10 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from ftdo_jax.errors import warn
+from ftdo_jax.gains import Gains
+from ftdo_jax.tracing import is_concrete
+
 
 class Bounds(NamedTuple):
     """Settling-time bounds [s]."""
@@ -75,3 +79,15 @@ def fixed_time_bounds(gains, theta=1.0) -> Bounds:
     t3 = bound_T3(gains)
     t4 = bound_T4(gains, theta)
     return Bounds(bound_T1(gains), bound_T2(gains), t3, t4, t3 + t4)
+
+
+def warn_short_horizon(t_final: float, gains) -> None:
+    """Warn when the horizon is shorter than the observer's bound T4 (concrete
+    :class:`~ftdo_jax.gains.Gains` only): observer_rms, measured for t >= T4,
+    would cover no sample."""
+    if not isinstance(gains, Gains) or not is_concrete(gains):
+        return
+    t4 = float(bound_T4(gains))
+    if t_final < t4:
+        warn(f"t_final = {t_final:g} s is shorter than the observer's bound T4 = {t4:.4g} s: "
+             "observer_rms (measured for t >= T4) covers no sample")

@@ -9,13 +9,24 @@ a diverged rollout exits with status 1.
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
 import importlib.util
 import os
 import sys
 import warnings
 
-from ftdo_jax.runtime import configure_xla
+from ftdo_jax.commands import (  # noqa: F401  (public here too)
+    ONE_THREAD_COMMANDS,
+    LoopSettings,
+    Parser,
+    add_loop_options,
+    common_parser,
+    configure_runtime,
+    load_toml_arm,
+    resolve_loop,
+    setup_dtype,
+)
 
 #: Modules that add subcommands, loaded when present.
 PLUGINS = (
@@ -30,127 +41,20 @@ PLUGINS = (
 )
 
 
-def setup_dtype(dtype: str) -> None:
-    """float64 (the CLI's default) turns on jax_enable_x64; float32 leaves it off."""
-    import jax
-
-    jax.config.update("jax_enable_x64", dtype == "float64")
-
-
-class Parser(argparse.ArgumentParser):
-    """An argument parser whose errors are one line on stderr (exit status 2)."""
-
-    def error(self, message):
-        print(f"ftdo: error: {' '.join(message.split())} (see {self.prog} --help)",
-              file=sys.stderr)
-        sys.exit(2)
-
-
-def common_parser() -> argparse.ArgumentParser:
-    """Options shared by the subcommands that run the closed loop."""
-    p = Parser(add_help=False)
-    p.add_argument("--dtype", choices=("float64", "float32"), default=None,
-                   help="floating-point precision (default: [simulation] dtype of --config, "
-                        "else float64)")
-    return p
-
-
-def add_loop_options(p: argparse.ArgumentParser, *, t_final: float | None = 5.0) -> None:
-    """Options that describe one closed loop (controller, arm, gains, steps)."""
-    p.add_argument("--config", metavar="FILE.toml", help="read settings from a TOML file; "
-                   "command-line options override it")
-    p.add_argument("--controller", help="controller (default bfttc_ftdo): "
-                   "bfttc_ftdo, bfttc, ctpd, or another registered one")
-    p.add_argument("--arm", help="arm model: two_link (default), planar:N, or FILE.toml")
-    p.add_argument("--gains", metavar="FILE", help="gains from a JSON (ftdo tune) or TOML file")
-    if t_final is not None:
-        p.add_argument("--t-final", type=float, help=f"horizon in seconds (default {t_final})")
-    p.add_argument("--dt", type=float, help="RK4 step in seconds (default 1e-3)")
-    p.add_argument("--eps", type=float, help="signed-power regularisation; 0 = exact paper form "
-                   "(default 1e-4)")
-
-
-class LoopSettings(dict):
-    """Resolved settings of one closed loop (a dict with attribute access)."""
-
-    __getattr__ = dict.__getitem__
-
-
-def resolve_loop(args, *, t_final_default: float = 5.0) -> LoopSettings:
-    """Merge defaults, ``--config`` and command-line options into pytrees, checked.
-
-    Everything is validated here, before anything runs: types and finiteness,
-    per-joint shapes against the arm's joint count (defaults are put on the
-    arm's joints; values the user gives must fit exactly), a whole number of
-    RK4 steps within the step limit, and RK4 stability of the gains.
-    """
-    from ftdo_jax import validate
-    from ftdo_jax.config import (
-        arm_from_spec,
-        disturbance_from_table,
-        load_gains_file,
-        load_toml,
-        reference_from_table,
-    )
-    from ftdo_jax.controllers import get_controller
-    from ftdo_jax.errors import ConfigError
-    from ftdo_jax.gains import gains_from_dict
-    from ftdo_jax.powers import DEFAULT_EPS
-
-    cfg = load_toml(args.config) if getattr(args, "config", None) else {}
-    sim = dict(cfg.get("simulation", {}))
-    pick = lambda name, default: (  # noqa: E731
-        getattr(args, name) if getattr(args, name, None) is not None else sim.get(name, default)
-    )
-    controller = get_controller(validate.string("controller", pick("controller", "bfttc_ftdo")))
-    arm_spec = getattr(args, "arm", None)
-    if arm_spec is not None and not str(arm_spec).strip():
-        raise ConfigError("arm", arm_spec, "must name an arm: two_link, planar:N or FILE.toml")
-    if arm_spec and arm_spec.endswith(".toml"):
-        arm_table = load_toml_arm(arm_spec)
-        arm = arm_from_spec(arm_table.pop("kind", "two_link"), arm_table)
-    else:
-        arm = arm_from_spec(arm_spec or "two_link", cfg.get("arm"))
-    n = arm.n_joints
-    base = controller.gains_type()
-    if n != 2 and hasattr(base, "for_joints"):
-        base = base.for_joints(n)  # the defaults follow the arm; given values must fit it
-    if getattr(args, "gains", None):
-        gains = load_gains_file(args.gains, base)
-    elif "gains" in cfg:
-        if not cfg["gains"]:
-            validate.warn("[gains] is empty: running the controller's default gains")
-        gains = gains_from_dict(cfg["gains"], base)
-    else:
-        gains = base
-    gains = validate.gains_for(controller, gains, n)
-    if "reference" in cfg:
-        reference = validate.reference(reference_from_table(cfg["reference"]), n)
-    else:
-        reference = None if n == 2 else validate.reference(None, n)
-    t_final = pick("t_final", t_final_default)
-    dt = pick("dt", 1e-3)
-    eps = validate.eps(pick("eps", DEFAULT_EPS))
-    n_steps = validate.steps(t_final, dt)
-    dtype = getattr(args, "dtype", None) or "float64"
-    validate.check_float32_steps(n_steps, dtype, t_final)
-    validate.stable_dt(gains, float(dt), eps)
-    validate.horizon(float(t_final), gains)
-    return LoopSettings(
-        controller=controller.name, arm=arm, gains=gains, t_final=float(t_final),
-        dt=float(dt), eps=float(eps), n_steps=n_steps,
-        reference=reference,
-        disturbance=disturbance_from_table(cfg.get("disturbance")) if "disturbance" in cfg else None,
-        sim=sim,
-    )
-
-
-def load_toml_arm(path) -> dict:
-    """The ``[arm]`` table of an arm file."""
-    from ftdo_jax.config import load_toml
-
-    data = load_toml(path)
-    return dict(data.get("arm", {}))
+@functools.cache
+def config_tables() -> dict:
+    """The config tables the commands add (each plugin's ``CONFIG_TABLES``:
+    name -> keys), so that every command accepts one config file written for
+    all of them."""
+    tables = {}
+    for name in PLUGINS:
+        try:
+            spec = importlib.util.find_spec(name)
+        except ModuleNotFoundError:
+            spec = None
+        if spec is not None:
+            tables.update(getattr(importlib.import_module(name), "CONFIG_TABLES", {}))
+    return tables
 
 
 # --------------------------------------------------------------------------- simulate
@@ -181,15 +85,16 @@ def _run_simulate(args) -> int:
     from ftdo_jax import validate
     from ftdo_jax.bounds import fixed_time_bounds
     from ftdo_jax.gains import Gains
+    from ftdo_jax.held_warnings import ready
     from ftdo_jax.metrics import trajectory_metrics
-    from ftdo_jax.simulate import simulate
+    from ftdo_jax.simulate import check_initial_state, simulate
 
     s = resolve_loop(args)
     n = s.arm.n_joints
     q0 = args.q0 if args.q0 is not None else s.sim.get("q0", [0.2] * n)
     dq0 = args.dq0 if args.dq0 is not None else s.sim.get("dq0", [0.0] * n)
     q0, dq0 = validate.vector("q0", q0, n), validate.vector("dq0", dq0, n)
-    validate.initial_state("q0", q0, n, validate.Q_BOUND)
+    check_initial_state("q0", q0, n, validate.Q_BOUND)
     save_every = args.save_every if args.save_every is not None else s.sim.get("save_every", 1)
     save_every = validate.integer("save_every", save_every, lo=1)
     if s.n_steps % save_every:
@@ -206,7 +111,7 @@ def _run_simulate(args) -> int:
         plot_path = args.plot or (os.path.splitext(args.out)[0] + ".png" if args.out
                                   else "simulate.png")
         validate.output_file("plot", plot_path, suffixes=PLOT_SUFFIXES)
-    validate.ready()
+    ready()
     with warnings.catch_warnings():  # divergence is reported below
         warnings.simplefilter("ignore", RuntimeWarning)
         traj = simulate(
@@ -289,7 +194,7 @@ def _run_bounds(args) -> int:
     theta = validate.number("theta", args.theta, lo=0, hi=1, lo_open=True)
     gains = Gains()
     if args.config:
-        table = load_toml(args.config).get("gains")
+        table = load_toml(args.config, config_tables()).get("gains")
         if not table:
             validate.warn(f"{args.config} sets no [gains]: the bounds of the paper's gains")
         gains = gains_from_dict(table or {})
@@ -331,27 +236,8 @@ def build_parser() -> argparse.ArgumentParser:
             spec = None
         if spec is not None:
             importlib.import_module(name).register(sub, common)
+    parser.set_defaults(config_tables=config_tables())  # for the commands' config files
     return parser
-
-
-#: The commands whose programs run on one device (single rollouts, small
-#: batches, the tuner's sequential gradient steps): one host device whose
-#: programs each run on one thread (``configure_xla(threads=1)``; the
-#: ``ftdo_jax.runtime`` docstring says why). The others (studies, sweeps and
-#: the benchmark) get one host device per CPU core.
-ONE_THREAD_COMMANDS = frozenset({"simulate", "bounds", "reproduce", "planar-example", "tune",
-                                 "worst-case", "plot"})
-
-
-def configure_runtime(command, environ=None) -> str:
-    """XLA's settings for ``command`` (:data:`ONE_THREAD_COMMANDS` or one host
-    device per core, and XLA's fast-compile CPU preset), in ``environ``
-    (default ``os.environ``) before anything starts JAX's backend. Returns
-    the new ``XLA_FLAGS``."""
-    environ = os.environ if environ is None else environ
-    if command in ONE_THREAD_COMMANDS:
-        return configure_xla(host_devices=1, threads=1, environ=environ)
-    return configure_xla(host_devices=0, environ=environ)
 
 
 def main(argv=None) -> int:
@@ -362,27 +248,27 @@ def main(argv=None) -> int:
         parser.print_help()
         print("ftdo: error: a command is required (see ftdo --help)", file=sys.stderr)
         return 2
-    from ftdo_jax import validate
-    from ftdo_jax.errors import ConfigError
+    from ftdo_jax import held_warnings
+    from ftdo_jax.errors import ConfigError, InputWarning
 
     def show(message, category, *a, **k):
-        if issubclass(category, validate.InputWarning):
-            validate.show_warning(message)
+        if issubclass(category, InputWarning):
+            held_warnings.show_warning(message)
         else:
             print(f"ftdo: warning: {' '.join(str(message).split())}", file=sys.stderr)
 
     with warnings.catch_warnings():
-        warnings.simplefilter("default", validate.InputWarning)
+        warnings.simplefilter("default", InputWarning)
         warnings.showwarning = show
-        validate.hold_warnings()  # printed once the input is known to be valid
+        held_warnings.hold_warnings()  # printed once the input is known to be valid
         try:
             check_args(args, _subparser(parser, args.command))
             setup_dtype(getattr(args, "dtype", None) or "float64")
             rc = int(args.func(args) or 0)
-            validate.ready()
+            held_warnings.ready()
             return rc
         except ConfigError as exc:
-            validate.drop_warnings()
+            held_warnings.drop_warnings()
             print(f"ftdo: error: {exc}", file=sys.stderr)
             return 2
         except OSError as exc:  # an output that could not be written
@@ -432,7 +318,7 @@ def check_args(args, subparser=None) -> None:
             if v.get("config"):
                 from ftdo_jax.config import load_toml
 
-                sim = load_toml(v["config"]).get("simulation", {})
+                sim = load_toml(v["config"], config_tables()).get("simulation", {})
                 args.dtype = sim.get("dtype", "float64")
     checks = {
         "t_final": dict(lo=0, lo_open=True), "dt": dict(lo=0, lo_open=True),
@@ -481,10 +367,11 @@ def check_args(args, subparser=None) -> None:
         # a command that runs B-FTTC + FTDO (ftdo reproduce): RK4 stability of its gains
         from ftdo_jax.config import load_gains_file
         from ftdo_jax.gains import Gains, validate_gains
+        from ftdo_jax.stability import check_stable_dt
 
         gains = validate_gains(load_gains_file(v["gains"]) if v["gains"] else Gains(), 2)
         validate.number("dt", v["dt"], lo=0, lo_open=True)
-        validate.stable_dt(gains, float(v["dt"]), validate.eps(v["eps"]))
+        check_stable_dt(gains, float(v["dt"]), validate.eps(v["eps"]))
     if v.get("t_final") is not None and v.get("dt") is not None:
         n_steps = validate.steps(v["t_final"], v["dt"])
         if v.get("save_every") is not None and n_steps % v["save_every"]:

@@ -9,8 +9,13 @@ A config file has up to these tables (every key optional)::
     [disturbance]  kind = "sinusoid" | "constant" | "multisine" | "none", and
                    that force's fields
 
-Other tools add their own tables through ``register_section``. Unknown tables
-and keys raise :class:`~ftdo_jax.errors.ConfigError`.
+    [scenarios]    ScenarioConfig fields (the scenario families of studies)
+
+Tools add their own tables by passing them to :func:`load_toml` (``tables``;
+``ftdo tune`` its ``[tune]`` and ``[objective]``). Unknown tables and keys
+raise :class:`~ftdo_jax.errors.ConfigError`. The reader imports the builders it
+needs (the arms, the forces, the scenario settings); nothing registers itself
+here when imported.
 """
 
 from __future__ import annotations
@@ -21,21 +26,30 @@ from pathlib import Path
 from typing import Callable
 
 from ftdo_jax import validate
-from ftdo_jax.arm import TwoLinkArm
-from ftdo_jax.disturbance import ConstantForce, MultiSineForce, NoForce, SinusoidForce
+from ftdo_jax.arm import TwoLinkArm, check_arm
+from ftdo_jax.disturbance import (
+    ConstantForce,
+    MultiSineForce,
+    NoForce,
+    SinusoidForce,
+    check_disturbance,
+)
 from ftdo_jax.errors import ConfigError
 from ftdo_jax.gains import Gains, gains_from_dict
+from ftdo_jax.planar import planar_arm_from_table
 from ftdo_jax.reference import SinusoidReference
+from ftdo_jax.scenarios import SCENARIO_KEYS
 
 SIMULATION_KEYS = ("controller", "t_final", "dt", "eps", "q0", "dq0", "save_every", "dtype")
 
-#: Known top-level tables and the keys each accepts (None: checked by its builder).
-SECTIONS: dict[str, tuple | None] = {
+#: The library's top-level tables and the keys each accepts (None: checked by its builder).
+TABLES: dict[str, tuple | None] = {
     "simulation": SIMULATION_KEYS,
     "arm": None,
     "gains": None,
     "reference": None,
     "disturbance": None,
+    "scenarios": SCENARIO_KEYS,
 }
 
 DISTURBANCES = {
@@ -45,34 +59,30 @@ DISTURBANCES = {
     "none": NoForce,
 }
 
-#: Arm builders by ``kind`` (``--arm`` on the CLI). Each takes (spec, table).
-ARM_KINDS: dict[str, Callable] = {}
+#: Arm builders by ``kind`` prefix (``--arm`` on the CLI), besides ``two_link``.
+#: Each takes (spec, table).
+ARM_KINDS: dict[str, Callable] = {"planar": planar_arm_from_table}
 
 
-def register_section(name: str, keys: tuple | None = None) -> None:
-    """Allow a top-level table ``name`` (with ``keys``, or any when None)."""
-    SECTIONS[name] = keys
-
-
-def register_arm_kind(prefix: str, builder: Callable) -> None:
-    """Register ``builder(spec: str, table: dict) -> arm`` for specs starting with ``prefix``."""
-    ARM_KINDS[prefix] = builder
-
-
-def load_toml(path) -> dict:
+def load_toml(path, tables: dict[str, tuple | None] | None = None) -> dict:
     """Read and check a config file: known tables and keys only, and the
-    ``[simulation]`` values' types."""
+    ``[simulation]`` values' types.
+
+    ``tables``: the tables a tool adds to :data:`TABLES` (name -> the keys it
+    accepts, or None for any).
+    """
+    known = {**TABLES, **(tables or {})}
     text = validate.read_text("config", path)
     try:
         data = tomllib.loads(text)
     except (tomllib.TOMLDecodeError, RecursionError) as exc:
         raise ConfigError("config", str(path), f"is not valid TOML ({str(exc)[:120]})") from None
     for section, table in data.items():
-        if section not in SECTIONS:
-            raise ConfigError(section, table, f"unknown table; allowed: {', '.join(SECTIONS)}")
+        if section not in known:
+            raise ConfigError(section, table, f"unknown table; allowed: {', '.join(known)}")
         if not isinstance(table, dict):
             raise ConfigError(section, table, "must be a table")
-        keys = SECTIONS[section]
+        keys = known[section]
         if keys is not None:
             for k in table:
                 if k not in keys:
@@ -120,9 +130,9 @@ def _tuples(v):
 
 
 def arm_from_spec(spec: str = "two_link", table: dict | None = None):
-    """An arm from a CLI spec (``two_link``, or a registered kind) and a table.
+    """An arm from a CLI spec (``two_link``, or a kind of :data:`ARM_KINDS`) and a table.
 
-    The arm is checked (:func:`ftdo_jax.validate.arm`): physical values, and
+    The arm is checked (:func:`ftdo_jax.arm.check_arm`): physical values, and
     at most :data:`~ftdo_jax.validate.MAX_JOINTS` joints.
     """
     table = dict(table or {})
@@ -130,13 +140,13 @@ def arm_from_spec(spec: str = "two_link", table: dict | None = None):
         raise ConfigError("arm", spec, f"must name an arm; allowed: {', '.join(['two_link', *ARM_KINDS])}")
     spec = table.pop("kind", spec) if spec in (None, "two_link") else spec
     if spec in (None, "two_link"):
-        return validate.arm(_dataclass_from_table(TwoLinkArm, table, "arm"))
+        return check_arm(_dataclass_from_table(TwoLinkArm, table, "arm"))
     if not isinstance(spec, str):
         raise ConfigError("arm.kind", spec, f"must be a string; allowed: {', '.join(['two_link', *ARM_KINDS])}")
     for prefix, builder in ARM_KINDS.items():
         if spec.startswith(prefix):
             _check_size(spec)
-            return validate.arm(builder(spec, table))
+            return check_arm(builder(spec, table))
     kinds = ", ".join(["two_link", *ARM_KINDS])
     raise ConfigError("arm", spec, f"unknown arm; allowed: {kinds}")
 
@@ -157,7 +167,7 @@ def disturbance_from_table(table: dict | None):
     kind = table.pop("kind", "sinusoid")
     if not isinstance(kind, str) or kind not in DISTURBANCES:
         raise ConfigError("disturbance.kind", kind, f"unknown; allowed: {', '.join(DISTURBANCES)}")
-    return validate.disturbance(_dataclass_from_table(DISTURBANCES[kind], table, "disturbance"))
+    return check_disturbance(_dataclass_from_table(DISTURBANCES[kind], table, "disturbance"))
 
 
 def reference_from_table(table: dict | None):

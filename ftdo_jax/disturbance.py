@@ -11,11 +11,16 @@ leaves, so a study can vmap over them).
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 
+from ftdo_jax import validate
 from ftdo_jax._pytree import pytree_dataclass
 from ftdo_jax.arm import jacobian, mass_matrix
+from ftdo_jax.errors import ConfigError
+from ftdo_jax.tracing import concrete_array, is_concrete
 
 
 @pytree_dataclass
@@ -84,3 +89,28 @@ def as_disturbance(dist):
 def lumped_uncertainty(arm, q, force):
     """ω = −M⁻¹ Jᵀ f, eq. (10)."""
     return -jnp.linalg.solve(mass_matrix(arm, q), jacobian(arm, q).T @ force)
+
+
+def check_disturbance(dist, name: str = "disturbance"):
+    """A planar end-effector force, checked: the fields of the forces here have
+    2 axes (a multisine: K x 2; traced fields are not checked); any other
+    force must be a callable ``t -> f(t)`` of shape (2,). None passes (the
+    default force)."""
+    if dist is None:
+        return dist
+    shapes = {SinusoidForce: [(), (2,)], ConstantForce: [(), (2,)],
+              MultiSineForce: [(None, 2)]}.get(type(dist))
+    if shapes is not None:
+        for f in dataclasses.fields(dist):
+            v = getattr(dist, f.name)
+            a = concrete_array(v)
+            if a is not None or is_concrete(v):
+                validate.numbers(f"{name}.{f.name}", a.tolist() if a is not None else v,
+                                 shapes=shapes,
+                                 what="a number or 2 finite numbers (the force's x and y)"
+                                 if type(dist) is not MultiSineForce
+                                 else "a K x 2 table of finite numbers")
+        return dist
+    if not callable(dist):
+        raise ConfigError(name, dist, "must be a callable t -> f(t) of shape (2,)")
+    return dist

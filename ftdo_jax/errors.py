@@ -6,6 +6,8 @@ line, so the CLI can print it and exit with status 2.
 
 from __future__ import annotations
 
+import warnings
+
 #: Longest shown representation of a value (longer ones are cut with "...").
 MAX_VALUE_CHARS = 120
 
@@ -41,3 +43,12 @@ class ConfigError(ValueError):
 
 class DivergedError(RuntimeError):
     """A rollout left the finite / bounded region."""
+
+
+class InputWarning(UserWarning):
+    """A legal but suspicious input (the CLI prints it as one line)."""
+
+
+def warn(message: str) -> None:
+    """Issue ``message`` as an :class:`InputWarning` (attributed to the caller's caller)."""
+    warnings.warn(message, InputWarning, stacklevel=3)

@@ -8,6 +8,7 @@ import numpy as np
 
 from ftdo_jax._pytree import pytree_dataclass
 from ftdo_jax.errors import ConfigError
+from ftdo_jax.tracing import concrete_array, is_concrete
 
 
 @pytree_dataclass(static=("m", "n"))
@@ -136,13 +137,6 @@ def per_joint(value, n_joints: int):
 POSITIVE = ("k0", "k1", "alpha", "beta", "kappa1", "kappa2", "kappa3", "kappa4")
 
 
-def _concrete(v):
-    try:
-        return np.asarray(v, dtype=float)
-    except Exception:  # a tracer: nothing to check
-        return None
-
-
 #: Gains that enter the bounds T1 … T5 as scalars (eqs. 18, 29, 37): one value
 #: for every joint, never per joint.
 SCALAR = ("alpha", "beta", "alpha1", "beta1")
@@ -166,9 +160,9 @@ def validate_gains(gains: Gains, n_joints: int | None = None) -> Gains:
         raise ConfigError("gains.m", gains.m, f"must be smaller than gains.n = {gains.n}")
     for name in POSITIVE + ("alpha1", "beta1"):
         v = getattr(gains, name)
-        a = _concrete(v)
+        a = concrete_array(v)
         if a is None:
-            if _is_tracer(v):
+            if not is_concrete(v):
                 continue
             raise ConfigError(f"gains.{name}", v, "must be a number or a list of numbers")
         if name in SCALAR and a.ndim != 0:
@@ -186,19 +180,13 @@ def validate_gains(gains: Gains, n_joints: int | None = None) -> Gains:
                 f"gains.{name}", v,
                 f"must be a scalar or have one value per joint ({n_joints})",
             )
-    a1 = _concrete(gains.alpha1)
+    a1 = concrete_array(gains.alpha1)
     if a1 is not None and not (np.all(a1 > 0) and np.all(a1 < 1)):
         raise ConfigError("gains.alpha1", gains.alpha1, "must lie in (0, 1)")
-    b1 = _concrete(gains.beta1)
+    b1 = concrete_array(gains.beta1)
     if b1 is not None and not np.all(b1 > 1):
         raise ConfigError("gains.beta1", gains.beta1, "must be > 1")
     return gains
-
-
-def _is_tracer(v) -> bool:
-    import jax
-
-    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(v))
 
 
 def gains_from_dict(d: dict, base=None, prefix: str = "gains"):

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 
-def _plt():
+def pyplot():
+    """``matplotlib.pyplot`` on the Agg backend (files only, no display needed)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -16,7 +17,7 @@ def _plt():
 
 def plot_trajectory(traj, path, *, title: str = "", t5: float | None = None) -> str:
     """Four panels: tracking, error, torque, ω and ω̂. Writes a PNG at ``path``."""
-    plt = _plt()
+    plt = pyplot()
     t = np.asarray(traj.t)
     q, qr = np.asarray(traj.q), np.asarray(traj.q_ref)
     tau, om, omh = np.asarray(traj.tau), np.asarray(traj.omega), np.asarray(traj.omega_hat)

@@ -7,10 +7,15 @@ functions are accepted and wrapped by ``as_reference``.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 
+from ftdo_jax import validate
 from ftdo_jax._pytree import pytree_dataclass
+from ftdo_jax.errors import ConfigError
+from ftdo_jax.tracing import concrete_array, is_concrete
 
 
 @pytree_dataclass
@@ -70,3 +75,28 @@ def reference_derivatives(ref, t):
 
     (qd, vd), (_, ad) = jax.jvp(qd_and_vel, (t,), (jnp.ones_like(t),))
     return qd, vd, ad
+
+
+def check_reference(ref, n: int, name: str = "reference"):
+    """A reference on ``n`` joints, checked (None: the default, put on ``n`` joints).
+
+    A :class:`SinusoidReference` holds numbers, one or one per joint, in every
+    field (traced fields are not checked); any other reference must be a
+    callable ``t -> q_d(t)``.
+    """
+    if ref is None:
+        r = SinusoidReference()
+        return r if n == 2 else r.for_joints(n)
+    if isinstance(ref, SinusoidReference):
+        for f in dataclasses.fields(ref):
+            v = getattr(ref, f.name)
+            a = concrete_array(v)
+            if a is None and is_concrete(v):
+                raise ConfigError(f"{name}.{f.name}", v, "must be numbers")
+            if a is not None:
+                validate.numbers(f"{name}.{f.name}", a.tolist(), shapes=[(), (n,)],
+                                 what=f"a number or one finite number per joint ({n})")
+        return ref
+    if not callable(ref):
+        raise ConfigError(name, ref, "must be a callable t -> q_d(t)")
+    return ref

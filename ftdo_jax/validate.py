@@ -1,41 +1,43 @@
-"""Validation of user input, shared by the CLI and the library entry points.
+"""Type-free checks of user input values, shared by the CLI and the library.
 
 Every check raises :class:`~ftdo_jax.errors.ConfigError` naming the field, the
 value received and what is allowed, before anything is computed or written.
-Values that are legal but suspicious (a tolerance of 0, a horizon shorter than
-the observer's bound T4) give one :class:`InputWarning` and go on.
+Values that are legal but suspicious (a tolerance of 0) give one
+:class:`~ftdo_jax.errors.InputWarning` and go on.
 
-What is checked:
+What is checked here, for any caller:
 
 - types: numbers are ``int``/``float`` (never ``bool`` or strings), flags are
   ``bool`` (never ``"yes"``), lists hold numbers (not strings, nested or empty
   lists); NaN and ±inf are refused everywhere a finite number belongs;
-- shapes against the arm's joint count (q0, q̇0, per-joint gains, the
-  reference), and the planar force's two axes;
-- ranges, the RK4 stability limit of the gains (:func:`stable_dt`, the check
-  ``simulate`` makes), a horizon that is a whole number of steps;
+- a horizon that is a whole number of steps (:func:`steps`);
 - resources, estimated before anything runs (:func:`check_resources`): steps
   per rollout at most :data:`MAX_STEPS`, sample-steps of a study at most
   :data:`MAX_SAMPLE_STEPS`, memory at most :func:`memory_limit` (half the
   machine's RAM; ``FTDO_MEMORY_LIMIT_GB`` overrides it), planar arms of at
   most :data:`MAX_JOINTS` joints;
-- output paths (:func:`output_dir`, :func:`output_file`) and input files.
+- output paths (:func:`output_dir`, :func:`output_file`) and input files;
+- JSON output without NaN or infinities (:func:`dumps`).
 
-Nothing here compiles or runs JAX code.
+The checks of model values sit beside the values they check: arms in
+:mod:`ftdo_jax.arm` and :mod:`ftdo_jax.planar`, gains in :mod:`ftdo_jax.gains`
+and :class:`~ftdo_jax.controllers.base.Controller`, the RK4 step in
+:mod:`ftdo_jax.stability`, scenario settings in
+:class:`~ftdo_jax.scenarios.ScenarioConfig`, studies in
+:class:`~ftdo_jax.study.StudySpec`. This module imports no other part of
+``ftdo_jax`` than its errors, so every module may use it.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
-import warnings
 from pathlib import Path
 
 import numpy as np
 
-from ftdo_jax.errors import ConfigError
+from ftdo_jax.errors import ConfigError, InputWarning, warn  # noqa: F401  (validate.warn)
 
 #: Steps of one rollout (t_final / dt) beyond which a run is refused.
 MAX_STEPS = 10**8
@@ -49,58 +51,11 @@ MAX_SAMPLES = 2**32 - 1
 MAX_SEED = 2**31 - 1
 DTYPES = ("float64", "float32")
 
-
-class InputWarning(UserWarning):
-    """A legal but suspicious input (the CLI prints it as one line)."""
-
-
-def warn(message: str) -> None:
-    warnings.warn(message, InputWarning, stacklevel=3)
-
-
-#: Warnings held back by the CLI until the input is known to be valid (a
-#: refused input prints its one error line and nothing else).
-_held: list | None = None
-
-
-def hold_warnings() -> None:
-    """Hold :class:`InputWarning` lines until :func:`ready` (the CLI's main)."""
-    global _held
-    _held = []
-
-
-def show_warning(message) -> None:
-    line = f"ftdo: warning: {' '.join(str(message).split())}"
-    if _held is not None:
-        if line not in _held:
-            _held.append(line)
-    else:
-        import sys
-
-        print(line, file=sys.stderr)
-
-
-def ready() -> None:
-    """The input is valid: print the held warnings, and print later ones at once."""
-    global _held
-    held, _held = _held, None
-    if held:
-        import sys
-
-        for line in held:
-            print(line, file=sys.stderr)
-
-
-def drop_warnings() -> None:
-    """The input was refused: forget the held warnings."""
-    global _held
-    _held = None
-
-
 # --------------------------------------------------------------------------- scalars
 
 
-def _is_number(v) -> bool:
+def is_number(v) -> bool:
+    """A real number (a Python or NumPy int or float, never a bool)."""
     return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
 
 
@@ -108,7 +63,7 @@ def number(name: str, v, *, lo=None, hi=None, lo_open=False, hi_open=False,
            allow_inf=False) -> float:
     """A finite real number in [lo, hi] (open ends with ``lo_open``/``hi_open``)."""
     rng = _range_text(lo, hi, lo_open, hi_open)
-    if not _is_number(v):
+    if not is_number(v):
         raise ConfigError(name, v, f"must be a number{rng}")
     x = float(v)
     if math.isnan(x) or (math.isinf(x) and not allow_inf):
@@ -182,7 +137,7 @@ def numbers(name: str, v, *, shapes=None, lo=None, lo_open=False, what="") -> np
     allowed = what or _shapes_text(shapes)
     if isinstance(v, np.ndarray):
         v = v.tolist()
-    flat = _flatten(v)
+    flat = flatten(v)
     if flat is None:
         raise ConfigError(name, v, f"must be {allowed} (numbers, not strings or nested lists)")
     a = np.asarray(v, dtype=float)
@@ -197,17 +152,18 @@ def numbers(name: str, v, *, shapes=None, lo=None, lo_open=False, what="") -> np
     return a
 
 
-def _flatten(v):
-    """The numbers of a rectangular nested list, or None if it is not one."""
-    if _is_number(v):
+def flatten(v):
+    """The numbers of a rectangular nested list (or one number) as a flat list,
+    or None if it is not one."""
+    if is_number(v):
         return [v]
     if isinstance(v, (list, tuple)):
         if not v:
             return []
-        parts = [_flatten(x) for x in v]
+        parts = [flatten(x) for x in v]
         if any(p is None for p in parts):
             return None
-        shapes = {np.shape(np.asarray(x, dtype=object)) if not _is_number(x) else () for x in v}
+        shapes = {np.shape(np.asarray(x, dtype=object)) if not is_number(x) else () for x in v}
         if len(shapes) != 1:
             return None
         return [y for p in parts for y in p]
@@ -464,147 +420,6 @@ def check_x64(dtype: str) -> None:
                               "True) first (JAX would compute in float32); allowed: float32")
 
 
-# --------------------------------------------------------------------------- model pieces
-
-
-def arm(a, name="arm"):
-    """A concrete arm: physical values, and at most :data:`MAX_JOINTS` joints."""
-    from ftdo_jax.arm import TwoLinkArm, validate_arm
-    from ftdo_jax.planar import PlanarArm, validate_planar_arm
-
-    if isinstance(a, PlanarArm):
-        n = a.n_joints
-        if n > MAX_JOINTS:
-            per_step = 8.0 * n**3
-            raise ConfigError(name, f"planar:{n}", f"{n} joints: the Christoffel symbols alone "
-                              f"take {_gib(per_step)} per sample-step (n^3 values); allowed: "
-                              f"at most {MAX_JOINTS} joints")
-        for f in dataclasses.fields(a):
-            v = getattr(a, f.name)
-            if _concrete(v) is not None and _flatten(_tolist(v)) is None:
-                raise ConfigError(f"{name}.{f.name}", v, "must be numbers")
-        validate_planar_arm(a)
-    elif isinstance(a, TwoLinkArm):
-        for f in dataclasses.fields(a):
-            v = getattr(a, f.name)
-            c = _concrete(v)
-            if c is not None and c.ndim != 0:
-                raise ConfigError(f"{name}.{f.name}", _tolist(v), "must be a single number")
-        validate_arm(a)
-    elif not hasattr(a, "n_joints"):
-        raise ConfigError(name, type(a).__name__, "must be an arm (TwoLinkArm or PlanarArm)")
-    return a
-
-
-def _concrete(v):
-    try:
-        return np.asarray(v, dtype=float)
-    except Exception:  # a tracer, or not numbers
-        return None
-
-
-def _tolist(v):
-    a = _concrete(v)
-    return a.tolist() if a is not None else v
-
-
-def reference(ref, n: int, name="reference"):
-    """A reference on ``n`` joints (None: the default, put on ``n`` joints)."""
-    from ftdo_jax.reference import SinusoidReference
-
-    if ref is None:
-        r = SinusoidReference()
-        return r if n == 2 else r.for_joints(n)
-    if isinstance(ref, SinusoidReference):
-        for f in dataclasses.fields(ref):
-            v = getattr(ref, f.name)
-            if _concrete(v) is None and not _is_traced(v):
-                raise ConfigError(f"{name}.{f.name}", v, "must be numbers")
-            if _concrete(v) is not None:
-                numbers(f"{name}.{f.name}", _tolist(v), shapes=[(), (n,)],
-                        what=f"a number or one finite number per joint ({n})")
-        return ref
-    if not callable(ref):
-        raise ConfigError(name, ref, "must be a callable t -> q_d(t)")
-    return ref
-
-
-def disturbance(dist, name="disturbance"):
-    """A planar end-effector force: its fields have 2 axes (multisine: K x 2)."""
-    from ftdo_jax.disturbance import ConstantForce, MultiSineForce, SinusoidForce
-
-    if dist is None:
-        return dist
-    shapes = {SinusoidForce: [(), (2,)], ConstantForce: [(), (2,)],
-              MultiSineForce: [(None, 2)]}.get(type(dist))
-    if shapes is not None:
-        for f in dataclasses.fields(dist):
-            v = getattr(dist, f.name)
-            if _concrete(v) is not None or not _is_traced(v):
-                numbers(f"{name}.{f.name}", _tolist(v), shapes=shapes,
-                        what="a number or 2 finite numbers (the force's x and y)"
-                        if type(dist) is not MultiSineForce else "a K x 2 table of finite numbers")
-        return dist
-    if not callable(dist):
-        raise ConfigError(name, dist, "must be a callable t -> f(t) of shape (2,)")
-    return dist
-
-
-def _is_traced(v) -> bool:
-    import jax
-
-    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(v))
-
-
-def gains_for(controller, gains, n: int):
-    """The controller's gains on ``n`` joints (None: its defaults, put on n joints),
-    checked against the controller and the joint count."""
-    from ftdo_jax.gains import Gains, validate_gains
-
-    if gains is None:
-        gains = controller.gains_type()
-        if n != 2 and hasattr(gains, "for_joints"):
-            gains = gains.for_joints(n)
-    if not isinstance(gains, controller.gains_type):
-        raise ConfigError("gains", type(gains).__name__,
-                          f"controller {controller.name!r} takes {controller.gains_type.__name__}")
-    if isinstance(gains, Gains):
-        validate_gains(gains, n)
-    elif not _is_traced(gains):
-        default = controller.gains_type()
-        for f in dataclasses.fields(gains) if dataclasses.is_dataclass(gains) else ():
-            v = getattr(gains, f.name)
-            if not _is_number(getattr(default, f.name)) and _concrete(getattr(default, f.name)) is None:
-                continue  # a setting (a string, a flag), checked by the controller
-            a = _concrete(v)
-            if a is None or isinstance(v, (bool, str)):
-                if isinstance(v, (bool, str)) or not callable(v):
-                    raise ConfigError(f"gains.{f.name}", v, "must be a number or a list of numbers")
-                continue
-            if not np.all(np.isfinite(a)):
-                raise ConfigError(f"gains.{f.name}", a.tolist(), "must be finite (no NaN or inf)")
-            if a.ndim > 1 or (a.ndim == 1 and a.shape != (n,)):
-                raise ConfigError(f"gains.{f.name}", a.tolist(),
-                                  f"must be a scalar or have one value per joint ({n})")
-        if controller.validate is not None:
-            controller.validate(gains)
-    return gains
-
-
-def stable_dt(gains, dt: float, eps: float, name="dt") -> None:
-    """The step must be within RK4's stability limit for these gains (as ``simulate``)."""
-    from ftdo_jax.gains import Gains
-
-    if not isinstance(gains, Gains) or _is_traced(gains):
-        return
-    from ftdo_jax.simulate import fastest_rate, max_stable_dt
-
-    dt_max = max_stable_dt(gains, eps)
-    if dt > dt_max:
-        raise ConfigError(name, dt, f"too large for RK4 stability with these gains and eps = "
-                          f"{eps}: the fastest rate is {fastest_rate(gains, eps):.4g}/s, use "
-                          f"dt <= {dt_max:.3g}")
-
 
 def tol(v, name="tol") -> float:
     x = number(name, v, lo=0)
@@ -618,79 +433,8 @@ def eps(v, name="eps") -> float:
     return number(name, v, lo=0)
 
 
-def horizon(t_final: float, gains) -> None:
-    """Warn when the horizon is shorter than the observer's bound T4."""
-    from ftdo_jax.gains import Gains
-
-    if not isinstance(gains, Gains) or _is_traced(gains):
-        return
-    from ftdo_jax.bounds import bound_T4
-
-    t4 = float(bound_T4(gains))
-    if t_final < t4:
-        warn(f"t_final = {t_final:g} s is shorter than the observer's bound T4 = {t4:.4g} s: "
-             "observer_rms (measured for t >= T4) covers no sample")
-
-
-def exact_gradient(gains, eps_value: float) -> None:
-    """Warn when a rollout with exact signed powers (eps = 0) is differentiated."""
-    if eps_value != 0:
-        return
-    import jax
-
-    for x in jax.tree_util.tree_leaves(gains):
-        t = x
-        while isinstance(t, jax.core.Tracer):
-            if type(t).__name__ in ("JVPTracer", "LinearizeTracer"):
-                warn("eps = 0 under differentiation: gradients through exact signed powers are "
-                     "wrong by orders of magnitude (|e1|^(m/n - 1) is unbounded at e1 = 0); "
-                     "use eps > 0, e.g. 1e-4")
-                return
-            t = getattr(t, "primal", None) if hasattr(t, "primal") else getattr(t, "val", None)
-
-
 #: |q| beyond this [rad] counts as divergence (``simulate``'s and the studies' q_bound).
 Q_BOUND = 100.0
-
-
-def initial_state(name: str, v, n: int, q_bound: float | None = None) -> None:
-    """q0 / q̇0 of ``n`` joints, finite, |q0| within ``q_bound`` (skipped when traced)."""
-    if _is_traced(v):
-        return
-    a = _concrete(v)
-    if a is None:
-        raise ConfigError(name, v, f"must be one finite number per joint ({n})")
-    if a.shape[-1:] != (n,):
-        raise ConfigError(name, a.tolist(), f"must have one value per joint ({n})")
-    if not np.all(np.isfinite(a)):
-        raise ConfigError(name, a.tolist(), "must be finite numbers (no NaN or inf)")
-    if q_bound is not None and np.any(np.abs(a) > q_bound):
-        raise ConfigError(name, a.tolist(), f"|q0| beyond the divergence bound {q_bound:g} rad "
-                          "would count as diverged at once; allowed: |q0| <= q_bound")
-
-
-def scenario_config(cfg, n: int):
-    """A ScenarioConfig whose per-joint boxes fit ``n`` joints."""
-    from ftdo_jax.scenarios import ScenarioConfig
-
-    if not isinstance(cfg, ScenarioConfig):
-        raise ConfigError("scenarios", type(cfg).__name__, "must be a ScenarioConfig")
-    for f in ("q0", "dq0", "q0_low", "q0_high", "dq0_low", "dq0_high"):
-        v = getattr(cfg, f)
-        if len(v) not in (1, n):
-            raise ConfigError(f"scenarios.{f}", list(v),
-                              f"must have one value per joint ({n}) or one value")
-    for f in dataclasses.fields(cfg):
-        v = getattr(cfg, f.name)
-        if f.name == "tau_max" or isinstance(v, str) or v is None:
-            continue  # tau_max = inf: no actuator limit
-        a = _concrete(v)
-        if a is not None and a.dtype.kind == "f" and not np.all(np.isfinite(a)):
-            raise ConfigError(f"scenarios.{f.name}", _tolist(v), "must be finite (no NaN or inf)")
-    if cfg.multisine_components > MAX_MULTISINE:
-        raise ConfigError("scenarios.multisine_components", cfg.multisine_components,
-                          f"allowed: at most {MAX_MULTISINE} components per axis")
-    return cfg
 
 
 #: Components per axis of the multisine family.
@@ -716,96 +460,6 @@ def unused(cfg: dict, keys: dict, command: str) -> None:
             if k in cfg[table]:
                 warn(f"[{table}] {k} is not used by {command} ({why})")
 
-
-# --------------------------------------------------------------------------- entry points
-
-
-def simulate_inputs(*, q0, dq0, n: int, t_final, dt, eps_value, save_every, gains,
-                    dtype, q_bound=None) -> None:
-    """What ``simulate`` checks beyond its own: finite initial state, a whole
-    number of steps, resources, and exact-power gradients."""
-    initial_state("q0", q0, n, q_bound)
-    initial_state("dq0", dq0, n)
-    n_steps = steps(t_final, dt)
-    name = np.dtype(dtype).name if dtype is not None else "float64"
-    check_float32_steps(n_steps, name, t_final)
-    if isinstance(save_every, int) and save_every >= 1:
-        check_resources(n_steps=n_steps, n_joints=n, itemsize=np.dtype(dtype).itemsize,
-                        stored_samples=n_steps // save_every + 1, value=t_final)
-    exact_gradient(gains, eps_value)
-
-
-def study_spec(spec, dtype=None, *, n_runs: int = 1):
-    """Check a :class:`~ftdo_jax.study.StudySpec` and fill its defaults.
-
-    Returns the spec with ``gains``, ``model`` and ``reference`` set; the
-    defaults follow the model's joint count (the paper's gains and reference
-    put on n joints by their ``for_joints``).
-    """
-    from ftdo_jax.arm import TwoLinkArm
-    from ftdo_jax.controllers import get_controller
-    from ftdo_jax.study import LoopSpec, StudySpec
-
-    if not isinstance(spec, StudySpec):
-        raise ConfigError("spec", type(spec).__name__, "must be a StudySpec")
-    loop = spec.loop
-    if not isinstance(loop, LoopSpec):
-        raise ConfigError("loop", type(loop).__name__, "must be a LoopSpec")
-    ctrl = get_controller(loop.controller)
-    n = integer("n", spec.n, lo=0, hi=MAX_SAMPLES)
-    integer("seed", spec.seed, lo=0, hi=MAX_SEED)
-    integer("chunk", spec.chunk, lo=1)
-    if spec.block is not None:
-        integer("block", spec.block, lo=1)
-    dname = dtype_name("dtype", dtype) if dtype is not None else None
-    if dname is not None:
-        check_x64(dname)
-    n_steps = steps(loop.t_final, loop.dt)
-    check_float32_steps(n_steps, dname or "float64", loop.t_final)
-    eps_value = eps(loop.eps, "eps")
-    tol(loop.tol)
-    number("t_obs", loop.t_obs, lo=0)
-    number("q_bound", loop.q_bound, lo=0, lo_open=True)
-    model = TwoLinkArm() if spec.model is None else spec.model
-    arm(model, "model")
-    nj = model.n_joints
-    gains = gains_for(ctrl, spec.gains, nj)
-    stable_dt(gains, loop.dt, eps_value)
-    ref = reference(spec.reference, nj)
-    scenario_config(spec.scenarios, nj)
-    sc = spec.scenarios
-    if sc.has("initial_state"):
-        lo, hi, name = np.asarray(sc.q0_low), np.asarray(sc.q0_high), "scenarios.q0_low/q0_high"
-    else:
-        lo = hi = np.asarray(sc.q0)
-        name = "scenarios.q0"
-    nearest = np.where((lo <= 0) & (hi >= 0), 0.0, np.minimum(np.abs(lo), np.abs(hi)))
-    if np.any(nearest > loop.q_bound):
-        raise ConfigError(name, [lo.tolist(), hi.tolist()] if lo is not hi else lo.tolist(),
-                          f"lies beyond the divergence bound q_bound = {loop.q_bound:g} rad "
-                          "(every run would count as diverged at once)")
-    if spec.block is not None:
-        check_block(spec.block, nj)
-    check_resources(n_steps=n_steps, n_samples=max(n, 1), n_joints=nj, n_runs=n_runs, value=n)
-    return dataclasses.replace(spec, gains=gains, model=model, reference=ref)
-
-
-def draw_inputs(n, config, nominal_arm, start, dtype) -> None:
-    """Arguments of ``draw_scenarios``."""
-    from ftdo_jax.arm import TwoLinkArm
-
-    n = integer("n", n, lo=0, hi=MAX_SAMPLES)
-    start = integer("start", start, lo=0, hi=MAX_SAMPLES)
-    if start + n > MAX_SAMPLES + 1:
-        raise ConfigError("start", start, f"start + n must be <= 2^32 (32-bit sample indices); "
-                          f"got start + n = {start + n}")
-    a = TwoLinkArm() if nominal_arm is None else nominal_arm
-    if not _is_traced(a):
-        arm(a, "nominal_arm")
-    if config is not None:
-        scenario_config(config, a.n_joints)
-    if dtype is not None:
-        check_x64(dtype_name("dtype", dtype))
 
 
 # --------------------------------------------------------------------------- output

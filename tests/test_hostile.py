@@ -531,7 +531,8 @@ def test_hostile_command_line(case, world, capsys, compiled):
 def _lib_cases():
     import jax
 
-    from ftdo_jax import Gains, PlanarArm, TwoLinkArm, simulate, validate
+    from ftdo_jax import Gains, PlanarArm, TwoLinkArm, simulate
+    from ftdo_jax.arm import check_arm
     from ftdo_jax.config import load_gains_file
     from ftdo_jax.gains import gains_from_dict, validate_gains
     from ftdo_jax.planar import default_planar_arm
@@ -589,7 +590,7 @@ def _lib_cases():
         ("from-dict-string", lambda: gains_from_dict({"k1": "x"}), "gains.k1"),
         ("from-dict-list", lambda: gains_from_dict([1, 2]), "gains"),
         ("scenario-noise-nan", lambda: ScenarioConfig(noise_q=nan), "noise_q"),
-        ("planar-arm-nan", lambda: validate.arm(
+        ("planar-arm-nan", lambda: check_arm(
             PlanarArm(mass=(nan,), length=(1.0,), com=(0.5,), inertia=(0.1,))), "arm.mass"),
         ("load-gains-list", lambda: load_gains_file(_LIB_ROOT[0] / "gains" / "list.json"), "gains"),
         ("store-manifest-corrupt", lambda: ChunkStore(
@@ -668,11 +669,10 @@ def test_eps_zero_under_grad_warns(monkeypatch):
 
 
 def test_library_defaults_follow_the_arms_joint_count():
-    from ftdo_jax import validate
     from ftdo_jax.planar import default_planar_arm
     from ftdo_jax.study import StudySpec
 
-    spec = validate.study_spec(StudySpec(model=default_planar_arm(3), n=4))
+    spec = StudySpec(model=default_planar_arm(3), n=4).checked()
     assert np.shape(spec.gains.kappa4) == (3,) and np.shape(spec.reference.amplitude) == (3,)
     fp = StudySpec(model=default_planar_arm(3), n=4).fingerprint()
     assert fp == spec.fingerprint()  # the fingerprint sees the same defaults

@@ -1,0 +1,167 @@
+"""What the ``ftdo`` commands share: the argument parser and its loop options,
+the closed-loop settings they resolve from ``--config`` and the command line,
+and the XLA settings per command.
+
+The commands (:mod:`ftdo_jax.cli`, :mod:`ftdo_jax.experiments`,
+:mod:`ftdo_jax.tune`) import this module; it imports none of them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from ftdo_jax.runtime import configure_xla
+
+
+def tables(args) -> dict | None:
+    """The config tables the commands add (``args.config_tables``, which
+    :func:`ftdo_jax.cli.build_parser` sets), for ``load_toml``."""
+    return getattr(args, "config_tables", None)
+
+
+def setup_dtype(dtype: str) -> None:
+    """float64 (the CLI's default) turns on jax_enable_x64; float32 leaves it off."""
+    import jax
+
+    jax.config.update("jax_enable_x64", dtype == "float64")
+
+
+class Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line on stderr (exit status 2)."""
+
+    def error(self, message):
+        print(f"ftdo: error: {' '.join(message.split())} (see {self.prog} --help)",
+              file=sys.stderr)
+        sys.exit(2)
+
+
+def common_parser() -> argparse.ArgumentParser:
+    """Options shared by the subcommands that run the closed loop."""
+    p = Parser(add_help=False)
+    p.add_argument("--dtype", choices=("float64", "float32"), default=None,
+                   help="floating-point precision (default: [simulation] dtype of --config, "
+                        "else float64)")
+    return p
+
+
+def add_loop_options(p: argparse.ArgumentParser, *, t_final: float | None = 5.0) -> None:
+    """Options that describe one closed loop (controller, arm, gains, steps)."""
+    p.add_argument("--config", metavar="FILE.toml", help="read settings from a TOML file; "
+                   "command-line options override it")
+    p.add_argument("--controller", help="controller (default bfttc_ftdo): "
+                   "bfttc_ftdo, bfttc, ctpd, or another registered one")
+    p.add_argument("--arm", help="arm model: two_link (default), planar:N, or FILE.toml")
+    p.add_argument("--gains", metavar="FILE", help="gains from a JSON (ftdo tune) or TOML file")
+    if t_final is not None:
+        p.add_argument("--t-final", type=float, help=f"horizon in seconds (default {t_final})")
+    p.add_argument("--dt", type=float, help="RK4 step in seconds (default 1e-3)")
+    p.add_argument("--eps", type=float, help="signed-power regularisation; 0 = exact paper form "
+                   "(default 1e-4)")
+
+
+class LoopSettings(dict):
+    """Resolved settings of one closed loop (a dict with attribute access)."""
+
+    __getattr__ = dict.__getitem__
+
+
+def resolve_loop(args, *, t_final_default: float = 5.0) -> LoopSettings:
+    """Merge defaults, ``--config`` and command-line options into pytrees, checked.
+
+    Everything is validated here, before anything runs: types and finiteness,
+    per-joint shapes against the arm's joint count (defaults are put on the
+    arm's joints; values the user gives must fit exactly), a whole number of
+    RK4 steps within the step limit, and RK4 stability of the gains.
+    """
+    from ftdo_jax import validate
+    from ftdo_jax.bounds import warn_short_horizon
+    from ftdo_jax.config import (
+        arm_from_spec,
+        disturbance_from_table,
+        load_gains_file,
+        load_toml,
+        reference_from_table,
+    )
+    from ftdo_jax.controllers import get_controller
+    from ftdo_jax.errors import ConfigError
+    from ftdo_jax.gains import gains_from_dict
+    from ftdo_jax.powers import DEFAULT_EPS
+    from ftdo_jax.reference import check_reference
+    from ftdo_jax.stability import check_stable_dt
+
+    cfg = load_toml(args.config, tables(args)) if getattr(args, "config", None) else {}
+    sim = dict(cfg.get("simulation", {}))
+    pick = lambda name, default: (  # noqa: E731
+        getattr(args, name) if getattr(args, name, None) is not None else sim.get(name, default)
+    )
+    controller = get_controller(validate.string("controller", pick("controller", "bfttc_ftdo")))
+    arm_spec = getattr(args, "arm", None)
+    if arm_spec is not None and not str(arm_spec).strip():
+        raise ConfigError("arm", arm_spec, "must name an arm: two_link, planar:N or FILE.toml")
+    if arm_spec and arm_spec.endswith(".toml"):
+        arm_table = load_toml_arm(arm_spec, tables(args))
+        arm = arm_from_spec(arm_table.pop("kind", "two_link"), arm_table)
+    else:
+        arm = arm_from_spec(arm_spec or "two_link", cfg.get("arm"))
+    n = arm.n_joints
+    base = controller.gains_type()
+    if n != 2 and hasattr(base, "for_joints"):
+        base = base.for_joints(n)  # the defaults follow the arm; given values must fit it
+    if getattr(args, "gains", None):
+        gains = load_gains_file(args.gains, base)
+    elif "gains" in cfg:
+        if not cfg["gains"]:
+            validate.warn("[gains] is empty: running the controller's default gains")
+        gains = gains_from_dict(cfg["gains"], base)
+    else:
+        gains = base
+    gains = controller.gains_for(gains, n)
+    if "reference" in cfg:
+        reference = check_reference(reference_from_table(cfg["reference"]), n)
+    else:
+        reference = None if n == 2 else check_reference(None, n)
+    t_final = pick("t_final", t_final_default)
+    dt = pick("dt", 1e-3)
+    eps = validate.eps(pick("eps", DEFAULT_EPS))
+    n_steps = validate.steps(t_final, dt)
+    dtype = getattr(args, "dtype", None) or "float64"
+    validate.check_float32_steps(n_steps, dtype, t_final)
+    check_stable_dt(gains, float(dt), eps)
+    warn_short_horizon(float(t_final), gains)
+    return LoopSettings(
+        controller=controller.name, arm=arm, gains=gains, t_final=float(t_final),
+        dt=float(dt), eps=float(eps), n_steps=n_steps,
+        reference=reference,
+        disturbance=disturbance_from_table(cfg.get("disturbance")) if "disturbance" in cfg else None,
+        sim=sim,
+    )
+
+
+def load_toml_arm(path, tables_=None) -> dict:
+    """The ``[arm]`` table of an arm file (``tables_``: the tools' tables it may hold)."""
+    from ftdo_jax.config import load_toml
+
+    data = load_toml(path, tables_)
+    return dict(data.get("arm", {}))
+
+
+#: The commands whose programs run on one device (single rollouts, small
+#: batches, the tuner's sequential gradient steps): one host device whose
+#: programs each run on one thread (``configure_xla(threads=1)``; the
+#: ``ftdo_jax.runtime`` docstring says why). The others (studies, sweeps and
+#: the benchmark) get one host device per CPU core.
+ONE_THREAD_COMMANDS = frozenset({"simulate", "bounds", "reproduce", "planar-example", "tune",
+                                 "worst-case", "plot"})
+
+
+def configure_runtime(command, environ=None) -> str:
+    """XLA's settings for ``command`` (:data:`ONE_THREAD_COMMANDS` or one host
+    device per core, and XLA's fast-compile CPU preset), in ``environ``
+    (default ``os.environ``) before anything starts JAX's backend. Returns
+    the new ``XLA_FLAGS``."""
+    environ = os.environ if environ is None else environ
+    if command in ONE_THREAD_COMMANDS:
+        return configure_xla(host_devices=1, threads=1, environ=environ)
+    return configure_xla(host_devices=0, environ=environ)
