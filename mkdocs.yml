@@ -23,7 +23,7 @@ nav:
       - Fixed-time bounds: bounds.md
   - Library:
       - Using the library: library.md
-      - Your own controller or arm: extending.md
+      - Your own controller, arm or recorder: extending.md
       - API reference: api.md
   - Paper notes: paper-notes.md
 

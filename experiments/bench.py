@@ -679,18 +679,17 @@ def rk4_layout_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 5) 
       samples, ``t_final``) built with each layout; the runs alternate between
       the layouts, and the figure is the median of ``repeats``.
     """
-    import functools
 
     import jax
     import jax.numpy as jnp
 
     import ftdo_jax.study as study
-    from ftdo_jax import Gains, TwoLinkArm
+    from ftdo_jax import Gains, TwoLinkArm, integrate
     from ftdo_jax._pytree import as_arrays
     from ftdo_jax.closed_loop import LoopArgs, LoopState, make_vector_field
     from ftdo_jax.controllers import get_controller
     from ftdo_jax.disturbance import as_disturbance
-    from ftdo_jax.integrate import rk4_step, rollout
+    from ftdo_jax.integrate import rk4_step, rollout, trajectory_recorder
     from ftdo_jax.reference import as_reference
     from ftdo_jax.scenarios import ScenarioConfig, draw_scenarios
 
@@ -708,13 +707,16 @@ def rk4_layout_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 5) 
     for name, compact in (("peeled", False), ("compact", True)):
         one = jax.jit(lambda a, g, r, d, y, compact=compact: rollout(
             make_vector_field(ctrl, EPS), y, LoopArgs(a, a, g, r, d), dt=DT, n_steps=1000,
-            include_final=True, compact=compact))
+            recorder=trajectory_recorder(), include_final=True, compact=compact))
         lowered = one.lower(arm, gains, ref, dist, y0)
         c0 = time.process_time()
         lowered.compile()
         out[name] = {"compile_cpu_s": time.process_time() - c0}
         # the study's step is traced (and compiled) with this layout
-        with mock.patch.object(study, "rk4_step", functools.partial(rk4_step, compact=compact)):
+        def step(*a, compact=compact, **kw):
+            return rk4_step(*a, **{**kw, "compact": compact})
+
+        with mock.patch.object(integrate, "rk4_step", step):
             fn = jax.jit(lambda s, g, m, r: study.batch_metrics(s, g, m, r, spec))
             jax.block_until_ready(fn(scen, gains, arm, ref))
         runs[name] = fn
@@ -1175,9 +1177,9 @@ def one_device_rows(mode: str, log=print) -> list[dict]:
 
 def one_device_environ(environ=os.environ) -> dict:
     """``environ`` with the XLA settings of ``ftdo``'s one-device commands
-    (``ftdo_jax.cli.configure_runtime``): one host device, whose programs run on
+    (``ftdo_jax.commands.configure_runtime``): one host device, whose programs run on
     one thread; other ``XLA_FLAGS`` are kept."""
-    from ftdo_jax.cli import configure_runtime
+    from ftdo_jax.commands import configure_runtime
     from ftdo_jax.runtime import without_flags
 
     env = dict(environ)

@@ -5,6 +5,7 @@ Importing this package never changes JAX's global configuration; turn on
 float64 yourself (``jax.config.update("jax_enable_x64", True)``) if you want it.
 """
 
+from ftdo_jax._pytree import as_arrays
 from ftdo_jax.arm import (
     TwoLinkArm,
     coriolis_matrix,
@@ -33,16 +34,26 @@ from ftdo_jax.disturbance import (
 )
 from ftdo_jax.errors import ConfigError, DivergedError
 from ftdo_jax.gains import Gains, gains_from_dict, gains_to_dict, validate_gains
-from ftdo_jax.integrate import rk4_step, rollout
+from ftdo_jax.integrate import (
+    FINAL_STATE,
+    Recorder,
+    Rollout,
+    Sample,
+    rk4_step,
+    rollout,
+    trajectory_recorder,
+)
 from ftdo_jax.metrics import Metrics, convergence_time, trajectory_metrics
 from ftdo_jax.planar import PlanarArm
 from ftdo_jax.powers import DEFAULT_EPS, sig, sig_powers
 from ftdo_jax.reference import SinusoidReference, reference_derivatives
-from ftdo_jax.simulate import Trajectory, max_stable_dt, simulate
+from ftdo_jax.simulate import Trajectory, simulate
+from ftdo_jax.stability import max_stable_dt
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "FINAL_STATE", "Recorder", "Rollout", "Sample", "as_arrays", "trajectory_recorder",
     "Bounds", "CONTROLLERS", "ConfigError", "ConstantForce", "Controller", "DEFAULT_EPS",
     "DivergedError", "Gains", "LoopArgs", "LoopOutputs", "LoopState", "Metrics",
     "MultiSineForce", "NoForce", "PDGains", "PlanarArm", "SinusoidForce", "SinusoidReference", "Trajectory",

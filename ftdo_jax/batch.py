@@ -1,17 +1,17 @@
-"""Final states of a batch of closed-loop rollouts, struct of arrays.
+"""Batched closed-loop rollouts: the one rollout over a batch, in either layout.
 
-``batch_rollout`` runs the closed loop of :func:`ftdo_jax.simulate` (the same
-``make_vector_field`` and ``rk4_step``, the same divergence freeze) for a
-batch of initial states, arms, gains, references or forces, and keeps only
-the final state and the integral of ‖e1‖², so memory is O(batch). Its
-per-sample functions run struct of arrays (:mod:`ftdo_jax.soa`): one (B,)
-array per entry of q, q̇, M, …, which the CPU backend compiles into
-contiguous, vectorised loops. ``tests/test_batch.py`` checks it against
-``simulate`` to 1e-10 in float64.
+:func:`closed_loop_batch` runs :func:`ftdo_jax.integrate.rollout` of the closed
+loop (:func:`~ftdo_jax.closed_loop.make_vector_field`) for a batch of samples,
+in one of two layouts: ``"soa"`` (struct of arrays, :mod:`ftdo_jax.soa`: one
+(B,) array per entry of q, q̇, M, …, which the CPU backend compiles into
+contiguous, vectorised loops) or ``"vmap"`` (``jax.vmap`` of the one-sample
+rollout). The study engine (:func:`ftdo_jax.study.batch_metrics`), the tuner's
+objective (``tune/objective.py``) and :func:`batch_rollout` call it with their
+own recorder.
 
-Studies with metrics are :func:`ftdo_jax.study.run_study` (random scenarios,
-chunked, over all devices) and :func:`ftdo_jax.study.run_batch`; this module
-is the plain batched rollout (and the one ``ftdo bench`` times).
+``batch_rollout`` keeps only the final state and the integral of ‖e1‖², so
+memory is O(batch); ``tests/test_batch.py`` checks it against ``simulate`` to
+1e-10 in float64.
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jax import lax
 
 from ftdo_jax._pytree import as_arrays
 from ftdo_jax.arm import TwoLinkArm
@@ -29,10 +28,11 @@ from ftdo_jax.closed_loop import LoopArgs, LoopState, make_vector_field
 from ftdo_jax.controllers import get_controller
 from ftdo_jax.disturbance import as_disturbance
 from ftdo_jax.errors import ConfigError
-from ftdo_jax.integrate import _finite, rk4_step
+from ftdo_jax.integrate import FINAL_STATE, SAMPLE, SOA, Recorder, Rollout, rollout
+from ftdo_jax.online import sums_recorder
 from ftdo_jax.powers import DEFAULT_EPS
 from ftdo_jax.reference import as_reference
-from ftdo_jax.soa import shared, soa_call, spread, tree_batched, tree_shared, tree_unbatch
+from ftdo_jax.soa import soa_call, tree_batched, tree_shared, tree_unbatch
 
 #: The inputs that may carry a leading batch axis.
 BATCHABLE = ("arm", "model", "gains", "reference", "disturbance")
@@ -58,9 +58,68 @@ class BatchResult(NamedTuple):
     t_diverged: Any
 
 
+#: The layouts of :func:`closed_loop_batch`.
+BATCH_LAYOUTS = ("soa", "vmap")
+
+
+def closed_loop_batch(controller, eps: float, setup, inputs, shared_inputs, *,
+                      recorder: Recorder = FINAL_STATE, dt: float, n_steps, layout: str = "soa",
+                      model_is_plant: bool = False, q_bound=100.0, include_final: bool = False,
+                      checkpoint=False) -> Rollout:
+    """The one rollout of the closed loop over a batch (batch-leading results).
+
+    Args:
+      controller: a :class:`~ftdo_jax.controllers.Controller` (already wrapped
+        for noise or saturation where a scenario asks for it).
+      eps: signed-power regularisation (static).
+      setup: ``setup(x, shared) -> (LoopArgs, q0, dq0)`` for one sample ``x``
+        of ``inputs``.
+      inputs: pytree whose leaves carry a leading batch axis B.
+      shared_inputs: pytree shared by the batch.
+      recorder: what each rollout keeps (:class:`~ftdo_jax.integrate.Recorder`).
+      dt, n_steps: RK4 step (static) and number of steps (int, or traced: see
+        :func:`~ftdo_jax.integrate.rollout`).
+      layout: ``"soa"`` (struct of arrays) or ``"vmap"``.
+      model_is_plant: the controller's model is the plant (see
+        :func:`~ftdo_jax.closed_loop.make_vector_field`).
+      q_bound: |q| beyond this [rad] counts as divergence (may be traced).
+      include_final, checkpoint: as for :func:`~ftdo_jax.integrate.rollout`.
+
+    Returns:
+      A :class:`~ftdo_jax.integrate.Rollout` whose leaves have a leading batch axis.
+    """
+    if layout not in BATCH_LAYOUTS:
+        raise ConfigError("layout", layout, f"allowed: {', '.join(BATCH_LAYOUTS)}")
+    f = make_vector_field(controller, eps, model_is_plant=model_is_plant)
+
+    def init(args, q0, dq0):
+        return LoopState(q0, dq0, controller.init(args.gains, q0, dq0))
+
+    def bounded(y):
+        return jnp.all(jnp.abs(y.q) <= q_bound)
+
+    kw = dict(dt=dt, n_steps=n_steps, recorder=recorder, bounded=bounded,
+              include_final=include_final, checkpoint=checkpoint)
+    if layout == "vmap":
+        def one(x):
+            args, q0, dq0 = setup(x, shared_inputs)
+            return rollout(f, init(args, q0, dq0), args, layout=SAMPLE, **kw)
+
+        return jax.vmap(one)(inputs)
+    b = int(jax.tree_util.tree_leaves(inputs)[0].shape[0])
+    args, q0, dq0 = soa_call(setup, tree_batched(inputs), tree_shared(shared_inputs))
+    y0 = soa_call(init, args, q0, dq0, spread=True)
+    return tree_unbatch(rollout(f, y0, args, layout=SOA, **kw), b)
+
+
+def ise_recorder(n_joints: int, dtype, dt: float) -> Recorder:
+    """∫‖e1‖² dt over the steps (rectangle rule, samples 0 … N − 1)."""
+    return sums_recorder(n_joints, dtype, ("sum_sq",), lambda acc, n_steps: dt * acc.sum_sq)
+
+
 def make_batch_rollout(controller: str = "bfttc_ftdo", eps: float = DEFAULT_EPS, *, dt: float,
                        n_steps: int, q_bound: float = 100.0, model_is_plant: bool = False,
-                       batched: tuple = (), checkpoint: bool = True):
+                       batched: tuple = (), checkpoint: bool = True, layout: str = "soa"):
     """A pure function ``run(arm, model, gains, reference, disturbance, q0, dq0) -> BatchResult``.
 
     Jittable and differentiable (``jax.grad`` of ``run(...).ise.mean()`` with
@@ -74,11 +133,11 @@ def make_batch_rollout(controller: str = "bfttc_ftdo", eps: float = DEFAULT_EPS,
       model_is_plant: the controller's model is the plant (``model`` is then
         not read; see :func:`ftdo_jax.closed_loop.make_vector_field`).
       batched: names among :data:`BATCHABLE` whose leaves carry a leading batch axis.
-      checkpoint: wrap each step in ``jax.checkpoint`` (the default, as
-        :func:`ftdo_jax.integrate.rollout`: reverse mode keeps one carry per
-        step and recomputes the stages; about half the gradient's cost of
-        storing them, ``ftdo bench`` rows ``jax_grad``, ``jax_grad_checkpoint``).
-        No effect without differentiation.
+      checkpoint: each step under ``jax.checkpoint`` (the default, as
+        :func:`ftdo_jax.integrate.rollout`): reverse mode keeps one carry per
+        step and recomputes the stages (``ftdo bench`` rows ``jax_grad``,
+        ``jax_grad_checkpoint``). No effect without differentiation.
+      layout: ``"soa"`` or ``"vmap"`` (:func:`closed_loop_batch`).
 
     ``q0`` and ``dq0`` have shape (B, n).
     """
@@ -86,45 +145,21 @@ def make_batch_rollout(controller: str = "bfttc_ftdo", eps: float = DEFAULT_EPS,
     for name in batched:
         if name not in BATCHABLE:
             raise ConfigError("batched", name, f"allowed: {', '.join(BATCHABLE)}")
-    f = make_vector_field(ctrl, eps, model_is_plant=model_is_plant)
 
-    def init(q0, dq0, gains):
-        return LoopState(q0, dq0, ctrl.init(gains, q0, dq0))
-
-    def freeze(y, y_new, div, t_div, ise, e1, t):
-        ok = _finite(y_new) & jnp.all(jnp.abs(y_new.q) <= q_bound)
-        t_div = jnp.where((~ok) & (~div), t + dt, t_div)
-        div = div | (~ok)
-        y = jax.tree_util.tree_map(lambda u, v: jnp.where(div, u, v), y, y_new)
-        return y, div, t_div, ise + dt * jnp.sum(e1**2)
-
-    def vector_field(t, y, args):
-        return soa_call(f, t, y, args, spread=True)
+    def setup(x, shared_in):
+        parts = {**shared_in, **x}
+        return (LoopArgs(parts["arm"], parts["model"], parts["gains"], parts["reference"],
+                         parts["disturbance"]), parts["q0"], parts["dq0"])
 
     def run(arm, model, gains, reference, disturbance, q0, dq0):
-        b = q0.shape[0]
-        dtype = q0.dtype
-        lift = {name: (tree_batched if name in batched else tree_shared)(x) for name, x in
-                zip(BATCHABLE, (arm, model, gains, reference, disturbance), strict=True)}
-        args = LoopArgs(lift["arm"], lift["model"], lift["gains"], lift["reference"],
-                        lift["disturbance"])
-        q0s, dq0s = tree_batched(q0), tree_batched(dq0)
-        y0 = soa_call(init, q0s, dq0s, args.gains, spread=True)
-
-        def step(carry, k):
-            y, div, t_div, ise = carry
-            t = k.astype(dtype) * dt
-            y_new, out = rk4_step(vector_field, t, y, dt, args)
-            e1 = soa_call(lambda q, r: q - r, y.q, out.q_ref)
-            return soa_call(freeze, y, y_new, div, t_div, ise, e1, t, spread=True), None
-
-        if checkpoint:
-            step = jax.checkpoint(step)
-        carry0 = spread((y0, shared(jnp.asarray(False)), shared(jnp.asarray(jnp.inf, dtype)),
-                         shared(jnp.zeros((), dtype))), b)
-        (y, div, t_div, ise), _ = lax.scan(step, carry0, jnp.arange(n_steps))
-        y, div, t_div, ise = tree_unbatch((y, div, t_div, ise), b)
-        return BatchResult(y.q, y.dq, y.ctrl, ise, div, t_div)
+        named = dict(zip(BATCHABLE, (arm, model, gains, reference, disturbance), strict=True))
+        inputs = {k: v for k, v in named.items() if k in batched} | {"q0": q0, "dq0": dq0}
+        shared_in = {k: v for k, v in named.items() if k not in batched}
+        r = closed_loop_batch(ctrl, eps, setup, inputs, shared_in,
+                              recorder=ise_recorder(q0.shape[-1], q0.dtype, dt), dt=dt,
+                              n_steps=n_steps, layout=layout, model_is_plant=model_is_plant,
+                              q_bound=q_bound, checkpoint=checkpoint)
+        return BatchResult(r.y.q, r.y.dq, r.y.ctrl, r.record, r.diverged, r.t_diverged)
 
     return run
 
@@ -163,7 +198,7 @@ def batch_rollout(arm=None, gains=None, q0=(0.2, 0.2), dq0=None, *, t_final: flo
     Returns:
       A :class:`BatchResult` (batch-leading arrays).
     """
-    from ftdo_jax.simulate import _check_settings
+    from ftdo_jax.simulate import check_settings
 
     ctrl = get_controller(controller)
     arm = TwoLinkArm() if arm is None else arm
@@ -171,7 +206,7 @@ def batch_rollout(arm=None, gains=None, q0=(0.2, 0.2), dq0=None, *, t_final: flo
     if model_is_plant is None:
         model_is_plant = model is None
     model = arm if model is None else model
-    n_steps = _check_settings(t_final, dt, 1, eps)
+    n_steps = check_settings(t_final, dt, 1, eps)
     q0 = jnp.asarray(q0)
     if dtype is None:
         dtype = q0.dtype if jnp.issubdtype(q0.dtype, jnp.floating) else jnp.result_type(float)

@@ -1,16 +1,30 @@
-"""Fixed-step RK4 and a ``lax.scan`` rollout.
+"""Fixed-step RK4 and the one rollout of the library.
 
 Vector fields follow diffrax: ``f(t, y, args) -> (dy, aux)`` where ``y`` is any
 pytree and ``aux`` a pytree of outputs at (t, y) (torques, estimates) that the
-rollout records; RK4 returns the aux of its first stage, which is evaluated at
-(t_k, y_k) anyway, so recording costs no extra evaluation.
+rollout hands to its recorder; RK4 returns the aux of its first stage, which is
+evaluated at (t_k, y_k) anyway, so recording costs no extra evaluation.
+
+:func:`rollout` is the only step loop of ftdo-jax: ``simulate``, the batched
+rollout, the study engine, the tuner's objective and the worst-case search all
+call it. What it keeps is an argument, a :class:`Recorder` (optax's
+``init``/``update`` pattern, diffrax's ``SaveAt(fn=...)``): the trajectory, the
+online metrics, the tuner's objective terms, or nothing but the final state.
+How a batch is laid out is another argument, a :class:`Layout`: one sample (and
+``jax.vmap`` outside for a batch), or struct of arrays (:mod:`ftdo_jax.soa`).
+Every function the rollout calls per step — the vector field, the recorder,
+the divergence check — is written for one sample.
 """
 
 from __future__ import annotations
 
+from typing import Any, Callable, NamedTuple
+
 import jax
 import jax.numpy as jnp
 from jax import lax
+
+from ftdo_jax.soa import soa_call
 
 
 def _axpy(a, x, y):
@@ -62,82 +76,237 @@ def rk4_step(f, t, y, dt, args, *, compact: bool = False):
     return y_next, aux
 
 
-def _finite(tree):
-    leaves = jax.tree_util.tree_leaves(tree)
+def all_finite(tree):
+    """() bool: every leaf of ``tree`` is finite."""
     ok = jnp.array(True)
-    for leaf in leaves:
+    for leaf in jax.tree_util.tree_leaves(tree):
         ok = ok & jnp.all(jnp.isfinite(leaf))
     return ok
 
 
-def rollout(f, y0, args, *, dt: float, n_steps: int, save_every: int = 1, bounded=None, t0=0.0,
-            include_final: bool = False, compact: bool = False, checkpoint: bool = True):
-    """Integrate ``f`` with RK4 for ``n_steps`` steps inside ``lax.scan``.
+# --------------------------------------------------------------------------- recorders
 
-    A step whose result is non-finite, or fails ``bounded(y)``, marks the
-    rollout diverged; from then on the state is frozen at its last good value,
-    so no NaN spreads, and the time of divergence is kept.
+
+class Sample(NamedTuple):
+    """What a recorder sees at each iteration of the rollout (one sample).
+
+    Attributes:
+      k: () int32 index of the sample, t_k = t0 + k·dt.
+      t: () its time [s].
+      last: () bool, True for the final sample k = N (recorded after the last
+        step; its own step is discarded).
+      y: the state at t_k.
+      out: the vector field's aux at (t_k, y_k).
+    """
+
+    k: Any
+    t: Any
+    last: Any
+    y: Any
+    out: Any
+
+
+class Recorder(NamedTuple):
+    """What a rollout keeps: pure functions written for one sample.
+
+    Attributes:
+      init: ``init(y0) -> state``, the recorder's state before sample 0.
+      update: ``update(state, sample: Sample) -> state``, once per sample
+        k = 0 … N − 1 (and N with ``include_final``).
+      finalize: ``finalize(state, n_steps) -> result`` after the loop
+        (``n_steps`` may be traced).
+      save: optional ``save(sample) -> pytree`` kept at every sample and
+        returned time-leading (the trajectory); one-sample layout only.
+    """
+
+    init: Callable
+    update: Callable
+    finalize: Callable
+    save: Callable | None = None
+
+
+def _nothing(*_):
+    return ()
+
+
+#: Keeps nothing: the rollout's final state and divergence are the result.
+FINAL_STATE = Recorder(init=_nothing, update=lambda state, sample: state, finalize=_nothing)
+
+
+def trajectory_recorder(fn: Callable | None = None) -> Recorder:
+    """Saves ``fn(sample)`` at every kept sample (default ``(sample.y, sample.out)``)."""
+    return FINAL_STATE._replace(save=fn or (lambda s: (s.y, s.out)))
+
+
+# --------------------------------------------------------------------------- layouts
+
+
+class Layout(NamedTuple):
+    """How the rollout applies its per-sample functions.
+
+    Attributes:
+      name: "sample" or "soa".
+      call: ``call(fn, *args, spread=False)``: ``fn`` (written for one sample)
+        applied to the rollout's values.
+    """
+
+    name: str
+    call: Callable
+
+
+def _direct(fn, *args, spread: bool = False):
+    return fn(*args)
+
+
+#: One sample: the functions are called as they are (batch with ``jax.vmap`` outside).
+SAMPLE = Layout("sample", _direct)
+#: Struct of arrays: values are :class:`ftdo_jax.soa.Soa` pytrees, one (B,)
+#: array per entry, and every function is evaluated by :func:`ftdo_jax.soa.soa_call`.
+SOA = Layout("soa", soa_call)
+
+LAYOUTS = {"sample": SAMPLE, "soa": SOA}
+
+
+class Rollout(NamedTuple):
+    """The result of :func:`rollout`.
+
+    Attributes:
+      y: the state at t0 + N·dt (frozen at the last good state if diverged).
+      record: ``recorder.finalize`` of the recorder's state.
+      saved: ``recorder.save``'s values, time-leading (None without ``save``).
+      diverged: () bool; t_diverged: () time of divergence, +inf if never.
+    """
+
+    y: Any
+    record: Any
+    saved: Any
+    diverged: Any
+    t_diverged: Any
+
+
+def rollout(f, y0, args, *, dt: float, n_steps, recorder: Recorder = FINAL_STATE,
+            layout: Layout = SAMPLE, bounded=None, t0=0.0, include_final: bool = False,
+            save_every: int = 1, compact: bool = False, checkpoint=True) -> Rollout:
+    """Integrate ``f`` with RK4 for ``n_steps`` steps: the one step loop.
+
+    Iteration k (t_k = t0 + k·dt) takes one RK4 step from y_k, hands
+    ``Sample(k, t_k, last, y_k, aux_k)`` to the recorder, and keeps the new
+    state unless it is non-finite or fails ``bounded``: then the rollout is
+    marked diverged at t_k + dt and the state stays frozen at its last good
+    value, so no NaN spreads. With ``include_final`` one more iteration
+    records the final sample (k = N, ``last`` True) and discards its step, so
+    the program holds one copy of ``f``, inside the loop.
 
     Args:
-      f: vector field ``f(t, y, args) -> (dy, aux)``.
-      y0: initial state pytree.
+      f: vector field ``f(t, y, args) -> (dy, aux)``, for one sample.
+      y0: initial state pytree (:class:`~ftdo_jax.soa.Soa` leaves under
+        :data:`SOA`).
       args: pytree passed to ``f``.
       dt: step (static).
-      n_steps: number of steps (static); must be a multiple of ``save_every``.
-      save_every: keep every k-th sample (bounds memory).
-      bounded: optional ``y -> bool`` (False = diverged).
+      n_steps: number of steps: a Python int, or a traced int (the loop is
+        then a ``lax.fori_loop`` whose program does not depend on it; no
+        ``save``, no reverse-mode gradient).
+      recorder: what to keep (:class:`Recorder`; default the final state only).
+      layout: :data:`SAMPLE` or :data:`SOA`.
+      bounded: optional per-sample ``y -> bool`` (False = diverged).
       t0: initial time.
-      include_final: also record the final sample (state and aux at
-        t0 + n_steps·dt), from extra iterations of the same loop whose steps
-        are discarded (one with ``save_every`` = 1, a block of ``save_every``
-        otherwise), so the program needs no copy of ``f`` outside the loop.
+      include_final: also record the final sample (see above).
+      save_every: keep every k-th saved sample (bounds memory; must divide
+        ``n_steps``); the recorder's ``update`` still sees every sample.
       compact: one copy of ``f`` in the step (:func:`rk4_step`).
-      checkpoint: ``jax.checkpoint`` each RK4 step (the default): under
-        reverse-mode differentiation the backward pass recomputes a step's
-        stages from the state it started from instead of storing them, so it
-        keeps O(n_steps × state) rather than every stage's intermediates.
-        Without differentiation nothing changes. On the CPU the stored
-        intermediates cost more than the recomputation (``ftdo bench``, rows
-        ``simulate_grad`` and ``simulate_grad_stored``).
+      checkpoint: ``True``: each iteration under ``jax.checkpoint``, so reverse
+        mode keeps one carry per step and recomputes the step's stages
+        (O(N) carries instead of every stage's intermediates); an int K > 0:
+        also checkpoint chunks of K iterations, which keeps one carry per
+        chunk plus one chunk's (O(N/K + K)); ``False``: none. Values are the
+        same either way, and nothing changes without differentiation.
 
     Returns:
-      ``(ys, auxs, y_final, diverged, t_diverged)``: ``ys`` and ``auxs`` are
-      time-leading with ``n_steps // save_every`` samples at t0, t0 + k dt, …,
-      plus the final one if ``include_final``; ``t_diverged`` is +inf if never.
+      A :class:`Rollout`.
     """
+    call = layout.call
+    static_n = isinstance(n_steps, int)
+    if not static_n and (recorder.save is not None or save_every != 1 or
+                         checkpoint not in (True, False)):
+        raise ValueError("rollout: a traced n_steps takes no save, save_every or chunks")
+    if recorder.save is not None and layout is not SAMPLE:
+        raise ValueError("rollout: save (a trajectory) needs the one-sample layout")
+    if save_every < 1 or (static_n and n_steps % save_every):
+        raise ValueError(f"rollout: save_every = {save_every} must divide n_steps = {n_steps}")
     dtype = jax.tree_util.tree_leaves(y0)[0].dtype
-    n_blocks = n_steps // save_every + int(include_final)
-    n_iter = n_blocks * save_every
+    n_record = n_steps + int(include_final)  # iterations that record a sample
+    chunk = 0 if isinstance(checkpoint, bool) else int(checkpoint)
+    if save_every > 1:
+        n_iter = (n_steps // save_every + int(include_final)) * save_every
+    elif chunk and chunk < n_steps:
+        n_iter = -(-n_record // chunk) * chunk
+    else:
+        chunk = 0
+        n_iter = n_record
+    padded = static_n and n_iter > n_record  # iterations that must change nothing
 
-    def advance(t, y, args):
-        return rk4_step(f, t, y, dt, args, compact=compact)
+    def vector_field(t, y, a):
+        return call(f, t, y, a, spread=True)
 
-    if checkpoint:
-        advance = jax.checkpoint(advance, prevent_cse=False)
+    def update(state, sample, pad):
+        new = recorder.update(state, sample)
+        if not padded:
+            return new
+        return jax.tree_util.tree_map(lambda u, v: jnp.where(pad, u, v), state, new)
 
-    def step(carry, k):
-        y, div, t_div = carry
-        t = t0 + k.astype(dtype) * dt
-        y_new, aux = advance(t, y, args)
-        ok = _finite(y_new)
+    def freeze(y, y_new, div, t_div, t, last):
+        ok = all_finite(y_new)
         if bounded is not None:
             ok = ok & bounded(y_new)
-        past = k >= n_steps  # include_final's extra iterations: they record, never step
-        newly = (~ok) & (~div) & (~past)
-        t_div = jnp.where(newly, t + dt, t_div)
-        div = div | newly
-        y_next = jax.tree_util.tree_map(lambda a, b: jnp.where(div | past, a, b), y, y_new)
-        return (y_next, div, t_div), (y, aux)
+        ok = ok | last
+        t_div = jnp.where((~ok) & (~div), t + dt, t_div)
+        div = div | (~ok)
+        y = jax.tree_util.tree_map(lambda u, v: jnp.where(div | last, u, v), y, y_new)
+        return y, div, t_div
 
-    def block(carry, b):
-        ks = b * save_every + jnp.arange(save_every)
-        carry, (ys, auxs) = lax.scan(step, carry, ks)
-        first = jax.tree_util.tree_map(lambda x: x[0], (ys, auxs))
-        return carry, first
+    def body(carry, k):
+        y, div, t_div, rec = carry
+        t = k.astype(dtype) * dt
+        if not (isinstance(t0, (int, float)) and t0 == 0):
+            t = t0 + t
+        last = k >= n_steps
+        y_new, out = rk4_step(vector_field, t, y, dt, args, compact=compact)
+        sample = Sample(k, t, last, y, out)
+        rec = call(update, rec, sample, k >= n_record, spread=True)
+        saved = recorder.save(sample) if recorder.save is not None else None
+        y, div, t_div = call(freeze, y, y_new, div, t_div, t, last, spread=True)
+        return (y, div, t_div, rec), saved
 
-    carry0 = (y0, jnp.array(False), jnp.array(jnp.inf, dtype=dtype))
-    if save_every == 1:
-        (y_fin, div, t_div), (ys, auxs) = lax.scan(step, carry0, jnp.arange(n_iter))
+    if checkpoint is not False:
+        body = jax.checkpoint(body, prevent_cse=False)
+
+    def start(y):
+        return jnp.asarray(False), jnp.asarray(jnp.inf, dtype)
+
+    div0, t_div0 = call(start, y0, spread=True)
+    carry = (y0, div0, t_div0, call(recorder.init, y0, spread=True))
+    saved = None
+    if not static_n:
+        carry = lax.fori_loop(0, n_iter, lambda k, c: body(c, k)[0], carry)
+    elif save_every > 1:
+        def block(c, b):
+            c, s = lax.scan(body, c, b * save_every + jnp.arange(save_every))
+            return c, jax.tree_util.tree_map(lambda x: x[0], s)
+
+        carry, saved = lax.scan(block, carry, jnp.arange(n_iter // save_every))
+    elif chunk:
+        @jax.checkpoint
+        def run_chunk(c, ks):
+            return lax.scan(body, c, ks)
+
+        carry, saved = lax.scan(run_chunk, carry, jnp.arange(n_iter).reshape(-1, chunk))
+        saved = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), saved)
     else:
-        (y_fin, div, t_div), (ys, auxs) = lax.scan(block, carry0, jnp.arange(n_blocks))
-    return ys, auxs, y_fin, div, t_div
+        carry, saved = lax.scan(body, carry, jnp.arange(n_iter))
+    y, div, t_div, rec = carry
+    if recorder.save is None:
+        saved = None
+    elif padded:
+        saved = jax.tree_util.tree_map(lambda x: x[:n_record], saved)
+    record = call(recorder.finalize, rec, n_steps)
+    return Rollout(y, record, saved, div, t_div)

@@ -16,19 +16,30 @@ rounding, ~1e-12 relative in float64):
     chattering       = Σ_{1≤k≤N} Σ_j |τ_k − τ_{k−1}| / t_N
     observer_rms     = √(Σ_{t_k ≥ t_obs} Σ_j (ω̂ − ω)² / max(count, 1))
     chattering_ss    = Σ_{t_{k−1} ≥ t_ss} Σ_j |τ_k − τ_{k−1}| / (h · max(count_ss, 1))
+
+Three further sums serve the tuner's objective (``tune/objective.py``): Σ_{k<N} ‖τ‖²,
+the log-sum-exp of |τ|/T over every sample (a smooth peak torque) and
+Σ_{k<N} σ(log(max_j |e1_j| / tol) / s) (a smooth convergence time). Each sum is
+kept only when asked for (``init_accumulator(..., fields=...)``); an absent
+one is ``None`` and costs nothing per step. :func:`metrics_recorder` and
+:func:`sums_recorder` plug the accumulator into :func:`ftdo_jax.integrate.rollout`.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any, NamedTuple
 
+import jax
 import jax.numpy as jnp
 
+from ftdo_jax.integrate import Recorder
 from ftdo_jax.metrics import DEFAULT_T_SS, Metrics
 
 
 class Accumulator(NamedTuple):
-    """Running sums of one rollout (all () except ``prev_tau`` (n,)).
+    """Running sums of one rollout (all () except ``prev_tau`` (n,)); a sum
+    that was not asked for is ``None``.
 
     Attributes:
       last_over: index of the last sample with max_j |e1_j| > tol (−1: none).
@@ -42,33 +53,58 @@ class Accumulator(NamedTuple):
       ss_chatter, ss_count: Σ_j |τ_k − τ_{k−1}| summed over the steps that
         start at t_{k−1} ≥ t_ss, and their number.
       prev_in_ss: whether the previous sample's time was ≥ t_ss.
+      tau_sq: Σ_{k<N} Σ_j τ².
+      lse: log Σ_{k≤N} Σ_j exp(|τ|/T) (−inf before any sample).
+      soft_out: Σ_{k<N} σ(log(max_j |e1_j| / tol) / s).
     """
 
-    last_over: Any
-    sum_abs: Any
-    sum_sq: Any
-    sum_sq_all: Any
-    peak: Any
-    chatter: Any
-    prev_tau: Any
-    obs_sum: Any
-    obs_count: Any
-    ss_chatter: Any
-    ss_count: Any
-    prev_in_ss: Any
+    last_over: Any = None
+    sum_abs: Any = None
+    sum_sq: Any = None
+    sum_sq_all: Any = None
+    peak: Any = None
+    chatter: Any = None
+    prev_tau: Any = None
+    obs_sum: Any = None
+    obs_count: Any = None
+    ss_chatter: Any = None
+    ss_count: Any = None
+    prev_in_ss: Any = None
+    tau_sq: Any = None
+    lse: Any = None
+    soft_out: Any = None
 
 
-def init_accumulator(n_joints: int, dtype) -> Accumulator:
-    """Empty sums for a rollout with ``n_joints`` joints."""
+#: The sums :func:`finalize` needs for :class:`~ftdo_jax.metrics.Metrics`.
+METRIC_SUMS = ("last_over", "sum_abs", "sum_sq", "sum_sq_all", "peak", "chatter", "prev_tau",
+               "obs_sum", "obs_count", "ss_chatter", "ss_count", "prev_in_ss")
+#: Sums that need τ of the previous sample.
+_NEEDS_PREV = ("chatter", "ss_chatter")
+
+
+def init_accumulator(n_joints: int, dtype, fields=METRIC_SUMS) -> Accumulator:
+    """Empty sums for a rollout with ``n_joints`` joints (only ``fields``)."""
+    unknown = set(fields) - set(Accumulator._fields)
+    if unknown:
+        raise ValueError(f"init_accumulator: unknown sums {sorted(unknown)}")
+    fields = set(fields)
+    if fields & set(_NEEDS_PREV):
+        fields.add("prev_tau")
+    if "ss_chatter" in fields:
+        fields.update(("ss_count", "prev_in_ss"))
+    if "obs_sum" in fields:
+        fields.add("obs_count")
     z = jnp.zeros((), dtype)
     zi = jnp.zeros((), jnp.int32)
-    return Accumulator(jnp.asarray(-1, jnp.int32), z, z, z, z, z, jnp.zeros(n_joints, dtype),
-                       z, zi, z, zi, jnp.asarray(False))
+    empty = {"last_over": jnp.asarray(-1, jnp.int32), "prev_tau": jnp.zeros(n_joints, dtype),
+             "obs_count": zi, "ss_count": zi, "prev_in_ss": jnp.asarray(False),
+             "lse": jnp.asarray(-jnp.inf, dtype)}
+    return Accumulator(**{f: empty.get(f, z) for f in Accumulator._fields if f in fields})
 
 
 def accumulate(acc: Accumulator, k, t, e1, tau, omega, omega_hat, *, tol, t_obs,
-               last=False, t_ss=DEFAULT_T_SS) -> Accumulator:
-    """Add sample k (time t) to ``acc``.
+               last=False, t_ss=DEFAULT_T_SS, temperature=None, sharpness=None) -> Accumulator:
+    """Add sample k (time t) to the sums present in ``acc``.
 
     Args:
       acc: the sums up to sample k − 1.
@@ -78,35 +114,59 @@ def accumulate(acc: Accumulator, k, t, e1, tau, omega, omega_hat, *, tol, t_obs,
       t_ss: start of the steady-state chattering window [s] (default
         :data:`~ftdo_jax.metrics.DEFAULT_T_SS`).
       last: True for the final sample N (a bool or a traced () bool): it
-        enters rmse, peak, chattering, convergence and observer error, not
-        iae/ise.
+        enters rmse, peak, chattering, convergence, observer error and the
+        smooth peak, not iae/ise, Σ τ² or the smooth convergence time.
+      temperature: T of the smooth peak (``lse``) [N m].
+      sharpness: s of the smooth convergence time (``soft_out``).
     """
-    over = jnp.max(jnp.abs(e1)) > tol
-    a_abs = jnp.sum(jnp.abs(e1))
-    a_sq = jnp.sum(e1**2)
+    new = {}
+    has = lambda name: getattr(acc, name) is not None  # noqa: E731
     first = k == 0
-    dtau = jnp.where(first, 0.0, jnp.sum(jnp.abs(tau - acc.prev_tau)))
-    in_obs = t >= t_obs
-    ss_step = jnp.logical_and(jnp.logical_not(first), acc.prev_in_ss)
-    return Accumulator(
-        last_over=jnp.where(over, jnp.asarray(k, jnp.int32), acc.last_over),
-        sum_abs=jnp.where(last, acc.sum_abs, acc.sum_abs + a_abs),
-        sum_sq=jnp.where(last, acc.sum_sq, acc.sum_sq + a_sq),
-        sum_sq_all=acc.sum_sq_all + a_sq,
-        peak=jnp.maximum(acc.peak, jnp.max(jnp.abs(tau))),
-        chatter=acc.chatter + dtau,
-        prev_tau=tau,
-        obs_sum=acc.obs_sum + jnp.where(in_obs, jnp.sum((omega_hat - omega) ** 2), 0.0),
-        obs_count=acc.obs_count + jnp.where(in_obs, e1.shape[-1], 0).astype(jnp.int32),
-        ss_chatter=acc.ss_chatter + jnp.where(ss_step, dtau, 0.0),
-        ss_count=acc.ss_count + ss_step.astype(jnp.int32),
-        prev_in_ss=jnp.asarray(t >= t_ss),
-    )
+    if has("last_over") or has("soft_out"):
+        err = jnp.max(jnp.abs(e1))
+    if has("last_over"):
+        new["last_over"] = jnp.where(err > tol, jnp.asarray(k, jnp.int32), acc.last_over)
+    if has("sum_abs"):
+        new["sum_abs"] = jnp.where(last, acc.sum_abs, acc.sum_abs + jnp.sum(jnp.abs(e1)))
+    if has("sum_sq") or has("sum_sq_all"):
+        a_sq = jnp.sum(e1**2)
+    if has("sum_sq"):
+        new["sum_sq"] = jnp.where(last, acc.sum_sq, acc.sum_sq + a_sq)
+    if has("sum_sq_all"):
+        new["sum_sq_all"] = acc.sum_sq_all + a_sq
+    if has("peak"):
+        new["peak"] = jnp.maximum(acc.peak, jnp.max(jnp.abs(tau)))
+    if has("prev_tau"):
+        dtau = jnp.where(first, 0.0, jnp.sum(jnp.abs(tau - acc.prev_tau)))
+        new["prev_tau"] = tau
+    if has("chatter"):
+        new["chatter"] = acc.chatter + dtau
+    if has("obs_sum"):
+        in_obs = t >= t_obs
+        new["obs_sum"] = acc.obs_sum + jnp.where(in_obs, jnp.sum((omega_hat - omega) ** 2), 0.0)
+        new["obs_count"] = acc.obs_count + jnp.where(in_obs, e1.shape[-1], 0).astype(jnp.int32)
+    if has("ss_chatter"):
+        ss_step = jnp.logical_and(jnp.logical_not(first), acc.prev_in_ss)
+        new["ss_chatter"] = acc.ss_chatter + jnp.where(ss_step, dtau, 0.0)
+        new["ss_count"] = acc.ss_count + ss_step.astype(jnp.int32)
+        new["prev_in_ss"] = jnp.asarray(t >= t_ss)
+    if has("tau_sq"):
+        new["tau_sq"] = jnp.where(last, acc.tau_sq, acc.tau_sq + jnp.sum(tau**2))
+    if has("lse"):
+        # log(e^a + e^b) written out (jnp.logaddexp is a custom_jvp call, which the
+        # struct-of-arrays layout runs whole); a = −inf before the first sample
+        b = jax.nn.logsumexp(jnp.abs(tau) / temperature)
+        m = jnp.maximum(acc.lse, b)
+        new["lse"] = m + jnp.log(jnp.exp(acc.lse - m) + jnp.exp(b - m))
+    if has("soft_out"):
+        z = (jnp.log(jnp.maximum(err, jnp.finfo(err.dtype).tiny)) - math.log(tol)) / sharpness
+        new["soft_out"] = jnp.where(last, acc.soft_out, acc.soft_out + jax.nn.sigmoid(z))
+    return acc._replace(**new)
 
 
 def finalize(acc: Accumulator, *, n_samples: int, h: float, n_joints: int) -> Metrics:
     """The :class:`Metrics` of a rollout with samples k = 0 … ``n_samples`` − 1
-    (N = n_samples − 1) spaced ``h``."""
+    (N = n_samples − 1) spaced ``h`` (``acc`` holds :data:`METRIC_SUMS`)."""
     dtype = acc.sum_sq.dtype
     N = n_samples - 1
     t_last = jnp.asarray(N, dtype) * jnp.asarray(h, dtype)
@@ -119,3 +179,36 @@ def finalize(acc: Accumulator, *, n_samples: int, h: float, n_joints: int) -> Me
         peak_torque=acc.peak, chattering=acc.chatter / t_last, observer_rms=obs,
         chattering_ss=acc.ss_chatter / (jnp.maximum(acc.ss_count, 1).astype(dtype) * h),
     )
+
+
+def sums_recorder(n_joints: int, dtype, fields, finish, **settings) -> Recorder:
+    """A :class:`~ftdo_jax.integrate.Recorder` of the closed loop's sums.
+
+    Args:
+      n_joints, dtype: of the rollout.
+      fields: which sums of :class:`Accumulator` to keep.
+      finish: ``finish(acc, n_steps) -> result``.
+      **settings: the keyword arguments of :func:`accumulate` (``tol``,
+        ``t_obs``, ``t_ss``, ``temperature``, ``sharpness``); traced values allowed.
+    """
+    settings.setdefault("tol", 0.0)
+    settings.setdefault("t_obs", 0.0)
+
+    def init(y0):
+        return init_accumulator(n_joints, dtype, fields)
+
+    def update(acc, s):
+        return accumulate(acc, s.k, s.t, s.y.q - s.out.q_ref, s.out.tau, s.out.omega,
+                          s.out.omega_hat, last=s.last, **settings)
+
+    return Recorder(init, update, finish)
+
+
+def metrics_recorder(n_joints: int, dtype, *, h: float, tol, t_obs, t_ss) -> Recorder:
+    """The :class:`Metrics` of the closed loop, online (samples 0 … N, spacing ``h``):
+    the study engine's recorder."""
+
+    def finish(acc, n_steps):
+        return finalize(acc, n_samples=n_steps + 1, h=h, n_joints=n_joints)
+
+    return sums_recorder(n_joints, dtype, METRIC_SUMS, finish, tol=tol, t_obs=t_obs, t_ss=t_ss)

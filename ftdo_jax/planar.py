@@ -41,6 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ftdo_jax import validate
 from ftdo_jax._pytree import pytree_dataclass
 from ftdo_jax.arm import (
     TwoLinkArm,
@@ -53,7 +54,8 @@ from ftdo_jax.arm import (
     potential_energy,
 )
 from ftdo_jax.errors import ConfigError
-from ftdo_jax.integrate import rollout
+from ftdo_jax.integrate import rollout, trajectory_recorder
+from ftdo_jax.tracing import concrete_array
 
 #: Per-link fields of a PlanarArm (arrays of length n).
 LINK_FIELDS = ("mass", "length", "com", "inertia")
@@ -93,6 +95,22 @@ class PlanarArm:
     @property
     def n_joints(self) -> int:
         return int(np.shape(self.mass)[-1])
+
+    def checked(self, name: str = "arm") -> "PlanarArm":
+        """This arm, checked: at most :data:`~ftdo_jax.validate.MAX_JOINTS`
+        joints, numbers in every field, physical values
+        (:func:`validate_planar_arm`); traced fields are not checked."""
+        n = self.n_joints
+        if n > validate.MAX_JOINTS:
+            raise ConfigError(name, f"planar:{n}", f"{n} joints: the Christoffel symbols alone "
+                              f"take {8.0 * n**3 / 2**30:.3g} GiB per sample-step (n^3 values); "
+                              f"allowed: at most {validate.MAX_JOINTS} joints")
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            a = concrete_array(v)
+            if a is not None and validate.flatten(a.tolist()) is None:
+                raise ConfigError(f"{name}.{f.name}", v, "must be numbers")
+        return validate_planar_arm(self)
 
     @classmethod
     def from_two_link(cls, arm: TwoLinkArm) -> "PlanarArm":
@@ -262,8 +280,9 @@ def _unforced(t, y, arm):
 
 @functools.partial(jax.jit, static_argnames=("dt", "n_steps", "save_every"))
 def _unforced_energy(arm, q0, dq0, *, dt, n_steps, save_every):
-    (qs, dqs), _, _, div, _ = rollout(_unforced, (q0, dq0), arm, dt=dt, n_steps=n_steps,
-                                      save_every=save_every, include_final=True)
+    r = rollout(_unforced, (q0, dq0), arm, dt=dt, n_steps=n_steps, save_every=save_every,
+                recorder=trajectory_recorder(lambda s: s.y), include_final=True)
+    (qs, dqs), div = r.saved, r.diverged
     T = jax.vmap(lambda x, v: kinetic_energy(arm, x, v))(qs, dqs)
     V = jax.vmap(lambda x: potential_energy(arm, x))(qs)
     return qs, T, V, div
@@ -413,14 +432,6 @@ def planar_arm_from_table(spec: str = "planar", table: dict | None = None) -> Pl
                     g=float(g))
     return validate_planar_arm(arm)
 
-
-def _register_kind():
-    from ftdo_jax.config import register_arm_kind
-
-    register_arm_kind("planar", planar_arm_from_table)
-
-
-_register_kind()
 
 
 __all__ = [

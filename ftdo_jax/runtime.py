@@ -17,12 +17,9 @@ XLA's CPU client sizes its thread pools when the backend starts: one thread
 per CPU core, or the value of the ``NPROC`` environment variable. With one
 host device and the default pool, XLA hands parts of each program to the
 pool's other threads, which cost CPU time between the small kernels of a
-closed-loop step and gain little or no wall time. ``ftdo bench --threads``
-measures both side by side (2-core VM, float64, medians of three alternating
-rounds): the nominal batched rollout costs 1.9 times the CPU time per
-sample-step at batch 64 and 1.6 times at batch 4096 with the default pool,
-and the tuner's step on a batch of 8 3.3 times the CPU time and 2.0 times
-the wall time (docs/performance.md). ``configure_xla(threads=1)`` sets
+closed-loop step and gain little or no wall time (``ftdo bench --threads``
+measures both side by side; the figures are in docs/performance.md).
+``configure_xla(threads=1)`` sets
 ``NPROC=1``: ``ftdo``'s one-device commands (``ONE_THREAD_COMMANDS`` in
 :mod:`ftdo_jax.cli`) run that way, on one host device; studies run one host
 device per core instead, which keeps every core busy.
@@ -34,18 +31,15 @@ get :data:`TUNER_COMPILER_OPTIONS`, per program, when they are compiled
 options, so they can still be called inside another ``jit``): LLVM
 vectorises their loops for 512-bit registers where the CPU has them. Their
 arrays are short (a batch of 8 scenarios, times a dozen tangent lanes in
-forward mode); the wider vectors make the forward-mode step about a fifth
-cheaper and the objective a few per cent cheaper, with the same bits
-(``ftdo bench``'s ``tune_*`` rows against the ``tune_*_plain`` rows,
-compiled without them). The batched rollouts and studies keep XLA's width:
-at batch 4096 their forward rollouts under ``--xla_cpu_prefer_vector_width=512``
-differ from XLA's default by less than their spread (``ftdo bench --xla-flags``).
+forward mode), and one 512-bit register holds 8 doubles; the results are the
+same bits (``ftdo bench``'s ``tune_*`` rows against the ``tune_*_plain``
+rows, compiled without them). The batched rollouts and studies keep XLA's
+width (``ftdo bench --xla-flags`` compares them).
 
 :func:`unroll_threefry` makes JAX lower its threefry PRNG on CPU with the 20
 rounds written out, as it does on GPU, instead of a five-iteration while loop.
-The random bits are the same, and XLA CPU compiles the unrolled form much
-faster (``ftdo bench --compile``: the study's scenario draw in 1.5 CPU s
-against 3.8, its whole block program in 4.4 against 6.8).
+The random bits are the same, and XLA CPU compiles the unrolled form faster
+(``ftdo bench --compile`` measures it; docs/performance.md).
 :mod:`ftdo_jax.scenarios` calls it before it draws scenarios or measurement
 noise, so every study, sweep and tuning run uses it.
 """

@@ -51,12 +51,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ftdo_jax import validate
 from ftdo_jax._pytree import as_arrays, pytree_dataclass
-from ftdo_jax.arm import TwoLinkArm
+from ftdo_jax.arm import TwoLinkArm, check_arm
+from ftdo_jax.closed_loop import LoopArgs
 from ftdo_jax.controllers import Controller, get_controller
 from ftdo_jax.errors import ConfigError
 from ftdo_jax.planar import PlanarArm, n_perturbation_factors, perturb_planar_arm
 from ftdo_jax.runtime import unroll_threefry
+from ftdo_jax.stability import check_stable_dt
+from ftdo_jax.tracing import concrete_array, is_concrete
 
 DISTURBANCE_FAMILIES = ("sinusoid", "multisine", "step", "pulse")
 FAMILIES = (*DISTURBANCE_FAMILIES, "model_error", "payload", "initial_state", "noise", "saturation")
@@ -295,15 +299,31 @@ class ScenarioConfig:
     def has(self, family: str) -> bool:
         return family in self.families
 
+    def checked(self, n: int) -> "ScenarioConfig":
+        """This config, checked for ``n`` joints: per-joint boxes of one value
+        or ``n``, finite numbers (``tau_max`` = inf means no actuator limit),
+        at most :data:`~ftdo_jax.validate.MAX_MULTISINE` multisine components."""
+        for f in ("q0", "dq0", "q0_low", "q0_high", "dq0_low", "dq0_high"):
+            v = getattr(self, f)
+            if len(v) not in (1, n):
+                raise ConfigError(f"scenarios.{f}", list(v),
+                                  f"must have one value per joint ({n}) or one value")
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.name == "tau_max" or isinstance(v, str) or v is None:
+                continue
+            a = concrete_array(v)
+            if a is not None and a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+                raise ConfigError(f"scenarios.{f.name}", a.tolist(),
+                                  "must be finite (no NaN or inf)")
+        if self.multisine_components > validate.MAX_MULTISINE:
+            raise ConfigError("scenarios.multisine_components", self.multisine_components,
+                              f"allowed: at most {validate.MAX_MULTISINE} components per axis")
+        return self
 
-def _register_config_section():
-    from ftdo_jax.config import register_section
 
-    keys = tuple(f.name for f in dataclasses.fields(ScenarioConfig))
-    register_section("scenarios", keys)
-
-
-_register_config_section()
+#: The keys of a ``[scenarios]`` table: the fields of :class:`ScenarioConfig`.
+SCENARIO_KEYS = tuple(f.name for f in dataclasses.fields(ScenarioConfig))
 
 
 def _joint_box(values, n, name):
@@ -456,6 +476,26 @@ def sample_keys(key, indices):
 DRAW_BLOCK = 256
 
 
+def check_draw_inputs(n, config, nominal_arm, start, dtype) -> None:
+    """The arguments of :func:`draw_scenarios`: counts within 32-bit sample
+    indices, a concrete nominal arm, a config that fits its joints, a dtype
+    JAX computes in."""
+    n = validate.integer("n", n, lo=0, hi=validate.MAX_SAMPLES)
+    start = validate.integer("start", start, lo=0, hi=validate.MAX_SAMPLES)
+    if start + n > validate.MAX_SAMPLES + 1:
+        raise ConfigError("start", start, f"start + n must be <= 2^32 (32-bit sample indices); "
+                          f"got start + n = {start + n}")
+    a = TwoLinkArm() if nominal_arm is None else nominal_arm
+    if is_concrete(a):
+        check_arm(a, "nominal_arm")
+    if config is not None:
+        if not isinstance(config, ScenarioConfig):
+            raise ConfigError("scenarios", type(config).__name__, "must be a ScenarioConfig")
+        config.checked(a.n_joints)
+    if dtype is not None:
+        validate.check_x64(validate.dtype_name("dtype", dtype))
+
+
 def draw_scenarios(key, n: int, config: ScenarioConfig | None = None, nominal_arm=None, *,
                    start: int = 0, dtype=None) -> Scenario:
     """A batch of ``n`` scenarios, samples ``start … start + n − 1`` of ``key``.
@@ -478,12 +518,10 @@ def draw_scenarios(key, n: int, config: ScenarioConfig | None = None, nominal_ar
     Returns:
       A :class:`Scenario` whose every leaf has a leading axis of length n.
     """
-    from ftdo_jax.validate import draw_inputs
-
-    draw_inputs(n, config, nominal_arm, start, dtype)  # ConfigError for bad input
+    check_draw_inputs(n, config, nominal_arm, start, dtype)  # ConfigError for bad input
     config = ScenarioConfig() if config is None else config
     n = int(n)
-    if isinstance(key, jax.core.Tracer):  # under a trace: one program of this n
+    if not is_concrete(key):  # under a trace: one program of this n
         idx = start + jnp.arange(n, dtype=jnp.uint32)
         return draw_from_indices(key, idx, config, nominal_arm, dtype)
     # blocks of DRAW_BLOCK indices: one compiled draw serves every n (the padding
@@ -622,6 +660,20 @@ def wrap_for_scenario(controller, gains, scenario: Scenario, dt: float):
     return ctrl, gains
 
 
+def scenario_setup(controller, dt: float):
+    """``setup(scenario, (gains, model, reference)) -> (LoopArgs, q0, dq0)`` of one
+    scenario, for :func:`ftdo_jax.batch.closed_loop_batch`: the true plant, the
+    scenario's force, and the gains wrapped as the scenario asks
+    (:func:`wrap_for_scenario`)."""
+
+    def setup(s, shared):
+        gains, model, reference = shared
+        _, wgains = wrap_for_scenario(controller, gains, s, dt)
+        return LoopArgs(s.plant, model, wgains, reference, s.disturbance), s.q0, s.dq0
+
+    return setup
+
+
 def simulate_scenario(scenario: Scenario, gains=None, *, controller="bfttc_ftdo", model=None,
                       t_final: float, dt: float = 1e-3, eps: float | None = None,
                       reference=None, noise_hold: float | None = None, **kw):
@@ -639,9 +691,8 @@ def simulate_scenario(scenario: Scenario, gains=None, *, controller="bfttc_ftdo"
     Returns:
       A :class:`~ftdo_jax.simulate.Trajectory` of the true plant.
     """
-    from ftdo_jax.gains import Gains
     from ftdo_jax.powers import DEFAULT_EPS
-    from ftdo_jax.simulate import _is_concrete, max_stable_dt, simulate
+    from ftdo_jax.simulate import simulate
 
     ctrl = get_controller(controller)
     n = scenario.q0.shape[-1]
@@ -654,10 +705,8 @@ def simulate_scenario(scenario: Scenario, gains=None, *, controller="bfttc_ftdo"
             gains = gains.for_joints(n)  # the default gains on the scenario's joints
     model = TwoLinkArm() if model is None else model
     eps = DEFAULT_EPS if eps is None else eps
-    if kw.get("check_dt", True) and isinstance(gains, Gains) and _is_concrete(gains):
-        if dt > max_stable_dt(gains, eps):  # simulate cannot check through the wrappers
-            raise ConfigError("dt", dt, f"too large for RK4 stability with these gains, "
-                              f"use dt <= {max_stable_dt(gains, eps):.3g}")
+    if kw.get("check_dt", True):  # simulate cannot check through the wrappers
+        check_stable_dt(gains, dt, eps)
     wctrl, wgains = wrap_for_scenario(ctrl, gains, scenario,
                                       dt if noise_hold is None else noise_hold)
     return simulate(scenario.plant, wgains, scenario.q0, scenario.dq0, t_final=t_final, dt=dt,
@@ -666,8 +715,9 @@ def simulate_scenario(scenario: Scenario, gains=None, *, controller="bfttc_ftdo"
 
 
 __all__ = [
-    "FAMILIES", "NoisyGains", "SaturatedGains", "Scenario", "ScenarioConfig", "ScenarioForce",
-    "draw_from_indices", "draw_scenario", "draw_scenarios", "force_amplitude", "measurement_noise",
-    "perturb_arm", "sample_keys", "scenario_parameters", "simulate_scenario",
+    "FAMILIES", "NoisyGains", "SCENARIO_KEYS", "SaturatedGains", "Scenario", "ScenarioConfig",
+    "ScenarioForce", "check_draw_inputs", "draw_from_indices", "draw_scenario", "draw_scenarios", "force_amplitude", "measurement_noise",
+    "perturb_arm", "sample_keys", "scenario_parameters", "scenario_setup",
+    "simulate_scenario",
     "with_measurement_noise", "with_saturation", "wrap_for_scenario",
 ]

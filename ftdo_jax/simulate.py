@@ -15,19 +15,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ftdo_jax import validate
 from ftdo_jax._pytree import as_arrays
 from ftdo_jax.arm import validate_arm
 from ftdo_jax.closed_loop import LoopArgs, LoopState, make_vector_field
 from ftdo_jax.controllers import get_controller
 from ftdo_jax.disturbance import as_disturbance
-from ftdo_jax.errors import ConfigError
+from ftdo_jax.errors import ConfigError, warn
 from ftdo_jax.gains import Gains, validate_gains
-from ftdo_jax.integrate import rollout
-from ftdo_jax.powers import DEFAULT_EPS, slope_at_zero
+from ftdo_jax.integrate import rollout, trajectory_recorder
+from ftdo_jax.powers import DEFAULT_EPS
 from ftdo_jax.reference import as_reference
-
-#: RK4's stability limit on the negative real axis: |λ dt| ≤ 2.785.
-RK4_REAL_STABILITY = 2.785
+from ftdo_jax.stability import (  # noqa: F401  (fastest_rate, max_stable_dt: public here too)
+    check_stable_dt,
+    fastest_rate,
+    max_stable_dt,
+)
+from ftdo_jax.tracing import concrete_array, is_concrete, is_differentiated
 
 
 class Trajectory(NamedTuple):
@@ -59,37 +63,10 @@ class Trajectory(NamedTuple):
     t_diverged: Any
 
 
-def fastest_rate(gains, eps: float) -> float:
-    """The fastest linear rate [1/s] of the closed loop near zero error.
-
-    Observer: κ1 + κ4 + κ2·slope(α1) + κ3·slope(β1); control loops:
-    k + α·slope(2 − m/n) + β·slope(m/n), where slope is the regularised
-    signed power's slope at 0 (:func:`ftdo_jax.powers.slope_at_zero`).
-    """
-    g = gains
-    mn = g.m / g.n
-    s_hi, s_lo = slope_at_zero(2 - mn, eps), slope_at_zero(mn, eps)
-    obs = (
-        np.asarray(g.kappa1, float) + np.asarray(g.kappa4, float)
-        + np.asarray(g.kappa2, float) * slope_at_zero(float(np.max(g.alpha1)), eps)
-        + np.asarray(g.kappa3, float) * slope_at_zero(float(np.min(g.beta1)), eps)
-    )
-    ctl = max(float(np.max(g.k0)), float(np.max(g.k1))) + float(np.max(g.alpha)) * s_hi + float(
-        np.max(g.beta)
-    ) * s_lo
-    return float(max(np.max(obs), ctl))
-
-
-def max_stable_dt(gains, eps: float) -> float:
-    """Largest RK4 step stable for the fastest rate of ``gains``."""
-    return RK4_REAL_STABILITY / fastest_rate(gains, eps)
-
-
-def _is_concrete(tree) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
-
-
-def _check_settings(t_final, dt, save_every, eps):
+def check_settings(t_final, dt, save_every, eps) -> int:
+    """The number of steps of a rollout of ``t_final`` in steps of ``dt``: both
+    finite > 0, ``eps`` >= 0, at least one step, and ``save_every`` a positive
+    integer dividing the steps (ConfigError otherwise)."""
     for name, v in (("t_final", t_final), ("dt", dt)):
         if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v <= 0:
             raise ConfigError(name, v, "must be a finite number > 0")
@@ -105,12 +82,51 @@ def _check_settings(t_final, dt, save_every, eps):
     return n_steps
 
 
+def check_initial_state(name: str, v, n: int, q_bound: float | None = None) -> None:
+    """q0 / q̇0 of ``n`` joints, finite, |q0| within ``q_bound`` (skipped when traced)."""
+    if not is_concrete(v):
+        return
+    a = concrete_array(v)
+    if a is None:
+        raise ConfigError(name, v, f"must be one finite number per joint ({n})")
+    if a.shape[-1:] != (n,):
+        raise ConfigError(name, a.tolist(), f"must have one value per joint ({n})")
+    if not np.all(np.isfinite(a)):
+        raise ConfigError(name, a.tolist(), "must be finite numbers (no NaN or inf)")
+    if q_bound is not None and np.any(np.abs(a) > q_bound):
+        raise ConfigError(name, a.tolist(), f"|q0| beyond the divergence bound {q_bound:g} rad "
+                          "would count as diverged at once; allowed: |q0| <= q_bound")
+
+
+def warn_exact_gradient(gains, eps_value: float) -> None:
+    """Warn when a rollout with exact signed powers (eps = 0) is differentiated."""
+    if eps_value == 0 and is_differentiated(gains):
+        warn("eps = 0 under differentiation: gradients through exact signed powers are "
+             "wrong by orders of magnitude (|e1|^(m/n - 1) is unbounded at e1 = 0); "
+             "use eps > 0, e.g. 1e-4")
+
+
+def check_inputs(*, q0, dq0, n: int, t_final, dt, eps_value, save_every, gains,
+                 dtype, q_bound=None) -> None:
+    """What ``simulate`` checks beyond its settings: finite initial state, a
+    whole number of steps, resources, and exact-power gradients."""
+    check_initial_state("q0", q0, n, q_bound)
+    check_initial_state("dq0", dq0, n)
+    n_steps = validate.steps(t_final, dt)
+    name = np.dtype(dtype).name if dtype is not None else "float64"
+    validate.check_float32_steps(n_steps, name, t_final)
+    if isinstance(save_every, int) and save_every >= 1:
+        validate.check_resources(n_steps=n_steps, n_joints=n, itemsize=np.dtype(dtype).itemsize,
+                                 stored_samples=n_steps // save_every + 1, value=t_final)
+    warn_exact_gradient(gains, eps_value)
+
+
 _STATIC = ("controller", "eps", "dt", "n_steps", "save_every", "q_bound")
 
 #: XLA CPU options for one rollout called with concrete arrays (no vmap, jit or
 #: grad around it). Such a program is compile-bound, and XLA's older fusion
-#: emitters compile it in about half the CPU time at the same run speed
-#: (``ftdo bench --compile``); batched programs keep the default emitters,
+#: emitters compile it faster at the same run speed (``ftdo bench --compile``
+#: compares them); batched programs keep the default emitters,
 #: which run them faster.
 SINGLE_ROLLOUT_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
@@ -125,14 +141,14 @@ def _simulate_impl(plant, model, gains, q0, dq0, reference, disturbance, *,
     f = make_vector_field(controller, eps)
     args = LoopArgs(plant, model, gains, reference, disturbance)
     y0 = LoopState(q0, dq0, controller.init(gains, q0, dq0))
-    ys, outs, _, div, t_div = rollout(
-        f, y0, args, dt=dt, n_steps=n_steps, save_every=save_every,
-        bounded=lambda y: jnp.all(jnp.abs(y.q) <= q_bound), include_final=True, compact=True,
-    )
+    r = rollout(f, y0, args, dt=dt, n_steps=n_steps, recorder=trajectory_recorder(),
+                save_every=save_every, bounded=lambda y: jnp.all(jnp.abs(y.q) <= q_bound),
+                include_final=True, compact=True)
+    ys, outs = r.saved
     n_samples = n_steps // save_every
     t = jnp.arange(n_samples + 1, dtype=q0.dtype) * (dt * save_every)
     return Trajectory(t, ys.q, ys.dq, outs.q_ref, outs.tau, outs.omega, outs.omega_hat,
-                      ys.ctrl, div, t_div)
+                      ys.ctrl, r.diverged, r.t_diverged)
 
 
 _simulate = jax.jit(_simulate_impl, static_argnames=_STATIC)
@@ -183,7 +199,7 @@ def simulate(arm, gains=None, q0=(0.2, 0.2), dq0=None, *, t_final: float, dt: fl
     if not isinstance(gains, ctrl.gains_type):
         raise ConfigError("gains", type(gains).__name__,
                           f"controller {ctrl.name!r} takes {ctrl.gains_type.__name__}")
-    n_steps = _check_settings(t_final, dt, save_every, eps)
+    n_steps = check_settings(t_final, dt, save_every, eps)
     model = arm if model is None else model
     n = arm.n_joints
     q0 = jnp.asarray(q0)
@@ -193,37 +209,29 @@ def simulate(arm, gains=None, q0=(0.2, 0.2), dq0=None, *, t_final: float, dt: fl
     dq0 = jnp.zeros_like(q0) if dq0 is None else jnp.asarray(dq0, dtype=dtype)
     for name, v in (("q0", q0), ("dq0", dq0)):
         if v.shape != (n,):
-            raise ConfigError(name, np.asarray(v).tolist() if _is_concrete(v) else v.shape,
+            raise ConfigError(name, np.asarray(v).tolist() if is_concrete(v) else v.shape,
                               f"must have one value per joint ({n})")
-    from ftdo_jax.validate import simulate_inputs  # finite state, whole steps, size, eps = 0 grads
-
-    simulate_inputs(q0=q0, dq0=dq0, n=n, t_final=t_final, dt=dt, eps_value=eps,
-                    save_every=save_every, gains=gains, dtype=dtype)
-    if _is_concrete(arm):
+    check_inputs(q0=q0, dq0=dq0, n=n, t_final=t_final, dt=dt, eps_value=eps,
+                 save_every=save_every, gains=gains, dtype=dtype)
+    if is_concrete(arm):
         validate_arm(arm)
-    if _is_concrete(model):
+    if is_concrete(model):
         validate_arm(model)
-    if ctrl.validate is not None and _is_concrete(gains):
+    if ctrl.validate is not None and is_concrete(gains):
         ctrl.validate(gains)
     if isinstance(gains, Gains):
         validate_gains(gains, n)
-        if check_dt and _is_concrete(gains):
-            dt_max = max_stable_dt(gains, eps)
-            if dt > dt_max:
-                raise ConfigError(
-                    "dt", dt,
-                    f"too large for RK4 stability with these gains and eps = {eps}: "
-                    f"the fastest rate is {fastest_rate(gains, eps):.4g}/s, use dt <= {dt_max:.3g}",
-                )
+        if check_dt:
+            check_stable_dt(gains, dt, eps)
     inputs = (arm, model, gains, q0, dq0, reference, disturbance)
-    single = _is_concrete(inputs) and n_steps <= SINGLE_ROLLOUT_MAX_STEPS
+    single = is_concrete(inputs) and n_steps <= SINGLE_ROLLOUT_MAX_STEPS
     traj = (_single_rollout_jit() if single else _simulate)(
         as_arrays(arm, dtype), as_arrays(model, dtype), as_arrays(gains, dtype), q0, dq0,
         as_arrays(as_reference(reference, n), dtype), as_arrays(as_disturbance(disturbance), dtype),
         controller=ctrl, eps=float(eps), dt=float(dt), n_steps=n_steps,
         save_every=save_every, q_bound=float(q_bound),
     )
-    if _is_concrete(traj.diverged) and bool(traj.diverged):
+    if is_concrete(traj.diverged) and bool(traj.diverged):
         warnings.warn(f"rollout diverged at t = {float(traj.t_diverged):.4g} s", RuntimeWarning,
                       stacklevel=2)
     return traj

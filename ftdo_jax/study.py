@@ -41,26 +41,26 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 
+from ftdo_jax import validate
 from ftdo_jax._pytree import as_arrays
-from ftdo_jax.arm import TwoLinkArm
-from ftdo_jax.closed_loop import LoopArgs, LoopState, make_vector_field
+from ftdo_jax.arm import TwoLinkArm, check_arm
+from ftdo_jax.batch import closed_loop_batch
 from ftdo_jax.controllers import get_controller
 from ftdo_jax.errors import ConfigError
-from ftdo_jax.integrate import _finite, rk4_step
 from ftdo_jax.metrics import DEFAULT_T_SS, DEFAULT_TOL, Metrics
-from ftdo_jax.online import accumulate, finalize, init_accumulator
+from ftdo_jax.online import metrics_recorder
 from ftdo_jax.powers import DEFAULT_EPS
-from ftdo_jax.reference import as_reference
+from ftdo_jax.reference import as_reference, check_reference
 from ftdo_jax.scenarios import (
     Scenario,
     ScenarioConfig,
     draw_from_indices,
     scenario_parameters,
+    scenario_setup,
     wrap_for_scenario,
 )
-from ftdo_jax.soa import shared, soa_call, spread, tree_batched, tree_shared, tree_unbatch
+from ftdo_jax.stability import check_stable_dt
 
 METRIC_NAMES = Metrics._fields
 
@@ -134,79 +134,37 @@ def program_spec(spec: LoopSpec) -> LoopSpec:
 
 
 def batch_metrics(scenarios: Scenario, gains, model, reference, spec: LoopSpec,
-                  values: LoopValues | None = None) -> dict:
+                  values: LoopValues | None = None, *, layout: str = "soa") -> dict:
     """Metrics of a batch of scenarios (leading axis B), with no per-step outputs.
 
-    Every sample runs the closed loop of ``simulate``: ``rk4_step`` of
-    ``make_vector_field``, with divergence handled as ``integrate.rollout``
-    does (a non-finite or out-of-bound step freezes the state at its last good
-    value and records the time), and the online metrics of
-    :mod:`ftdo_jax.online`. The per-sample functions (vector field, metrics,
-    divergence check) are written for one sample and evaluated struct of
-    arrays, one (B,) array per entry (:func:`ftdo_jax.soa.soa_call`). The
-    metrics equal ``trajectory_metrics`` of ``simulate_scenario`` on each
-    scenario to rounding.
-
-    Steps k = 0 … N − 1 advance the state; the extra iteration k = N only
-    records the final sample (its step is discarded).
+    Every sample runs the one rollout (:func:`ftdo_jax.batch.closed_loop_batch`
+    of ``make_vector_field``, divergence frozen as in ``simulate``) with the
+    online metrics of :mod:`ftdo_jax.online` as its recorder; the per-sample
+    functions run struct of arrays by default (``layout="vmap"``: under
+    ``jax.vmap``). The metrics equal ``trajectory_metrics`` of
+    ``simulate_scenario`` on each scenario to rounding.
 
     ``values`` (default: those of ``spec``) gives N, the tolerance, the window
     starts and the divergence bound; traced values make the loop a
-    ``lax.while_loop`` of N + 1 iterations, so the program does not depend on them.
+    ``lax.fori_loop`` of N + 1 iterations, so the program does not depend on them.
 
     Returns:
       A dict of (B,) arrays: the :class:`~ftdo_jax.metrics.Metrics` fields,
       ``diverged`` and ``t_diverged``.
     """
-    b = int(scenarios.q0.shape[0])
     n = int(scenarios.q0.shape[-1])
     dtype = scenarios.q0.dtype
-    dt = spec.dt
     values = loop_values(spec, dtype) if values is None else values
-    n_steps = values.n_steps
     proto = jax.tree_util.tree_map(lambda x: x[0], scenarios)
-    ctrl, _ = wrap_for_scenario(spec.controller, gains, proto, dt)
-    f = make_vector_field(ctrl, spec.eps, model_is_plant=spec.model_is_plant)
-
-    def loop_args(s):
-        _, wgains = wrap_for_scenario(spec.controller, gains, s, dt)
-        return LoopArgs(s.plant, model, wgains, reference, s.disturbance)
-
-    def loop_init(s, args):
-        return LoopState(s.q0, s.dq0, ctrl.init(args.gains, s.q0, s.dq0))
-
-    def record(acc, k, t, last, y, out, v):
-        return accumulate(acc, k, t, y.q - out.q_ref, out.tau, out.omega, out.omega_hat,
-                          last=last, tol=v.tol, t_obs=v.t_obs, t_ss=v.t_ss)
-
-    def freeze(y, y_new, div, t_div, t, last, v):
-        ok = (_finite(y_new) & jnp.all(jnp.abs(y_new.q) <= v.q_bound)) | last
-        t_div = jnp.where((~ok) & (~div), t + dt, t_div)
-        div = div | (~ok)
-        y = jax.tree_util.tree_map(lambda u, v: jnp.where(div | last, u, v), y, y_new)
-        return y, div, t_div
-
-    def vector_field(t, y, args):
-        return soa_call(f, t, y, args, spread=True)
-
-    def step(k, carry):
-        y, div, t_div, acc = carry
-        t = k.astype(dtype) * dt
-        last = k == n_steps
-        y_new, out = rk4_step(vector_field, t, y, dt, args)
-        acc = soa_call(record, acc, k, t, last, y, out, values, spread=True)
-        y, div, t_div = soa_call(freeze, y, y_new, div, t_div, t, last, values, spread=True)
-        return y, div, t_div, acc
-
-    scen = tree_batched(scenarios)
-    args = soa_call(loop_args, scen)
-    y0 = soa_call(loop_init, scen, args, spread=True)
-    carry0 = spread((y0, shared(jnp.asarray(False)), shared(jnp.asarray(jnp.inf, dtype)),
-                     tree_shared(init_accumulator(n, dtype))), b)
-    _, div, t_div, acc = lax.fori_loop(0, n_steps + 1, step, carry0)
-    metrics = soa_call(lambda a, m: finalize(a, n_samples=m, h=dt, n_joints=n), acc,
-                       n_steps + 1)
-    return tree_unbatch({**metrics._asdict(), "diverged": div, "t_diverged": t_div}, b)
+    ctrl, _ = wrap_for_scenario(spec.controller, gains, proto, spec.dt)
+    recorder = metrics_recorder(n, dtype, h=spec.dt, tol=values.tol, t_obs=values.t_obs,
+                                t_ss=values.t_ss)
+    r = closed_loop_batch(ctrl, spec.eps, scenario_setup(spec.controller, spec.dt), scenarios,
+                          (gains, model, reference), recorder=recorder, dt=spec.dt,
+                          n_steps=values.n_steps, layout=layout,
+                          model_is_plant=spec.model_is_plant, q_bound=values.q_bound,
+                          include_final=True)
+    return {**r.record._asdict(), "diverged": r.diverged, "t_diverged": r.t_diverged}
 
 
 # --------------------------------------------------------------------------- sharding
@@ -231,7 +189,7 @@ def make_block_fn(source: Callable, spec: LoopSpec, *, cached: bool = True):
     One call computes one block on one device, and :func:`run_chunks` spreads
     the blocks over the devices (each device runs the same single-device
     program). So the compiled code that computes a sample is the same whatever
-    the chunk size and device count. We measured that it is not otherwise: XLA
+    the chunk size and device count. It is not otherwise: XLA
     compiles the rollout of a ``shard_map``/``pmap``-partitioned program
     differently from a 1-device one, and the chattering and observer error of
     some samples then differed in the last bit between 1 and 2 devices; a
@@ -469,12 +427,12 @@ class ChunkStore:
         self.dir.mkdir(parents=True, exist_ok=True)
         if self._write_manifest:
             doc = {"sha256": self.hash, "study": self.fingerprint}
-            _atomic_write(self.dir / self.MANIFEST, json.dumps(doc, indent=2).encode())
+            atomic_write(self.dir / self.MANIFEST, json.dumps(doc, indent=2).encode())
             self._write_manifest = False
         buf = io.BytesIO()
         np.savez(buf, **arrays, __fingerprint__=np.array(self.hash), __chunk__=np.array(i),
                  __start__=np.array(start), __count__=np.array(count))
-        _atomic_write(self.path(i), buf.getvalue())
+        atomic_write(self.path(i), buf.getvalue())
         self._valid.add(i)
         if self._keys is None:
             self._keys = set(arrays)
@@ -488,7 +446,7 @@ def fingerprint_hash(fingerprint: dict) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
+def atomic_write(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file and ``os.replace``
     (a reader sees the old file or the new one, never a part)."""
     path = Path(path)
@@ -651,6 +609,59 @@ class StudySpec:
             "reference": _tree_json(as_reference(self.reference, n_joints)),
         }
 
+    def checked(self, dtype=None, *, n_runs: int = 1) -> "StudySpec":
+        """This study, checked, with its defaults filled in.
+
+        Returns the spec with ``gains``, ``model`` and ``reference`` set; the
+        defaults follow the model's joint count (the paper's gains and
+        reference put on n joints by their ``for_joints``). ``n_runs``: the
+        controllers run on the same samples (for the resource limits).
+        ConfigError names the first bad field.
+        """
+        loop = self.loop
+        if not isinstance(loop, LoopSpec):
+            raise ConfigError("loop", type(loop).__name__, "must be a LoopSpec")
+        ctrl = get_controller(loop.controller)
+        n = validate.integer("n", self.n, lo=0, hi=validate.MAX_SAMPLES)
+        validate.integer("seed", self.seed, lo=0, hi=validate.MAX_SEED)
+        validate.integer("chunk", self.chunk, lo=1)
+        if self.block is not None:
+            validate.integer("block", self.block, lo=1)
+        dname = validate.dtype_name("dtype", dtype) if dtype is not None else None
+        if dname is not None:
+            validate.check_x64(dname)
+        n_steps = validate.steps(loop.t_final, loop.dt)
+        validate.check_float32_steps(n_steps, dname or "float64", loop.t_final)
+        eps_value = validate.eps(loop.eps, "eps")
+        validate.tol(loop.tol)
+        validate.number("t_obs", loop.t_obs, lo=0)
+        validate.number("q_bound", loop.q_bound, lo=0, lo_open=True)
+        model = TwoLinkArm() if self.model is None else self.model
+        check_arm(model, "model")
+        nj = model.n_joints
+        gains = ctrl.gains_for(self.gains, nj)
+        check_stable_dt(gains, loop.dt, eps_value)
+        ref = check_reference(self.reference, nj)
+        if not isinstance(self.scenarios, ScenarioConfig):
+            raise ConfigError("scenarios", type(self.scenarios).__name__,
+                              "must be a ScenarioConfig")
+        sc = self.scenarios.checked(nj)
+        if sc.has("initial_state"):
+            lo, hi, name = np.asarray(sc.q0_low), np.asarray(sc.q0_high), "scenarios.q0_low/q0_high"
+        else:
+            lo = hi = np.asarray(sc.q0)
+            name = "scenarios.q0"
+        nearest = np.where((lo <= 0) & (hi >= 0), 0.0, np.minimum(np.abs(lo), np.abs(hi)))
+        if np.any(nearest > loop.q_bound):
+            raise ConfigError(name, [lo.tolist(), hi.tolist()] if lo is not hi else lo.tolist(),
+                              f"lies beyond the divergence bound q_bound = {loop.q_bound:g} rad "
+                              "(every run would count as diverged at once)")
+        if self.block is not None:
+            validate.check_block(self.block, nj)
+        validate.check_resources(n_steps=n_steps, n_samples=max(n, 1), n_joints=nj,
+                                 n_runs=n_runs, value=n)
+        return dataclasses.replace(self, gains=gains, model=model, reference=ref)
+
 
 def _tree_json(obj):
     if dataclasses.is_dataclass(obj):
@@ -678,10 +689,10 @@ def run_study(spec: StudySpec, *, out_dir=None, progress=None, devices=None, dty
     Returns:
       A :class:`StudyResult`.
     """
-    from ftdo_jax.validate import study_spec
-
+    if not isinstance(spec, StudySpec):
+        raise ConfigError("spec", type(spec).__name__, "must be a StudySpec")
     # ConfigError for bad input; the default gains, model and reference follow the arm's joints
-    spec = study_spec(spec, dtype)
+    spec = spec.checked(dtype)
     ctrl = get_controller(spec.loop.controller)
     dtype = jnp.result_type(float) if dtype is None else dtype
     gains = as_arrays(ctrl.gains_type() if spec.gains is None else spec.gains, dtype)

@@ -132,6 +132,7 @@ SLOW = (
     "test_simulate.py::test_vmap_over_gains_and_disturbance",
     "test_soa.py::test_closed_loop_equals_vmap",
     "test_soa.py::test_structural_primitives_equal_vmap",
+    "test_soa.py::test_study_engine_has_no_fallback",
     "test_study.py::test_bit_identical_across_1_2_4_devices",
     "test_study.py::test_bit_identical_across_chunk_sizes_and_resume_after_interrupt",
     "test_study.py::test_diverged_samples_match_simulate_and_are_kept_out_of_the_statistics",

@@ -17,6 +17,7 @@ from ftdo_jax import (
 from ftdo_jax._pytree import as_arrays
 from ftdo_jax.batch import batch_rollout, make_batch_rollout
 from ftdo_jax.errors import ConfigError
+from ftdo_jax.reference import as_reference
 
 T = 0.1
 Q0 = np.array([[0.2, 0.2], [0.5, -0.3], [-1.0, 1.5]])
@@ -155,3 +156,48 @@ def test_planar_three_links_equal_simulate():
         tr = simulate(arm, gains, q, t_final=0.05, check_dt=False)
         np.testing.assert_allclose(res.q[i], tr.q[-1], rtol=0, atol=TOL)
         np.testing.assert_allclose(res.ctrl[i], tr.ctrl_state[-1], rtol=0, atol=TOL)
+
+
+def test_layouts_agree_for_the_study_and_the_objective():
+    """The one rollout in either layout (struct of arrays, vmap) gives the study's
+    metrics and the tuner's terms to rounding, divergence included."""
+    from ftdo_jax.tune.objective import ObjectiveConfig, batch_terms
+
+    from ftdo_jax.scenarios import ScenarioConfig, draw_scenarios
+    from ftdo_jax.study import LoopSpec, batch_metrics
+
+    cfg = ScenarioConfig(families=("sinusoid", "model_error", "initial_state", "noise"))
+    scen = draw_scenarios(jax.random.PRNGKey(4), 6, cfg)
+    gains = as_arrays(Gains(), jnp.float64)
+    arm, ref = as_arrays(TwoLinkArm(), jnp.float64), as_arrays(as_reference(None), jnp.float64)
+    spec = LoopSpec(t_final=0.2, t_obs=0.05, t_ss=0.1, q_bound=0.95)
+    got = {lay: jax.jit(lambda s, lay=lay: batch_metrics(s, gains, arm, ref, spec, layout=lay))(
+        scen) for lay in ("soa", "vmap")}
+    assert bool(np.any(got["soa"]["diverged"]))  # the tight bound stops some samples
+    for k in got["soa"]:
+        np.testing.assert_allclose(got["vmap"][k], got["soa"][k], rtol=1e-11, atol=1e-13,
+                                   err_msg=k)
+    ocfg = ObjectiveConfig(t_final=0.2)
+    terms = {lay: jax.jit(lambda s, lay=lay: batch_terms(gains, s, ocfg, layout=lay))(scen)
+             for lay in ("soa", "vmap")}
+    for a, b in zip(terms["soa"], terms["vmap"], strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-11, atol=1e-13)
+
+
+def test_objective_freezes_a_diverged_rollout_and_counts_it():
+    """The tuner's rollouts get the one rollout's divergence freeze: a diverged
+    scenario keeps finite terms, costs +inf and counts in n_bad."""
+    from ftdo_jax.tune.objective import ObjectiveConfig, batch_terms, breakdown, per_scenario_cost
+
+    from ftdo_jax.scenarios import ScenarioConfig, draw_scenarios
+
+    scen = draw_scenarios(jax.random.PRNGKey(4), 6, ScenarioConfig())
+    gains = as_arrays(Gains(), jnp.float64)
+    cfg = ObjectiveConfig(t_final=0.2, q_bound=0.95)
+    terms = jax.jit(lambda s: batch_terms(gains, s, cfg))(scen)
+    div = np.asarray(terms.diverged)
+    assert div.any() and not div.all()
+    assert all(np.isfinite(np.asarray(x)).all() for x in terms[:-1])
+    per = np.asarray(per_scenario_cost(terms, cfg))
+    np.testing.assert_array_equal(np.isinf(per), div)
+    assert int(jax.jit(lambda s: breakdown(gains, s, cfg).n_bad)(scen)) == div.sum()

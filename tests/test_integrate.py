@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ftdo_jax.integrate import rk4_step, rollout
+from ftdo_jax.integrate import rk4_step, rollout, trajectory_recorder
 
 
 def pendulum(t, y, args):
@@ -14,6 +14,13 @@ def pendulum(t, y, args):
     q, v = y
     dv = -args * jnp.sin(q) + jnp.cos(2.0 * t)
     return (v, dv), {"e": 0.5 * v**2 - args * jnp.cos(q), "t": t}
+
+
+def run(f, y0, args, **kw):
+    """(ys, auxs, y_final, diverged, t_diverged) of a rollout that saves the trajectory."""
+    r = rollout(f, y0, args, recorder=trajectory_recorder(), **kw)
+    ys, auxs = r.saved
+    return ys, auxs, r.y, r.diverged, r.t_diverged
 
 
 def rk4_by_hand(f, t, y, dt, args):
@@ -40,9 +47,9 @@ def test_rk4_step_is_classical_rk4_in_either_layout(compact):
 def test_include_final_records_the_final_sample_in_the_loop(save_every):
     y0 = (jnp.asarray(1.0), jnp.asarray(0.0))
     kw = dict(dt=0.01, n_steps=40, save_every=save_every)
-    ys, auxs, y_fin, div, _ = rollout(pendulum, y0, 9.81, **kw)
-    ys_f, auxs_f, y_fin_f, div_f, _ = rollout(pendulum, y0, 9.81, include_final=True,
-                                              compact=True, **kw)
+    ys, auxs, y_fin, div, _ = run(pendulum, y0, 9.81, **kw)
+    ys_f, auxs_f, y_fin_f, div_f, _ = run(pendulum, y0, 9.81, include_final=True,
+                                          compact=True, **kw)
     assert ys_f[0].shape == (40 // save_every + 1,)
     for a, b in zip(ys + (auxs["e"],), ys_f + (auxs_f["e"],), strict=True):
         np.testing.assert_allclose(b[:-1], a, rtol=1e-14, atol=1e-14)
@@ -58,11 +65,11 @@ def test_discarded_final_step_never_counts_as_divergence():
     iteration (whose step would pass it) is not a divergence, a real step is."""
     ramp = lambda t, y, args: (jnp.ones_like(y), y)  # noqa: E731
     kw = dict(dt=0.125, n_steps=8, bounded=lambda y: y <= 1.0 + 1e-12, include_final=True)
-    ys, auxs, y_fin, div, t_div = rollout(ramp, jnp.asarray(0.0), None, **kw)
+    ys, auxs, y_fin, div, t_div = run(ramp, jnp.asarray(0.0), None, **kw)
     assert not bool(div) and float(t_div) == np.inf
     np.testing.assert_allclose(ys, np.arange(9) * 0.125, rtol=0, atol=1e-15)
     np.testing.assert_allclose(auxs, ys, rtol=0, atol=0)
-    ys, _, _, div, t_div = rollout(ramp, jnp.asarray(0.25), None, **kw)
+    ys, _, _, div, t_div = run(ramp, jnp.asarray(0.25), None, **kw)
     assert bool(div) and float(t_div) == pytest.approx(0.875)
     assert float(ys[-1]) == pytest.approx(1.0)  # frozen at the last good state
 
@@ -75,8 +82,8 @@ def test_checkpointed_steps_same_values_and_gradient_less_memory(compact):
     y0 = (jnp.asarray(1.0), jnp.asarray(0.3))
 
     def cost(g, checkpoint):
-        ys, auxs, _, _, _ = rollout(pendulum, y0, g, dt=0.01, n_steps=400, compact=compact,
-                                    checkpoint=checkpoint)
+        ys, auxs, _, _, _ = run(pendulum, y0, g, dt=0.01, n_steps=400, compact=compact,
+                                checkpoint=checkpoint)
         return jnp.sum(ys[0] ** 2) + jnp.sum(auxs["e"])
 
     vals, grads, temp = {}, {}, {}

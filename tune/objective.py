@@ -15,17 +15,17 @@ smooth penalties for the user's constraints,
 
 where T5 is the closed-form bound (eq. 37 + eq. 29, differentiable),
 τ̂_peak = T·logsumexp(|τ|/T) ≥ max |τ| is a smooth peak torque, and ρ(g) the
-fastest linear rate of the loop (:func:`ftdo_jax.simulate.fastest_rate`), so
+fastest linear rate of the loop (:func:`ftdo_jax.stability.loop_rates`), so
 that ρ·dt ≤ c·2.785 keeps RK4 inside its real stability interval with margin
 c < 1.
 
-Every quantity is accumulated in the ``lax.scan`` carry: memory is O(B), not
-O(B·N). For reverse-mode gradients every step is wrapped in
-``jax.checkpoint``: the backward pass recomputes a step's intermediates from
-the carry it started from, so one carry per step is kept (O(N) carries, not
-O(N) steps' intermediates). With chunks of K steps, each chunk wrapped in
-``jax.checkpoint`` too, one carry per chunk plus one chunk's carries are
-kept: O(N/K + K), ~ √N for K ~ √N.
+Every quantity is an online sum of :mod:`ftdo_jax.online` (the study's
+accumulator) in the one rollout's carry: memory is O(B), not O(B·N). For
+reverse-mode gradients every step runs under ``jax.checkpoint``, in
+checkpointed chunks of K steps (:func:`ftdo_jax.integrate.rollout`): one carry
+per chunk plus one chunk's carries are kept, O(N/K + K), ~ √N for K ~ √N.
+A rollout that diverges (non-finite, or |q| > ``q_bound``) freezes at its
+last good state, and its cost is +inf.
 """
 
 from __future__ import annotations
@@ -40,21 +40,42 @@ from jax import lax
 
 from ftdo_jax._pytree import as_arrays
 from ftdo_jax.arm import TwoLinkArm
+from ftdo_jax.batch import closed_loop_batch
 from ftdo_jax.bounds import fixed_time_bounds
-from ftdo_jax.closed_loop import LoopArgs, LoopState, make_vector_field
 from ftdo_jax.controllers import get_controller
 from ftdo_jax.errors import ConfigError
-from ftdo_jax.integrate import rk4_step
-from ftdo_jax.powers import DEFAULT_EPS
+from ftdo_jax.integrate import Recorder
+from ftdo_jax.online import sums_recorder
 from ftdo_jax.reference import as_reference
-from ftdo_jax.scenarios import wrap_for_scenario
-from ftdo_jax.simulate import RK4_REAL_STABILITY
-from ftdo_jax.soa import soa_call, tree_batched, tree_unbatch
+from ftdo_jax.scenarios import scenario_setup, wrap_for_scenario
+from ftdo_jax.stability import RK4_REAL_STABILITY, loop_rates
+
+
+def packaged_defaults() -> dict:
+    """The objective's defaults as ``ftdo tune`` ships them, read from the
+    packaged ``default.toml`` (``ftdo_jax/tune/default.toml``): its
+    ``[objective]`` table, and ``[tune] objective`` and ``cvar_level`` (how
+    the batch's costs combine) as ``risk`` and ``cvar_level``."""
+    import tomllib
+    from importlib.resources import files
+
+    data = tomllib.loads((files("ftdo_jax.tune") / "default.toml").read_text())
+    return {**data["objective"], "risk": data["tune"]["objective"],
+            "cvar_level": data["tune"]["cvar_level"]}
+
+
+#: :class:`ObjectiveConfig`'s defaults (:func:`packaged_defaults`): the library
+#: and ``ftdo tune`` read them from the one file.
+DEFAULTS = packaged_defaults()
 
 
 @dataclasses.dataclass(frozen=True)
 class ObjectiveConfig:
     """Static settings of the objective (hashable, so jitted functions key on it).
+
+    The defaults are :data:`DEFAULTS`, read from the packaged ``default.toml``
+    (the file ``ftdo tune`` runs on), for every key that file names; ``tol``,
+    ``conv_sharpness``, ``ise_max`` and ``q_bound`` default here.
 
     Attributes:
       t_final: horizon of every rollout [s].
@@ -84,31 +105,34 @@ class ObjectiveConfig:
       ise_max: the constraint mean_b ∫‖e1‖² dt ≤ ise_max on the batch [rad² s]
         (inf: none); ``ftdo tune`` sets it from ``[tune] ise_max_ratio`` times
         the starting gains' value, so that torque is cut without losing tracking.
+      q_bound: |q| beyond this [rad] counts as divergence (as in ``simulate``);
+        a diverged rollout's cost is +inf.
     """
 
-    t_final: float = 5.0
-    dt: float = 1e-3
-    eps: float = DEFAULT_EPS
-    lambda_tau: float = 1e-4
-    lambda_chattering: float = 1e-4
-    T_target: float = 2.0
-    tau_max: float = 150.0
-    stability_margin: float = 0.9
-    penalty_weight: float = 1.0
-    penalty_sharpness: float = 100.0
-    peak_temperature: float = 0.25
-    checkpoint_chunk: Any = "auto"
-    controller: str = "bfttc_ftdo"
-    lambda_peak: float = 0.0
-    risk: str = "mean"
-    cvar_level: float = 0.9
+    t_final: float = DEFAULTS["t_final"]
+    dt: float = DEFAULTS["dt"]
+    eps: float = DEFAULTS["eps"]
+    lambda_tau: float = DEFAULTS["lambda_tau"]
+    lambda_chattering: float = DEFAULTS["lambda_chattering"]
+    T_target: float = DEFAULTS["T_target"]
+    tau_max: float = DEFAULTS["tau_max"]
+    stability_margin: float = DEFAULTS["stability_margin"]
+    penalty_weight: float = DEFAULTS["penalty_weight"]
+    penalty_sharpness: float = DEFAULTS["penalty_sharpness"]
+    peak_temperature: float = DEFAULTS["peak_temperature"]
+    checkpoint_chunk: Any = DEFAULTS["checkpoint_chunk"]
+    controller: str = DEFAULTS["controller"]
+    lambda_peak: float = DEFAULTS["lambda_peak"]
+    risk: str = DEFAULTS["risk"]
+    cvar_level: float = DEFAULTS["cvar_level"]
     tol: float = 1e-3
     conv_sharpness: float = 0.1
     ise_max: float = math.inf
+    q_bound: float = 100.0
 
     def __post_init__(self):
         for name in ("t_final", "dt", "T_target", "tau_max", "penalty_sharpness",
-                     "peak_temperature", "tol", "conv_sharpness"):
+                     "peak_temperature", "tol", "conv_sharpness", "q_bound"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
                     or v <= 0:
@@ -186,6 +210,8 @@ class RolloutTerms(NamedTuple):
         Σ_k dt·σ(z_k) with z_k = log(max_j |e1_j(t_k)| / tol) / s (rectangle
         rule over samples 0 … N−1); it equals t_conv when the error leaves
         the tolerance band once and for all [s].
+      diverged: the rollout diverged (non-finite, or |q| beyond ``q_bound``);
+        its state, and so its terms, froze at the last good step.
     """
 
     ise: Any
@@ -195,84 +221,36 @@ class RolloutTerms(NamedTuple):
     soft_peak: Any
     t_conv: Any = 0.0
     soft_conv: Any = 0.0
+    diverged: Any = False
 
 
-class _Acc(NamedTuple):
-    ise: Any
-    tau2: Any
-    abs_dtau: Any
-    peak: Any
-    lse: Any
-    tau_prev: Any
-    t_conv: Any = 0.0
-    out_conv: Any = 0.0
+#: The online sums of :mod:`ftdo_jax.online` that the objective's terms need.
+TERM_SUMS = ("last_over", "sum_sq", "peak", "chatter", "prev_tau", "tau_sq", "lse", "soft_out")
 
 
-def _accumulate(acc: _Acc, e1, tau, dt, temp, weight=1.0, t=None, conv=None, first=None) -> _Acc:
-    """Add the sample (e1, τ) at one instant; ``weight`` = 1 for samples 0 … N−1
-    (the rectangle rule), 0 for the last sample N (peak and chattering only).
-    ``t`` and ``conv`` = (tol, s) add the sample to the convergence times;
-    ``first`` (sample 0) adds no |Δτ| (there is no previous torque)."""
-    a = jnp.abs(tau)
-    t_conv, out_conv = acc.t_conv, acc.out_conv
-    if conv is not None:
-        tol, sharp = conv
-        err = jnp.max(jnp.abs(e1))
-        t_conv = jnp.where(err > tol, t, t_conv)
-        z = (jnp.log(jnp.maximum(err, jnp.finfo(err.dtype).tiny)) - math.log(tol)) / sharp
-        out_conv = out_conv + weight * dt * jax.nn.sigmoid(z)
-    dtau = jnp.sum(jnp.abs(tau - acc.tau_prev))
-    if first is not None:
-        dtau = jnp.where(first, jnp.zeros_like(dtau), dtau)
-    return _Acc(
-        ise=acc.ise + weight * dt * jnp.sum(e1**2),
-        tau2=acc.tau2 + weight * dt * jnp.sum(tau**2),
-        abs_dtau=acc.abs_dtau + dtau,
-        peak=jnp.maximum(acc.peak, jnp.max(a)),
-        lse=jnp.logaddexp(acc.lse, jax.nn.logsumexp(a / temp)),
-        tau_prev=tau,
-        t_conv=t_conv,
-        out_conv=out_conv,
-    )
+def terms_recorder(cfg: ObjectiveConfig, n_joints: int, dtype) -> Recorder:
+    """The :class:`~ftdo_jax.integrate.Recorder` of the objective's terms: the
+    online sums of :mod:`ftdo_jax.online` (the study's accumulator), turned into
+    :class:`RolloutTerms` (without ``diverged``, which the rollout adds)."""
+    dt, temp = float(cfg.dt), float(cfg.peak_temperature)
+
+    def finish(acc, n_steps):
+        t_fin = jnp.asarray(n_steps, dtype) * dt
+        t_conv = jnp.maximum(acc.last_over, 0).astype(dtype) * dt
+        return RolloutTerms(dt * acc.sum_sq, dt * acc.tau_sq, acc.chatter / t_fin, acc.peak,
+                            temp * acc.lse, t_conv, dt * acc.soft_out)
+
+    return sums_recorder(n_joints, dtype, TERM_SUMS, finish, tol=float(cfg.tol),
+                         temperature=temp, sharpness=float(cfg.conv_sharpness))
 
 
-def _scan_steps(step, carry, n_steps: int, chunk: int):
-    """Run ``step(carry, k) -> (carry, None)`` for k = 0 … n_steps (one more
-    than the steps: the last iteration records the final sample), each step
-    under ``jax.checkpoint`` (reverse mode keeps its starting carry and
-    recomputes the rest), in ``jax.checkpoint``-ed chunks of ``chunk`` steps
-    (0: one scan). With chunks, the last chunk runs past k = n_steps;
-    ``step`` must leave the carry alone there.
-
-    Checkpointing changes no value: forward evaluation and forward mode run
-    the same steps, and reverse mode stores a carry per step (or chunk)
-    instead of every step's intermediates, as
-    :func:`ftdo_jax.integrate.rollout` does.
-    """
-    step = jax.checkpoint(step, prevent_cse=False)
-    if chunk <= 0 or chunk >= n_steps:
-        carry, _ = lax.scan(step, carry, jnp.arange(n_steps + 1))
-        return carry
-    n_chunks = n_steps // chunk + 1
-    ks = jnp.arange(n_chunks * chunk)
-
-    @jax.checkpoint
-    def run_chunk(c, kk):
-        c, _ = lax.scan(step, c, kk)
-        return c, None
-
-    carry, _ = lax.scan(run_chunk, carry, ks.reshape(n_chunks, chunk))
-    return carry
-
-
-def batch_terms(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=None
-                ) -> RolloutTerms:
+def batch_terms(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=None, *,
+                layout: str = "soa") -> RolloutTerms:
     """The running integrals of a batch of scenarios (leading axis B), O(B) memory.
 
-    The closed loop is that of ``simulate`` (``make_vector_field``,
-    ``rk4_step``); its per-sample functions run struct of arrays, one (B,)
-    array per entry (:func:`ftdo_jax.soa.soa_call`), as in
-    :func:`ftdo_jax.study.batch_metrics`.
+    The one rollout of the closed loop (:func:`ftdo_jax.batch.closed_loop_batch`,
+    the study's) with :func:`terms_recorder`; every step under
+    ``jax.checkpoint``, in checkpointed chunks of ``cfg.chunk`` steps.
 
     Args:
       gains: the controller's gains (traced leaves allowed), shared by the batch.
@@ -280,59 +258,23 @@ def batch_terms(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=No
       cfg: the objective's settings.
       model: the controller's nominal arm (default ``TwoLinkArm()``).
       reference: q_d(t) (default [sin t, cos t]).
+      layout: ``"soa"`` (struct of arrays) or ``"vmap"``.
 
     Returns:
       :class:`RolloutTerms` of (B,) arrays.
     """
     dtype = scenarios.q0.dtype
-    b, n = int(scenarios.q0.shape[0]), int(scenarios.q0.shape[-1])
+    n = int(scenarios.q0.shape[-1])
     model = as_arrays(TwoLinkArm() if model is None else model, dtype)
     reference = as_arrays(as_reference(reference, n), dtype)
     proto = jax.tree_util.tree_map(lambda x: x[0], scenarios)
     ctrl, _ = wrap_for_scenario(get_controller(cfg.controller), gains, proto, cfg.dt)
-    f = make_vector_field(ctrl, float(cfg.eps))
-    dt, temp = float(cfg.dt), float(cfg.peak_temperature)
-    conv = (float(cfg.tol), float(cfg.conv_sharpness))
-
-    def loop_args(s):
-        _, wgains = wrap_for_scenario(get_controller(cfg.controller), gains, s, cfg.dt)
-        return LoopArgs(s.plant, model, wgains, reference, s.disturbance)
-
-    def loop_init(s, args):
-        y0 = LoopState(s.q0, s.dq0, ctrl.init(args.gains, s.q0, s.dq0))
-        zero = jnp.zeros((), dtype)
-        ninf = jnp.asarray(-jnp.inf, dtype)
-        return y0, _Acc(zero, zero, zero, zero, ninf, jnp.zeros_like(s.q0), zero, zero)
-
-    def record(acc, y, out, t, k):
-        # samples 0 … N − 1 by the rectangle rule, the final sample N with weight 0;
-        # iterations past N (the padding of the last checkpointed chunk) add nothing
-        weight = (k < n_steps).astype(dtype)
-        new = _accumulate(acc, y.q - out.q_ref, out.tau, dt, temp, weight, t=t, conv=conv,
-                          first=k == 0)
-        return jax.tree_util.tree_map(lambda a, b: jnp.where(k > n_steps, a, b), acc, new)
-
-    def vector_field(t, y, args):
-        return soa_call(f, t, y, args, spread=True)
-
-    def step(carry, k):
-        # k = N only records the final sample: its step is discarded (one copy of
-        # the closed loop in the program, none outside the loop)
-        y, acc = carry
-        t = k.astype(dtype) * dt
-        y_next, out = rk4_step(vector_field, t, y, dt, args)
-        y_next = jax.tree_util.tree_map(lambda a, b: jnp.where(k >= n_steps, a, b), y, y_next)
-        return (y_next, soa_call(record, acc, y, out, t, k, spread=True)), None
-
-    n_steps = cfg.n_steps
-    scen = tree_batched(scenarios)
-    args = soa_call(loop_args, scen)
-    y0, acc0 = soa_call(loop_init, scen, args, spread=True)
-    _, acc = _scan_steps(step, (y0, acc0), n_steps, cfg.chunk)
-    t_fin = jnp.asarray(n_steps * dt, dtype)
-    acc = tree_unbatch(acc, b)
-    return RolloutTerms(acc.ise, acc.tau2, acc.abs_dtau / t_fin, acc.peak, temp * acc.lse,
-                        acc.t_conv, acc.out_conv)
+    r = closed_loop_batch(ctrl, float(cfg.eps), scenario_setup(cfg.controller, cfg.dt), scenarios,
+                          (gains, model, reference), recorder=terms_recorder(cfg, n, dtype),
+                          dt=float(cfg.dt), n_steps=cfg.n_steps, layout=layout,
+                          q_bound=float(cfg.q_bound), include_final=True,
+                          checkpoint=cfg.chunk or True)
+    return r.record._replace(diverged=r.diverged)
 
 
 def rollout_terms(gains, scenario, cfg: ObjectiveConfig, model=None, reference=None
@@ -344,12 +286,13 @@ def rollout_terms(gains, scenario, cfg: ObjectiveConfig, model=None, reference=N
 
 def per_scenario_cost(terms: RolloutTerms, cfg: ObjectiveConfig, lambda_tau=None):
     """∫‖e1‖² + λ_τ ∫‖τ‖² + λ_c · chattering + λ_p · τ̂_peak, per scenario
-    (``lambda_tau`` overrides cfg's, and may be traced: the Pareto tuner)."""
+    (``lambda_tau`` overrides cfg's, and may be traced: the Pareto tuner);
+    +inf for a diverged rollout, so that it counts in ``Breakdown.n_bad``."""
     lam = cfg.lambda_tau if lambda_tau is None else lambda_tau
     cost = terms.ise + lam * terms.tau2 + cfg.lambda_chattering * terms.chattering
     if cfg.lambda_peak:
         cost = cost + cfg.lambda_peak * terms.soft_peak
-    return cost
+    return jnp.where(terms.diverged, jnp.inf, cost)
 
 
 def combine(per, cfg: ObjectiveConfig):
@@ -364,24 +307,6 @@ def combine(per, cfg: ObjectiveConfig):
 def hinge(x, sharpness):
     """Smooth hinge softplus(κ x)/κ ≥ max(x, 0)."""
     return jax.nn.softplus(sharpness * x) / sharpness
-
-
-def loop_rates(gains, eps: float):
-    """The linear rates near zero error whose max is ``fastest_rate`` (differentiable).
-
-    Observer, per joint: κ1 + κ4 + κ2·s(α1) + κ3·s(β1); control loops:
-    k0 (resp. k1) + α·s(2 − m/n) + β·s(m/n); s(p) = (2 − p)·eps^(p − 1) is the
-    regularised signed power's slope at 0. Returns a 1-D array.
-    """
-    mn = gains.m / gains.n
-    slope = lambda p: (2.0 - p) * eps ** (p - 1.0)  # noqa: E731
-    obs = (jnp.asarray(gains.kappa1) + jnp.asarray(gains.kappa4)
-           + jnp.asarray(gains.kappa2) * slope(jnp.max(jnp.asarray(gains.alpha1)))
-           + jnp.asarray(gains.kappa3) * slope(jnp.min(jnp.asarray(gains.beta1))))
-    pw = jnp.max(jnp.asarray(gains.alpha)) * slope(2.0 - mn) + jnp.max(
-        jnp.asarray(gains.beta)) * slope(mn)
-    ctl = jnp.stack([jnp.max(jnp.asarray(gains.k0)), jnp.max(jnp.asarray(gains.k1))]) + pw
-    return jnp.concatenate([jnp.ravel(obs), ctl])
 
 
 class Breakdown(NamedTuple):

@@ -137,13 +137,13 @@ def ascent_step(u, scenarios, eta, gains, nominal, boxes, *, metric: str, cfg,
     from ftdo_jax.tune.objective import rollout_terms
     from ftdo_jax.tune.optimise import value_and_grad
 
-    exact_f, smooth_f = _FIELDS[metric]
+    smooth_f = _FIELDS[metric][1]
 
     def one(ui, scen):
         def f(uu):
             s = apply_params(scen, from_unit(uu, boxes), nominal)
             terms = rollout_terms(gains, s, cfg, nominal)
-            return getattr(terms, smooth_f), getattr(terms, exact_f)
+            return getattr(terms, smooth_f), exact_metric(terms, metric)
 
         (val, exact), g = value_and_grad(f, mode)(ui)
         un = {k: jnp.clip(ui[k] + eta * jnp.sign(g[k]), 0.0, 1.0) for k in ui}
@@ -153,13 +153,19 @@ def ascent_step(u, scenarios, eta, gains, nominal, boxes, *, metric: str, cfg,
     return jax.vmap(one)(u, scenarios)
 
 
+def exact_metric(terms, metric: str):
+    """The exact ``metric`` of :class:`~ftdo_jax.tune.objective.RolloutTerms`:
+    +inf for a diverged rollout (the worst case there is)."""
+    return jnp.where(terms.diverged, jnp.inf, getattr(terms, _FIELDS[metric][0]))
+
+
 @functools.partial(jax.jit, static_argnames=("metric", "cfg"))
 def evaluate_metric(scenarios, gains, nominal, *, metric: str, cfg):
     """The exact metric of each scenario of a batch (forward only)."""
     from ftdo_jax.tune.objective import rollout_terms
 
-    return jax.vmap(lambda s: getattr(rollout_terms(gains, s, cfg, nominal),
-                                      _FIELDS[metric][0]))(scenarios)
+    return jax.vmap(lambda s: exact_metric(rollout_terms(gains, s, cfg, nominal), metric))(
+        scenarios)
 
 
 def search(gains, scen_cfg, *, metric: str = "convergence_time", starts: int = 16,
@@ -271,9 +277,9 @@ def search(gains, scen_cfg, *, metric: str = "convergence_time", starts: int = 1
 
 def plot_worst_case(res: dict, path) -> str:
     """The Monte Carlo distribution of the metric, its worst, the worst found and T5."""
-    from ftdo_jax.plotting import _plt
+    from ftdo_jax.plotting import pyplot
 
-    plt = _plt()
+    plt = pyplot()
     fig, (a0, a1) = plt.subplots(1, 2, figsize=(11, 4.2))
     vals = np.asarray(res["monte_carlo"]["values"])
     a0.hist(vals, bins=30, color="0.7", label=f"Monte Carlo ({res['monte_carlo']['n']})")
@@ -332,12 +338,13 @@ def register(sub, common) -> None:
 
 
 def run(args) -> int:
+    from ftdo_jax.commands import tables
     from ftdo_jax.config import load_gains_file, load_toml
     from ftdo_jax.gains import Gains
     from ftdo_jax.scenarios import ScenarioConfig
 
     gains = load_gains_file(args.gains, Gains()) if args.gains else Gains()
-    scen = ScenarioConfig.from_dict(load_toml(args.config).get("scenarios", {})
+    scen = ScenarioConfig.from_dict(load_toml(args.config, tables(args)).get("scenarios", {})
                                     if args.config else {})
     for name in ("step0", "t_final", "dt", "tol"):
         v = getattr(args, name)
