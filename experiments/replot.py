@@ -125,8 +125,7 @@ def _tuning(path: Path, out: Path) -> str:
     from ftdo_jax.tune.cli import plot_curves
 
     data = json.loads((path / "result.json").read_text())
-    curves = {k: [tuple(p[:2]) for p in v] for k, v in data.get("curves", {}).items()}
-    return plot_curves(curves, out, data.get("results"))
+    return plot_curves(data.get("curves", {}), out, data.get("results"))
 
 
 def run(args) -> int:

@@ -17,6 +17,8 @@ import numpy as np
 import pytest
 from ftdo_jax.tune.objective import ObjectiveConfig, divisor_near_sqrt, is_feasible, loop_rates
 from ftdo_jax.tune.optimise import (
+    HISTORY_KEYS,
+    CurvePoint,
     HeldOut,
     NonFiniteGradient,
     OptimiserConfig,
@@ -33,7 +35,10 @@ from ftdo_jax.simulate import fastest_rate
 
 SCFG = ScenarioConfig(q0_low=(0.0, 0.0), q0_high=(0.4, 0.4), dq0_low=(-0.1, -0.1),
                       dq0_high=(0.1, 0.1))
-CFG = ObjectiveConfig(t_final=5.0)  # checkpointed (chunk 50 of 5000 steps)
+# the tests' own objective (not the packaged defaults): costs on torque and chattering,
+# a 150 N m peak limit, checkpointed (chunk 50 of 5000 steps)
+CFG = ObjectiveConfig(t_final=5.0, lambda_tau=1e-4, lambda_chattering=1e-4, lambda_peak=0.0,
+                      T_target=2.0, tau_max=150.0, checkpoint_chunk="auto")
 OPT = OptimiserConfig(steps=4, learning_rate=0.05, warmup_steps=0)
 B = 4  # scenarios in the training and the held-out batch
 PARAM = make_parametrisation(False)
@@ -190,7 +195,10 @@ def test_tuner_beats_the_paper_on_held_out_within_constraints(train, held):
     assert float(tuned.rate_dt) <= CFG.stability_margin
     assert is_feasible(tuned, CFG)
     assert len(res.history) == OPT.steps
-    assert all(math.isfinite(h["grad_norm"]) for h in res.history)
+    assert all(tuple(h) == HISTORY_KEYS for h in res.history)
+    assert all(math.isfinite(h["info"]["grad_norm"]) for h in res.history)
+    assert res.curve and all(isinstance(c, CurvePoint) for c in res.curve)
+    assert res.curve[-1].rollouts == res.rollouts
 
 
 def test_non_finite_gradient_stops_the_run(train):
@@ -207,15 +215,19 @@ def test_non_finite_gradient_stops_the_run(train):
             assert np.all(np.isfinite(v))
 
 
+def _bd(v, peak=100.0):
+    """A Breakdown with objective and cost ``v``, feasible under CFG unless ``peak`` is."""
+    from ftdo_jax.tune.objective import Breakdown
+
+    return Breakdown(*(jnp.asarray(x) for x in (v, v, 0.0, 0.0, 0.0, 0.0, peak, 1.7, 0.5, 0,
+                                               0.3, 0.0)))
+
+
 def test_incumbent_selection():
     """Fixed set: the lowest feasible objective wins; fresh batches: the latest round's."""
-    from ftdo_jax.tune.objective import Breakdown
     from ftdo_jax.tune.optimise import Incumbent
 
-    def bd(v, peak=100.0):
-        return Breakdown(*(jnp.asarray(x) for x in (v, v, 0.0, 0.0, 0.0, 0.0, peak, 1.7, 0.5, 0,
-                                                   0.3, 0.0)))
-
+    bd = _bd
     best, latest = Incumbent("best"), Incumbent("latest")
     for inc in (best, latest):
         assert inc.offer("a", bd(1.0), CFG, 0)
@@ -223,6 +235,45 @@ def test_incumbent_selection():
         inc.offer("b", bd(2.0), CFG, 1)
         inc.offer("c", bd(1.5), CFG, 1)
     assert best.theta == "a" and latest.theta == "c"
+
+
+def test_one_budget_loop_for_any_strategy():
+    """run_budget drives any Strategy (here one whose candidate x has objective x and
+    steps to x - 1): rollout budget and step cap, the incumbent, one history schema,
+    one curve shape, the budget fraction, not run, and an error raised after recording."""
+    from types import SimpleNamespace
+
+    from ftdo_jax.tune.optimise import Budget, Evaluated, Strategy, run_budget
+
+    def step(x, k, frac):
+        b = _bd(x)
+        return x - 1.0, Evaluated(3, [(0, [(x, b)])], [(0, b, {"k0": x}, {"frac": frac})])
+
+    toy = Strategy(lambda: 5.0, step, 3)
+    held = lambda theta, key: SimpleNamespace(cost=10 * theta)  # noqa: E731
+    seen = []
+    res, = run_budget("toy", toy, Budget(rollouts=10), CFG, heldout=held, eval_every=2,
+                      progress=seen.append)
+    assert res.ran and res.rollouts == 9 and res.theta == 3.0  # a 4th step would exceed 10
+    assert [tuple(h) for h in res.history] == [HISTORY_KEYS] * 3
+    assert [(h["step"], h["rollouts"], h["objective"], h["incumbent"]) for h in res.history] \
+        == [(0, 3, 5.0, 5.0), (1, 6, 4.0, 4.0), (2, 9, 3.0, 3.0)]
+    assert [h["info"]["frac"] for h in res.history] == [0.0, 0.5, 1.0]
+    assert [h["gains"] for h in res.history] == [{"k0": 5.0}, {"k0": 4.0}, {"k0": 3.0}]
+    assert seen == [[h] for h in res.history]
+    assert [(c.rollouts, c.heldout_cost) for c in res.curve] == [(6, 40.0), (9, 30.0)]
+    assert all(isinstance(c, CurvePoint) and c.seconds <= res.seconds for c in res.curve)
+    assert len(run_budget("toy", toy, Budget(), CFG, step_cap=2)[0].history) == 2
+    never, = run_budget("toy", toy, Budget(rollouts=2), CFG)
+    assert not never.ran and never.history == [] and never.note.startswith("not run")
+
+    def failing(x, k, frac):
+        x, ev = step(x, k, frac)
+        return x, ev._replace(error=NonFiniteGradient(k, "k0", math.nan) if k == 1 else None)
+
+    with pytest.raises(NonFiniteGradient, match="step 1") as exc:
+        run_budget("toy", Strategy(lambda: 5.0, failing, 3), Budget(), CFG, step_cap=4)
+    assert [h["step"] for h in exc.value.history] == [0, 1]
 
 
 # --------------------------------------------------------------------------- checkpointing
@@ -322,22 +373,47 @@ def test_baselines_respect_budget_and_never_lose_to_their_start(train, held):
     r = run_random(theta0, BASE, PARAM, CFG, lambda i: train, budget=2 * B, batch_size=B,
                    round_size=2, spread=0.5)
     assert r.rollouts == 2 * B and r.theta is not None
+    assert [tuple(h) for h in r.history] == [HISTORY_KEYS]
     assert float(r.train.objective) <= start * (1 + 1e-12)  # θ0 is its first candidate
     c = run_cma(theta0, BASE, PARAM, CFG, lambda i: train, budget=5 * B, batch_size=B,
                 popsize=2, sigma0=0.1)
     assert c.rollouts == 4 * B and len(c.history) == 2  # a third generation would exceed 5 B
+    assert [tuple(h) for h in c.history] == [HISTORY_KEYS] * 2
+    assert [h["rollouts"] for h in c.history] == [2 * B, 4 * B]
 
 
 # --------------------------------------------------------------------------- CLI
 
 
-def test_default_toml_matches_defaults():
-    from ftdo_jax.tune.cli import DEFAULTS
+def test_cli_toml_and_library_defaults_agree(capsys):
+    """One source of the defaults: the packaged default.toml is the command's DEFAULTS,
+    what `ftdo tune` runs on without --config (the parser leaves every setting to it),
+    the defaults `ftdo tune --help` prints, and ObjectiveConfig()'s, on every shared key."""
+    from ftdo_jax.tune.cli import DEFAULTS, load_config, objective_config
+
+    from ftdo_jax.cli import build_parser, main
 
     path = Path(__file__).resolve().parents[1] / "tune" / "default.toml"
-    assert tomllib.loads(path.read_text()) == DEFAULTS
-    ObjectiveConfig.from_dict(DEFAULTS["objective"])
+    toml = tomllib.loads(path.read_text())
+    assert toml == DEFAULTS and load_config() == DEFAULTS
+    library = ObjectiveConfig()
+    shared = {**toml["objective"], "risk": toml["tune"]["objective"],
+              "cvar_level": toml["tune"]["cvar_level"]}
+    for key, value in shared.items():
+        assert getattr(library, key) == value, key
+    assert objective_config(load_config()) == library
     ScenarioConfig.from_dict(DEFAULTS["scenarios"])
+    args = build_parser().parse_args(["tune", "--out", "x"])
+    for flag in ("config", "steps", "budget", "baseline", "budget_seconds", "pareto",
+                 "validate_n", "seed"):
+        assert getattr(args, flag) is None, flag
+    with pytest.raises(SystemExit):
+        main(["tune", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    t = toml["tune"]
+    for shown in (f"default {t['steps']};", f"default {','.join(t['baselines'])};",
+                  f"budget_seconds = {t['budget_seconds']:g} ", f"default {t['validate_n']};"):
+        assert shown in text, shown
 
 
 def test_cli_bad_input_is_one_line_exit_2(tmp_path, capsys):
@@ -370,7 +446,7 @@ def test_budget_rounds_and_not_run():
     r = run_random(theta0, BASE, PARAM, CFG, never, budget=B - 1, batch_size=B)
     for res in (c, r):
         assert not res.ran and res.theta is None and res.rollouts == 0 and res.curve == []
-        assert res.history[0]["note"].startswith("not run")
+        assert res.history == [] and res.note.startswith("not run")
 
 
 def test_lr_schedule_follows_the_budget_fraction():
@@ -430,3 +506,34 @@ def test_cli_pareto_front_is_mutually_non_dominated(tmp_path):
             dominates = (q["ise"] <= p["ise"] and q["peak_torque"] <= p["peak_torque"]
                          and (q["ise"] < p["ise"] or q["peak_torque"] < p["peak_torque"]))
             assert not dominates
+
+
+@pytest.mark.slow
+def test_cli_writes_one_history_schema_and_curve_shape(tmp_path):
+    """`ftdo tune` with both baselines and two (m, n) pairs: every tuner's history.json
+    records have the same keys, and every curve in result.json is a list of
+    [rollouts, heldout_cost, seconds] starting at the paper's gains."""
+    import json
+
+    from ftdo_jax.tune.optimise import CURVE_COLUMNS
+
+    from ftdo_jax.cli import main
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY.replace("[tune]\n", "[tune]\nmn_pairs = [[9, 13], [7, 9]]\n"))
+    out = tmp_path / "t"
+    assert main(["tune", "--config", str(cfg), "--steps", "2", "--baseline", "cma,random",
+                 "--no-progress", "--out", str(out)]) == 0
+    hist = json.loads((out / "history.json").read_text())
+    result = json.loads((out / "result.json").read_text())
+    assert set(hist) == {"gradient", "cma", "random"}
+    for name, records in hist.items():
+        assert records and all(tuple(h) == HISTORY_KEYS for h in records), name
+        assert [h["rollouts"] for h in records] == sorted(h["rollouts"] for h in records)
+    assert {(h["info"]["m"], h["info"]["n"]) for h in hist["gradient"]} == {(9, 13), (7, 9)}
+    assert result["curve_columns"] == list(CURVE_COLUMNS)
+    paper = result["results"]["paper"]["heldout"]["cost"]
+    for name, curve in result["curves"].items():
+        assert curve[0] == [0, paper, 0.0] and all(len(c) == 3 for c in curve), name
+    if "gains" in result["results"]["gradient"]:  # the curve ends at the rollouts used
+        assert result["curves"]["gradient"][-1][0] == result["results"]["gradient"]["rollouts"]

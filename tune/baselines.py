@@ -6,6 +6,9 @@ training scenarios, and are scored on the same held-out set. One candidate on
 a batch of B scenarios costs B rollouts; a population of P candidates is one
 jitted, vmapped call of P·B rollouts (forward only). A candidate whose
 objective is not finite ranks last (CMA-ES is told a large finite value).
+Both are a :class:`~ftdo_jax.tune.optimise.Strategy` (ask a population,
+evaluate it, tell the optimiser) driven by the tuners' one budget loop,
+:func:`~ftdo_jax.tune.optimise.run_budget`.
 """
 
 from __future__ import annotations
@@ -21,17 +24,18 @@ import numpy as np
 from ftdo_jax.tune.objective import Breakdown, ObjectiveConfig, breakdown, is_feasible
 from ftdo_jax.tune.optimise import (
     Budget,
-    Clock,
+    Evaluated,
     HeldOut,
-    Incumbent,
+    Strategy,
     TunerResult,
     aot_compile,
-    breakdown_to_dict,
     not_run,
+    run_budget,
 )
 from ftdo_jax.tune.params import Parametrisation, decode, flatten
 
 from ftdo_jax._pytree import as_arrays
+from ftdo_jax.gains import gains_to_dict
 
 
 @functools.partial(jax.jit, static_argnames=("unflatten", "param", "cfg"))
@@ -56,32 +60,6 @@ def _row(b: Breakdown, i: int) -> Breakdown:
     return Breakdown(*(v[i] for v in b))
 
 
-def _offer_population(best: Incumbent, X, b: Breakdown, unflatten, cfg, rnd) -> np.ndarray:
-    vals = np.asarray(b.objective, dtype=float)
-    vals = np.where(np.isfinite(vals), vals, np.inf)
-    for i in np.argsort(vals):
-        if not np.isfinite(vals[i]):
-            break
-        if best.offer(unflatten(jnp.asarray(X[i])), _row(b, i), cfg, rnd):
-            break  # the lowest feasible one
-    return vals
-
-
-def _record(history, rnd, rollouts, vals, b: Breakdown, cfg, t_start):
-    i = int(np.argmin(vals))
-    history.append({"round": rnd, "rollouts": rollouts, "wall_s": time.perf_counter() - t_start,
-                    "best_objective": float(vals[i]),
-                    "median_objective": float(np.median(vals)),
-                    "n_feasible": int(sum(is_feasible(_row(b, j), cfg) for j in range(len(vals)))),
-                    **{f"best_{k}": v for k, v in breakdown_to_dict(_row(b, i)).items()}})
-
-
-def _curve_point(curve, heldout, best, name, rollouts, clock):
-    if heldout is not None and best.theta is not None:
-        with clock.paused():
-            curve.append((rollouts, clock(), float(heldout(best.theta, (name, best.version)).cost)))
-
-
 def _budget(budget, budget_seconds) -> Budget:
     return budget if isinstance(budget, Budget) else Budget(budget, budget_seconds)
 
@@ -89,44 +67,40 @@ def _budget(budget, budget_seconds) -> Budget:
 def _population_loop(name, ask, tell, x0, theta_dtype, unflatten, base, param, cfg, batch_fn,
                      budget: Budget, batch_size, round_size, *, heldout, model, reference,
                      progress, select):
-    """The loop shared by CMA-ES and random search: ``ask(rnd) -> X (P, d)``,
-    evaluate the population (one jitted, vmapped call), ``tell(X, vals)``."""
+    """CMA-ES and random search as a :class:`Strategy`: ``ask(rnd) -> X (P, d)``,
+    evaluate the population (one jitted, vmapped call), ``tell(X, vals)``; the
+    candidates are offered best first, the round's best is recorded."""
     wall0 = time.perf_counter()
-    base = as_arrays(base)
-    static = dict(unflatten=unflatten, param=param, cfg=cfg)
     if budget.rollouts is not None and round_size * batch_size > budget.rollouts:
         return not_run(name, budget, 0.0, time.perf_counter() - wall0,
                        f"not run: one round ({round_size} x {batch_size} rollouts) exceeds the "
                        f"budget of {budget.rollouts}")
+    base_arr = as_arrays(base)
+    static = dict(unflatten=unflatten, param=param, cfg=cfg)
     X_probe = jnp.zeros((round_size, x0.size), theta_dtype)
-    evaluate, compile_s = aot_compile(evaluate_population, X_probe, batch_fn(0), base, model,
+    evaluate, compile_s = aot_compile(evaluate_population, X_probe, batch_fn(0), base_arr, model,
                                       reference, **static)
-    clock = Clock()
-    best, history, curve = Incumbent(select), [], []
-    rollouts, rnd, last = 0, 0, 0.0
-    while budget.allows(rollouts, round_size * batch_size, clock(), last):
-        t_round = clock()
+
+    def step(state, rnd, frac):
         X = np.asarray(ask(rnd), float)
-        b = evaluate(jnp.asarray(X, dtype=theta_dtype), batch_fn(rnd), base, model, reference)
+        b = evaluate(jnp.asarray(X, dtype=theta_dtype), batch_fn(rnd), base_arr, model,
+                     reference)
         vals = np.asarray(b.objective, dtype=float)
-        last = clock() - t_round
-        if budget.over_time(clock()):
-            break  # ended past the budget: not counted
-        rollouts += len(X) * batch_size
-        vals = _offer_population(best, X, b, unflatten, cfg, rnd)
+        vals = np.where(np.isfinite(vals), vals, np.inf)
         tell(X, vals)
-        _record(history, rnd, rollouts, vals, b, cfg, clock.start)
-        history[-1]["seconds"] = clock()
-        _curve_point(curve, heldout, best, name, rollouts, clock)
-        if progress is not None:
-            progress(rnd, float(np.min(vals)), rollouts)
-        rnd += 1
-    wall = time.perf_counter() - wall0
-    if rnd == 0:
-        return not_run(name, budget, compile_s, wall,
-                       "not run: one round does not fit in the budget")
-    return TunerResult(name, best.theta, best.train, rollouts, wall, curve, history,
-                       compile_s, True, clock())
+        rows = [_row(b, i) for i in range(len(X))]
+        order = [int(i) for i in np.argsort(vals) if np.isfinite(vals[i])]
+        i = int(np.argmin(vals))
+        info = {"median_objective": float(np.median(vals)),
+                "n_feasible": int(sum(is_feasible(row, cfg) for row in rows))}
+        gains = gains_to_dict(decode(unflatten(jnp.asarray(X[i])), base, param))
+        return state, Evaluated(len(X) * batch_size,
+                                [(0, [(unflatten(jnp.asarray(X[j])), rows[j]) for j in order])],
+                                [(0, rows[i], gains, info)])
+
+    return run_budget(name, Strategy(lambda: None, step, round_size * batch_size), budget, cfg,
+                      compile_s=compile_s, heldout=heldout, select=select,
+                      progress=progress, unit="round")[0]
 
 
 def run_cma(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfig,

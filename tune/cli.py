@@ -15,79 +15,14 @@ import json
 import math
 import sys
 import time
+import tomllib
 from pathlib import Path
+from typing import Any, Callable
+
+from ftdo_jax.tune.reporting import progress_bar, write_json
 
 from ftdo_jax.errors import ConfigError
 from ftdo_jax.progress import CompileNotice, compiling
-
-#: The default configuration (:func:`default_config_file`, installed with the
-#: package as ``ftdo_jax/tune/default.toml``, is the same, as a file to copy).
-DEFAULTS: dict = {
-    "tune": {
-        "steps": 40,
-        "train_size": 8,
-        "heldout_size": 32,
-        "fresh_batches": False,
-        "seed": 0,
-        "baselines": ["cma"],
-        "tune_exponents": False,
-        "alpha1_range": [0.1, 0.95],
-        "beta1_range": [1.05, 3.0],
-        "learning_rate": 0.15,
-        "schedule": "cosine",
-        "warmup_steps": 5,
-        "final_lr_fraction": 0.1,
-        "clip_norm": 1.0,
-        "gradient_mode": "forward",
-        "eval_every_rollouts": 80,
-        "cma_sigma0": 0.3,
-        "cma_popsize": 8,
-        "random_spread": 1.0,
-        "random_round": 10,
-        "mn_pairs": [],
-        "budget_seconds": 90.0,
-        "gradient": "search",
-        "search_scales": 4,
-        "search_range": 8.0,
-        "gradient_members": 1,
-        "member_lr_spread": 4.0,
-        "objective": "mean",
-        "cvar_level": 0.9,
-        "pareto": 0,
-        "pareto_lambda_range": [1e-7, 1e-4],
-        "validate_n": 512,
-        "validate_t_final": 5.0,
-        "validate_seed": 1000,
-        "ise_max_ratio": 0.0,
-    },
-    "objective": {
-        "t_final": 3.0,
-        "dt": 1e-3,
-        "eps": 1e-4,
-        "lambda_tau": 0.0,
-        "lambda_chattering": 0.0,
-        "lambda_peak": 1.2e-4,
-        "T_target": 1.745,
-        "tau_max": 1e5,
-        "stability_margin": 0.9,
-        "penalty_weight": 1.0,
-        "penalty_sharpness": 100.0,
-        "peak_temperature": 0.25,
-        "checkpoint_chunk": 0,
-        "controller": "bfttc_ftdo",
-    },
-    "scenarios": {},  # ScenarioConfig's defaults, the same as ftdo montecarlo's
-}
-
-BASELINES = ("cma", "random")
-
-
-def _register_sections():
-    import ftdo_jax.scenarios  # noqa: F401  (registers the [scenarios] table)
-    from ftdo_jax.config import register_section
-
-    register_section("tune", tuple(DEFAULTS["tune"]) + ("budget",))
-    register_section("objective", tuple(DEFAULTS["objective"]))
 
 
 def default_config_file():
@@ -98,17 +33,31 @@ def default_config_file():
     return files("ftdo_jax.tune") / "default.toml"
 
 
-def load_config(path=None) -> dict:
-    """DEFAULTS, updated table by table from ``path`` (validated by ``load_toml``);
-    with no ``path``, from :func:`default_config_file`."""
+#: The default configuration: the packaged ``default.toml``
+#: (:func:`default_config_file`), the one source of the defaults; the library's
+#: ``ObjectiveConfig`` reads its ``[objective]`` table too, and ``[scenarios]``
+#: is empty (ScenarioConfig's defaults, the same as ftdo montecarlo's).
+DEFAULTS: dict = tomllib.loads(default_config_file().read_text())
+
+BASELINES = ("cma", "random")
+
+
+#: The config tables this command adds (``load_toml``'s ``tables``).
+CONFIG_TABLES = {"tune": tuple(DEFAULTS["tune"]) + ("budget",),
+                 "objective": tuple(DEFAULTS["objective"])}
+
+
+def load_config(path=None, tables=None) -> dict:
+    """DEFAULTS, updated table by table from ``path`` (validated by ``load_toml``
+    with :data:`CONFIG_TABLES` and the other commands' ``tables``); with no
+    ``path``, from :func:`default_config_file`."""
     from ftdo_jax.config import load_toml
 
-    _register_sections()
     cfg = copy.deepcopy(DEFAULTS)
     if not path and default_config_file().is_file():
         path = str(default_config_file())
     if path:
-        data = load_toml(path)
+        data = load_toml(path, {**CONFIG_TABLES, **(tables or {})})
         for table, values in data.items():
             cfg.setdefault(table, {}).update(values)
     return cfg
@@ -153,7 +102,6 @@ def parse_baselines(v) -> tuple:
 
 
 def register(sub, common) -> None:
-    _register_sections()  # so that any command accepts a config file with these tables
     p = sub.add_parser(
         "tune", parents=[common],
         help="tune the gains through the simulator (Adam), against CMA-ES and random search",
@@ -164,19 +112,23 @@ def register(sub, common) -> None:
     p.add_argument("--config", metavar="FILE.toml", help="settings ([tune], [objective], "
                    "[scenarios], [gains] = starting gains, [arm] = nominal arm); "
                    f"default: {default_config_file()}")
-    p.add_argument("--steps", type=int, help="gradient steps (default 40; or --budget / batch)")
+    d = DEFAULTS["tune"]
+    p.add_argument("--steps", type=int, help=f"gradient steps (default {d['steps']}; or "
+                   "--budget / batch)")
     p.add_argument("--budget", type=int, metavar="ROLLOUTS",
                    help="training rollouts per tuner (default steps x train_size)")
     p.add_argument("--baseline", metavar="LIST", help="comma list of baselines: cma,random "
-                   "(default both; 'none' for none)")
+                   f"(default {','.join(d['baselines']) or 'none'}; 'none' for none)")
     p.add_argument("--budget-seconds", type=float, metavar="S",
                    help="tuning seconds per tuner, compilation excluded (default: [tune] "
-                        "budget_seconds = 60 unless --steps or --budget is given)")
+                        f"budget_seconds = {d['budget_seconds']:g} unless --steps or --budget "
+                        "is given)")
     p.add_argument("--pareto", type=int, metavar="K",
                    help="tune K weightings of tracking against torque (lambda_tau log-spaced) "
                         "in one vmapped program; writes pareto.json and pareto.png")
     p.add_argument("--validate-n", type=int, metavar="N",
-                   help="scenarios of the held-out study in result.md (default 512; 0: none)")
+                   help=f"scenarios of the held-out study in result.md (default "
+                        f"{d['validate_n']}; 0: none)")
     p.add_argument("--seed", type=int, help="seed of the scenarios and the baselines")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
@@ -184,7 +136,9 @@ def register(sub, common) -> None:
 
 
 def _settings(args) -> dict:
-    cfg = load_config(args.config)
+    from ftdo_jax.commands import tables
+
+    cfg = load_config(args.config, tables(args))
     t = cfg["tune"]
     if args.seed is not None:
         t["seed"] = args.seed
@@ -213,6 +167,7 @@ def check_settings(cfg: dict) -> None:
     from ftdo_jax.config import arm_from_spec
     from ftdo_jax.gains import Gains, gains_from_dict, validate_gains
     from ftdo_jax.scenarios import ScenarioConfig
+    from ftdo_jax.stability import check_stable_dt
 
     t, o = cfg["tune"], cfg["objective"]
     for k in ("fresh_batches", "tune_exponents"):
@@ -244,7 +199,7 @@ def check_settings(cfg: dict) -> None:
     nj = nominal.n_joints
     base = Gains().for_joints(nj) if nj != 2 else Gains()
     base = validate_gains(gains_from_dict(cfg["gains"], base) if "gains" in cfg else base, nj)
-    validate.stable_dt(base, float(o["dt"]), eps, name="objective.dt")
+    check_stable_dt(base, float(o["dt"]), eps, name="objective.dt")
     for pair in mn_pairs(t.get("mn_pairs", []), base):
         validate_gains(dataclasses.replace(base, m=pair[0], n=pair[1]), nj)
     b = int(t.get("train_size", 1))
@@ -254,18 +209,12 @@ def check_settings(cfg: dict) -> None:
     if work > validate.MAX_SAMPLE_STEPS:
         raise ConfigError("steps", steps, f"{work:.3g} sample-steps of training; allowed: at "
                           f"most {validate.MAX_SAMPLE_STEPS:.0e}")
-    validate.scenario_config(ScenarioConfig.from_dict(cfg["scenarios"]), nj)
+    ScenarioConfig.from_dict(cfg["scenarios"]).checked(nj)
     kept = n_steps if k == 0 else 2 * int(math.sqrt(n_steps)) + 1 if k == "auto" \
         else n_steps // k + k
     batch = max(b, int(t.get("heldout_size", 1)), int(t.get("cma_popsize", 1)) * b)
     validate.check_memory("tune.train_size", b, 4.0 * batch * kept * 40 * nj * 8,
                           f"the gradient through {batch} rollouts of {n_steps} steps")
-
-
-def _tqdm(enabled, **kw):
-    from tqdm import tqdm
-
-    return tqdm(disable=not enabled, file=sys.stderr, dynamic_ncols=True, **kw)
 
 
 def _budget(args, t) -> tuple:
@@ -311,175 +260,336 @@ def scenarios_toml(scen_cfg) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run(args) -> int:
-    import jax
-    import numpy as np
-    from ftdo_jax.tune.baselines import run_cma, run_random
-    from ftdo_jax.tune.objective import ObjectiveConfig, is_feasible
-    from ftdo_jax.tune.optimise import (
-        Budget,
-        HeldOut,
-        NonFiniteGradient,
-        OptimiserConfig,
-        breakdown_to_dict,
-        evaluate_theta,
-        lr_spread,
-        run_gradient_batch,
-        run_gradient_search,
-    )
-    from ftdo_jax.tune.params import decode, encode, make_parametrisation
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """Every setting of one ``ftdo tune`` run, checked, before anything is built.
 
-    from ftdo_jax.config import arm_from_spec
-    from ftdo_jax.gains import Gains, gains_from_dict, gains_to_dict, validate_gains
-    from ftdo_jax.scenarios import ScenarioConfig, draw_scenarios
-    from ftdo_jax.simulate import max_stable_dt
+    Attributes:
+      cfg: the configuration (DEFAULTS updated by ``--config``); ``cfg["tune"]``
+        with ``steps``, ``budget`` and ``baselines`` as resolved with the flags.
+      obj_cfg, scen_cfg, opt_cfg: the objective's, the scenarios' and the
+        gradient optimiser's settings.
+      budget, cap, base_budget: as :func:`_budget` resolves them.
+      validate_n, validate_seed, validate_t_final: the held-out study.
+    """
 
-    cfg = _settings(args)
+    cfg: dict
+    obj_cfg: Any
+    scen_cfg: Any
+    opt_cfg: Any
+    budget: Any
+    cap: int | None
+    base_budget: Any
+    train_size: int
+    heldout_size: int
+    seed: int
+    fresh: bool
+    eval_every: int
+    gradient: str
+    search_scales: int
+    members: int
+    pareto: int
+    validate_n: int
+    validate_seed: int
+    validate_t_final: float
+    out: Path
+    dtype_name: str
+    show: bool
+
+    @property
+    def t(self) -> dict:
+        return self.cfg["tune"]
+
+    @property
+    def dtype(self):
+        import numpy as np
+
+        return np.float64 if self.dtype_name == "float64" else np.float32
+
+
+def objective_config(cfg: dict):
+    """The :class:`~ftdo_jax.tune.objective.ObjectiveConfig` of a configuration:
+    its ``[objective]`` table, with ``[tune] objective`` and ``cvar_level`` as
+    ``risk`` and ``cvar_level``."""
+    from ftdo_jax.tune.objective import ObjectiveConfig
+
     t = cfg["tune"]
     risk = t["objective"]
     if risk not in ("mean", "cvar"):
         raise ConfigError("tune.objective", risk, "allowed: mean, cvar")
-    obj_cfg = ObjectiveConfig.from_dict({**cfg["objective"], "risk": risk,
-                                         "cvar_level": t["cvar_level"]})
+    return ObjectiveConfig.from_dict({**cfg["objective"], "risk": risk,
+                                      "cvar_level": t["cvar_level"]})
+
+
+def parse_settings(args) -> Settings:
+    """The checked :class:`Settings` of ``args`` (raises ConfigError on bad input)."""
+    from ftdo_jax.tune.optimise import OptimiserConfig
+
+    from ftdo_jax.scenarios import ScenarioConfig
+
+    cfg = _settings(args)
+    t = cfg["tune"]
+    obj_cfg = objective_config(cfg)
     scen_cfg = ScenarioConfig.from_dict(cfg["scenarios"])
     opt_cfg = OptimiserConfig(
         steps=t["steps"], learning_rate=_num(t["learning_rate"], "tune.learning_rate"),
         schedule=t["schedule"], warmup_steps=t["warmup_steps"],
         final_lr_fraction=t["final_lr_fraction"], clip_norm=t["clip_norm"],
         gradient_mode=t["gradient_mode"])
+    budget, cap, base_budget = _budget(args, t)
+    kind = t["gradient"]
+    if kind not in ("search", "adam"):
+        raise ConfigError("tune.gradient", kind, "allowed: search, adam")
+    pareto = args.pareto if args.pareto is not None else t["pareto"]
+    n_val = args.validate_n if args.validate_n is not None else t["validate_n"]
+    return Settings(
+        cfg=cfg, obj_cfg=obj_cfg, scen_cfg=scen_cfg, opt_cfg=opt_cfg, budget=budget, cap=cap,
+        base_budget=base_budget, train_size=_int(t["train_size"], "tune.train_size"),
+        heldout_size=_int(t["heldout_size"], "tune.heldout_size"),
+        seed=_int(t["seed"], "tune.seed", lo=0), fresh=bool(t["fresh_batches"]),
+        eval_every=_int(t["eval_every_rollouts"], "tune.eval_every_rollouts"), gradient=kind,
+        search_scales=_int(t["search_scales"], "tune.search_scales"),
+        members=_int(t["gradient_members"], "tune.gradient_members"),
+        pareto=_int(pareto, "pareto", lo=0), validate_n=_int(n_val, "validate_n", lo=0),
+        validate_seed=_int(t["validate_seed"], "tune.validate_seed", lo=0),
+        validate_t_final=_num(t["validate_t_final"], "tune.validate_t_final"),
+        out=Path(args.out), dtype_name=args.dtype, show=not args.no_progress)
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """What every tuner of a run shares: the parametrisation, the starting gains,
+    the nominal arm, the training and held-out scenarios.
+
+    Attributes:
+      param: the :class:`~ftdo_jax.tune.params.Parametrisation`.
+      nominal: the controller's nominal arm.
+      base: the starting gains; ``theta0`` their parameters.
+      train: the fixed training batch; ``batch_fn(i)`` the batch of step i.
+      heldout: the held-out scorer (:class:`~ftdo_jax.tune.optimise.HeldOut`).
+      common: the tuners' shared keyword arguments (model, reference, select).
+    """
+
+    param: Any
+    nominal: Any
+    base: Any
+    theta0: Any
+    train: Any
+    heldout_set: Any
+    batch_fn: Callable
+    heldout: Any
+    common: dict
+
+
+def build_problem(s: Settings) -> Problem:
+    """The :class:`Problem` of ``s``; creates ``s.out`` and writes ``scenarios.toml``."""
+    import jax
+    from ftdo_jax.tune.optimise import HeldOut
+    from ftdo_jax.tune.params import encode, make_parametrisation
+
+    from ftdo_jax.config import arm_from_spec
+    from ftdo_jax.gains import Gains, gains_from_dict, validate_gains
+    from ftdo_jax.scenarios import draw_scenarios
+
+    t, cfg = s.t, s.cfg
     param = make_parametrisation(bool(t["tune_exponents"]), t["alpha1_range"], t["beta1_range"])
     nominal = arm_from_spec("two_link", cfg.get("arm"))
     base = gains_from_dict(cfg["gains"]) if "gains" in cfg else Gains()
     base = validate_gains(base.for_joints(nominal.n_joints), nominal.n_joints)
     theta0 = encode(base, param)
-    B, H = _int(t["train_size"], "tune.train_size"), _int(t["heldout_size"], "tune.heldout_size")
-    seed = _int(t["seed"], "tune.seed", lo=0)
-    budget, cap, base_budget = _budget(args, t)
-    fresh = bool(t["fresh_batches"])
-    eval_every = _int(t["eval_every_rollouts"], "tune.eval_every_rollouts")
-    kind = t["gradient"]
-    if kind not in ("search", "adam"):
-        raise ConfigError("tune.gradient", kind, "allowed: search, adam")
-    K = _int(t["search_scales"], "tune.search_scales")
-    R = _int(t["gradient_members"], "tune.gradient_members")
-    pareto = args.pareto if args.pareto is not None else t["pareto"]
-    pareto = _int(pareto, "pareto", lo=0)
-    n_val = args.validate_n if args.validate_n is not None else t["validate_n"]
-    n_val = _int(n_val, "validate_n", lo=0)
-    val_seed = _int(t["validate_seed"], "tune.validate_seed", lo=0)
-    val_t = _num(t["validate_t_final"], "tune.validate_t_final")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    dtype = np.float64 if args.dtype == "float64" else np.float32
-
-    key = jax.random.PRNGKey(seed)
+    s.out.mkdir(parents=True, exist_ok=True)
+    B, dtype, scen_cfg = s.train_size, s.dtype, s.scen_cfg
+    key = jax.random.PRNGKey(s.seed)
     train_key, held_key = jax.random.fold_in(key, 0), jax.random.fold_in(key, 1)
     fixed_train = draw_scenarios(train_key, B, scen_cfg, nominal, dtype=dtype)
-    heldout_set = draw_scenarios(held_key, H, scen_cfg, nominal, dtype=dtype)
-    (out / "scenarios.toml").write_text(scenarios_toml(scen_cfg))
+    heldout_set = draw_scenarios(held_key, s.heldout_size, scen_cfg, nominal, dtype=dtype)
+    (s.out / "scenarios.toml").write_text(scenarios_toml(scen_cfg))
 
     def batch_fn(i):
-        if not fresh or i == 0:
+        if not s.fresh or i == 0:
             return fixed_train
         return draw_scenarios(train_key, B, scen_cfg, nominal, start=i * B, dtype=dtype)
 
-    common = dict(model=nominal, reference=None, select="latest" if fresh else "best")
-    heldout = HeldOut(heldout_set, base, param, obj_cfg, model=nominal)
-    show = not args.no_progress
-    t_total = time.perf_counter()
+    return Problem(param, nominal, base, theta0, fixed_train, heldout_set, batch_fn,
+                   HeldOut(heldout_set, base, param, s.obj_cfg, model=nominal),
+                   dict(model=nominal, reference=None, select="latest" if s.fresh else "best"))
 
-    if pareto:
+
+def run(args) -> int:
+    """``ftdo tune``: settings, then the problem, the tuners, the held-out study and
+    the output files."""
+    s = parse_settings(args)
+    p = build_problem(s)
+    t_total = time.perf_counter()
+    if s.pareto:
         from ftdo_jax.tune.pareto import run_pareto_command
 
         return run_pareto_command(
-            pareto, theta0, base, param, obj_cfg, opt_cfg, batch_fn, budget, cap, heldout,
-            out, t=t, nominal=nominal, scen_cfg=scen_cfg, show=show, t_total=t_total)
+            s.pareto, p.theta0, p.base, p.param, s.obj_cfg, s.opt_cfg, p.batch_fn, s.budget,
+            s.cap, p.heldout, s.out, t=s.t, nominal=p.nominal, scen_cfg=s.scen_cfg,
+            show=s.show, t_total=t_total)
+    s, p, results = start_point(s, p)
+    tuned = run_tuners(s, p, results)
+    if tuned is None:
+        return 1
+    curves, histories = tuned
+    write_gains(s.out, results)
+    plot_curves(curves, s.out / "tuning.png", results)
+    validation, md = validate_tuned(s, p, results)
+    write_results(s, results, curves, histories, validation, md, t_total)
+    print_summary(s, results, validation, t_total)
+    return 0
 
-    def describe(name, res, gains_base=base, scorer=None):
-        scorer = heldout if scorer is None else scorer
-        if res is not None and not res.ran:
-            return {"tuner": name, "ran": False, "rollouts": 0, "wall_s": res.wall_s,
-                    "compile_s": res.compile_s, "note": res.history[0]["note"]}
-        if res is None or res.theta is None:
-            return {"tuner": name, "ran": True, "feasible": False,
-                    "rollouts": 0 if res is None else res.rollouts,
-                    "wall_s": 0.0 if res is None else res.wall_s,
-                    "note": "no feasible candidate found"}
-        gains = decode(res.theta, gains_base, param)
-        held_b = scorer(res.theta, (name, "final"))
-        return {
-            "tuner": name, "ran": True, "rollouts": res.rollouts, "seconds": res.seconds,
-            "compile_s": res.compile_s, "wall_s": res.wall_s,
-            "train": breakdown_to_dict(res.train), "heldout": breakdown_to_dict(held_b),
-            "feasible_train": is_feasible(res.train, obj_cfg),
-            "feasible_heldout": is_feasible(held_b, obj_cfg),
-            "max_stable_dt": max_stable_dt(gains, obj_cfg.eps),
-            "gains": gains_to_dict(gains),
-        }
+
+def describe(name: str, res, s: Settings, p: Problem, gains_base=None, scorer=None) -> dict:
+    """A tuner's entry of ``result.json``: its training and held-out breakdown,
+    budget used and gains (or why it has none)."""
+    from ftdo_jax.tune.objective import is_feasible
+    from ftdo_jax.tune.optimise import breakdown_to_dict
+    from ftdo_jax.tune.params import decode
+
+    from ftdo_jax.gains import gains_to_dict
+    from ftdo_jax.stability import max_stable_dt
+
+    scorer = p.heldout if scorer is None else scorer
+    gains_base = p.base if gains_base is None else gains_base
+    if res is not None and not res.ran:
+        return {"tuner": name, "ran": False, "rollouts": 0, "wall_s": res.wall_s,
+                "compile_s": res.compile_s, "note": res.note}
+    if res is None or res.theta is None:
+        return {"tuner": name, "ran": True, "feasible": False,
+                "rollouts": 0 if res is None else res.rollouts,
+                "wall_s": 0.0 if res is None else res.wall_s,
+                "note": "no feasible candidate found"}
+    gains = decode(res.theta, gains_base, p.param)
+    held_b = scorer(res.theta, (name, "final"))
+    return {
+        "tuner": name, "ran": True, "rollouts": res.rollouts, "seconds": res.seconds,
+        "compile_s": res.compile_s, "wall_s": res.wall_s,
+        "train": breakdown_to_dict(res.train), "heldout": breakdown_to_dict(held_b),
+        "feasible_train": is_feasible(res.train, s.obj_cfg),
+        "feasible_heldout": is_feasible(held_b, s.obj_cfg),
+        "max_stable_dt": max_stable_dt(gains, s.obj_cfg.eps),
+        "gains": gains_to_dict(gains),
+    }
+
+
+def start_point(s: Settings, p: Problem) -> tuple:
+    """``(s, p, results)``: the starting gains scored (``results["paper"]``), and
+    with ``[tune] ise_max_ratio`` > 0 the constraint on the training ISE set from
+    their value (``s.obj_cfg`` and ``p.heldout`` updated)."""
+    from ftdo_jax.tune.optimise import HeldOut, TunerResult, evaluate_theta
+
+    from ftdo_jax._pytree import as_arrays
 
     with compiling("the objective, on the starting gains"):
-        paper_train = evaluate_theta(theta0, fixed_train, heldout._args[0], nominal, None,
-                                     param=param, cfg=obj_cfg)
-    ratio = t["ise_max_ratio"]
+        paper_train = evaluate_theta(p.theta0, p.train, as_arrays(p.base), p.nominal, None,
+                                     param=p.param, cfg=s.obj_cfg)
+    ratio = s.t["ise_max_ratio"]
     if ratio:
         # tracking no worse than the start's: mean training ISE <= ratio x the start's
         ratio = _num(ratio, "tune.ise_max_ratio")
-        obj_cfg = dataclasses.replace(obj_cfg, ise_max=ratio * float(paper_train.ise))
-        heldout = HeldOut(heldout_set, base, param, obj_cfg, model=nominal)
-    from ftdo_jax.tune.optimise import TunerResult
+        s = dataclasses.replace(s, obj_cfg=dataclasses.replace(
+            s.obj_cfg, ise_max=ratio * float(paper_train.ise)))
+        p = dataclasses.replace(p, heldout=HeldOut(p.heldout_set, p.base, p.param, s.obj_cfg,
+                                                   model=p.nominal))
+    paper_res = TunerResult("paper", p.theta0, paper_train, 0, 0.0, [], [])
+    return s, p, {"paper": describe("paper", paper_res, s, p)}
 
-    paper_res = TunerResult("paper", theta0, paper_train, 0, 0.0, [], [])
-    results = {"paper": describe("paper", paper_res)}
-    paper_cost = results["paper"]["heldout"]["cost"]
-    curves, histories = {}, {}
 
-    def curve_dicts(res, offset=(0, 0.0)):
-        return [[offset[0] + r, c, offset[1] + s] for r, s, c in res.curve]
+def run_tuners(s: Settings, p: Problem, results: dict):
+    """Run the gradient tuner, then the baselines; ``(curves, histories)`` by tuner,
+    ``results`` filled in; None if the gradient went non-finite (``history.json``
+    written, the message printed)."""
+    from ftdo_jax.tune.optimise import Budget, CurvePoint
 
-    # gradient tuner, once per (m, n) pair (the budget split between the pairs)
+    start = CurvePoint(0, results["paper"]["heldout"]["cost"], 0.0)
+    grad = tune_gradient(s, p, start)
+    if grad is None:
+        return None
+    results["gradient"], curve, history, rollouts = grad
+    curves, histories = {}, {"gradient": history}
+    if curve is not None:
+        curves["gradient"] = curve
+    base_budget = s.base_budget
+    if base_budget is None:
+        base_budget = Budget(max(rollouts, 1), None)  # the gradient tuner's rollouts
+    for name in s.t["baselines"]:
+        res = tune_baseline(name, s, p, base_budget)
+        histories[name] = res.history
+        results[name] = describe(name, res, s, p)
+        if res.ran:
+            curves[name] = [start, *res.curve]
+    return curves, histories
+
+
+def tune_gradient(s: Settings, p: Problem, start):
+    """The gradient tuner, once per (m, n) pair (the budget split between the pairs).
+
+    Returns ``(result entry, curve or None, history, rollouts used)``, the
+    curve starting at ``start`` and continuing across the pairs; None after a
+    non-finite gradient (``history.json`` written, the message printed).
+    """
+    from ftdo_jax.tune.optimise import (
+        Budget,
+        CurvePoint,
+        HeldOut,
+        NonFiniteGradient,
+        lr_spread,
+        run_gradient_batch,
+        run_gradient_search,
+    )
+
+    from ftdo_jax.gains import validate_gains
+
+    t, base, B, budget = s.t, p.base, s.train_size, s.budget
+    K, R, nj = s.search_scales, s.members, p.nominal.n_joints
     pairs = mn_pairs(t["mn_pairs"], base)
-    bases = [validate_gains(dataclasses.replace(base, m=m, n=n), nominal.n_joints)
-             for m, n in pairs]
+    bases = [validate_gains(dataclasses.replace(base, m=m, n=n), nj) for m, n in pairs]
     split = Budget(None if budget.rollouts is None else budget.rollouts // len(pairs),
                    None if budget.seconds is None else budget.seconds / len(pairs))
-    pair_steps = None if cap is None else max(1, cap // len(pairs))
-    curve = [[0, paper_cost, 0.0]]
+    pair_steps = None if s.cap is None else max(1, s.cap // len(pairs))
+    curve = [start]
     hist, runs, offset, secs, wall, comp = [], [], 0, 0.0, 0.0, 0.0
     for (m, n), base_mn in zip(pairs, bases, strict=True):
-        held_mn = heldout if (m, n) == (base.m, base.n) else HeldOut(
-            heldout_set, base_mn, param, obj_cfg, model=nominal)
+        held_mn = p.heldout if (m, n) == (base.m, base.n) else HeldOut(
+            p.heldout_set, base_mn, p.param, s.obj_cfg, model=p.nominal)
         label = "gradient" if len(pairs) == 1 else f"gradient m/n={m}/{n}"
-        bar = _tqdm(show, total=pair_steps, desc=label)
+        bar = progress_bar(s.show, total=pair_steps, desc=label)
         note = CompileNotice("the tuner's update step").start()
 
-        def grad_progress(step, value, gnorm, bar=bar, note=note):
+        def grad_progress(records, bar=bar, note=note):
             note.stop()
-            bar.set_postfix(cost=f"{value:.5g}", grad=f"{gnorm:.3g}")
+            bar.set_postfix(cost=f"{min(r['objective'] for r in records):.5g}",
+                            grad=f"{max(r['info']['grad_norm'] for r in records):.3g}")
             bar.update(1)
 
+        def tag(history, m=m, n=n):
+            return [{**h, "info": {**h["info"], "m": m, "n": n}} for h in history]
+
         kw = dict(heldout=held_mn, progress=grad_progress, batch_size=B, step_cap=pair_steps,
-                  **common)
+                  **p.common)
+        args = (p.theta0, base_mn, p.param, s.obj_cfg, s.opt_cfg, p.batch_fn, split)
         try:
-            if kind == "search":
+            if s.gradient == "search":
                 res = run_gradient_search(
-                    theta0, base_mn, param, obj_cfg, opt_cfg, batch_fn, split, n_scales=K,
-                    scale_range=_num(t["search_range"], "tune.search_range"),
-                    eval_every=max(1, eval_every // ((K + 1) * B)), **kw)
+                    *args, n_scales=K, scale_range=_num(t["search_range"], "tune.search_range"),
+                    eval_every=max(1, s.eval_every // ((K + 1) * B)), **kw)
             else:
+                spread = _num(t["member_lr_spread"], "tune.member_lr_spread")
                 res = run_gradient_batch(
-                    theta0, base_mn, param, obj_cfg, opt_cfg, batch_fn, split,
-                    lrs=lr_spread(opt_cfg.learning_rate, R, _num(t["member_lr_spread"],
-                                                                 "tune.member_lr_spread")),
-                    eval_every=max(1, eval_every // (R * B)), **kw)
+                    *args, lrs=lr_spread(s.opt_cfg.learning_rate, R, spread),
+                    eval_every=max(1, s.eval_every // (R * B)), **kw)
         except NonFiniteGradient as exc:
             bar.close()
-            _write_json(out / "history.json", {"gradient": hist + exc.history})
+            write_json(s.out / "history.json", {"gradient": hist + tag(exc.history)})
             print(f"ftdo: {exc} (m/n = {m}/{n})", file=sys.stderr)
-            return 1
+            return None
         bar.close()
         note.stop()
-        hist += [{**h, "m": m, "n": n} for h in res.history]
-        curve += curve_dicts(res, (offset, secs))
+        hist += tag(res.history)
+        curve += [CurvePoint(offset + c.rollouts, c.heldout_cost, secs + c.seconds)
+                  for c in res.curve]
         offset += res.rollouts
         secs += res.seconds
         wall += res.wall_s
@@ -487,84 +597,106 @@ def run(args) -> int:
         runs.append((res, base_mn, held_mn))
     ran = [r for r in runs if r[0].ran]
     feasible = [r for r in ran if r[0].theta is not None]
-    histories["gradient"] = hist
     if feasible:
         res, base_mn, held_mn = min(feasible, key=lambda r: float(r[0].train.objective))
-        results["gradient"] = describe("gradient", res._replace(
-            rollouts=offset, seconds=secs, wall_s=wall, compile_s=comp), base_mn, held_mn)
+        entry = describe("gradient", res._replace(rollouts=offset, seconds=secs, wall_s=wall,
+                                                  compile_s=comp), s, p, base_mn, held_mn)
     elif ran:
-        results["gradient"] = describe("gradient", None)
+        entry = describe("gradient", None, s, p)
     else:
-        results["gradient"] = describe("gradient", runs[0][0])
-    if ran:
-        curves["gradient"] = curve
-    grad_rollouts = offset
+        entry = describe("gradient", runs[0][0], s, p)
+    return entry, curve if ran else None, hist, offset
 
-    if base_budget is None:
-        base_budget = Budget(max(grad_rollouts, 1), None)  # the gradient tuner's rollouts
-    for name in t["baselines"]:
-        bar = _tqdm(show, total=base_budget.rollouts, desc=name)
-        note = CompileNotice(f"the {name} candidates' rollout").start()
 
-        def base_progress(i, value, rollouts, bar=bar, note=note):
-            note.stop()
-            bar.set_postfix(best=f"{value:.5g}")
-            bar.update(rollouts - bar.n)
+def tune_baseline(name: str, s: Settings, p: Problem, budget):
+    """CMA-ES ("cma") or random search ("random") within ``budget``."""
+    from ftdo_jax.tune.baselines import run_cma, run_random
 
-        kw = dict(heldout=heldout, progress=base_progress, seed=seed, **common)
-        if name == "cma":
-            r = run_cma(theta0, base, param, obj_cfg, batch_fn, base_budget, B,
-                        sigma0=_num(t["cma_sigma0"], "tune.cma_sigma0"),
-                        popsize=_int(t["cma_popsize"], "tune.cma_popsize", lo=2), **kw)
-        else:
-            r = run_random(theta0, base, param, obj_cfg, batch_fn, base_budget, B,
-                           spread=_num(t["random_spread"], "tune.random_spread"),
-                           round_size=_int(t["random_round"], "tune.random_round"), **kw)
-        bar.close()
+    t, B = s.t, s.train_size
+    bar = progress_bar(s.show, total=budget.rollouts, desc=name)
+    note = CompileNotice(f"the {name} candidates' rollout").start()
+
+    def base_progress(records):
         note.stop()
-        histories[name] = r.history
-        results[name] = describe(name, r)
-        if r.ran:
-            curves[name] = [[0, paper_cost, 0.0]] + curve_dicts(r)
+        bar.set_postfix(best=f"{records[-1]['objective']:.5g}")
+        bar.update(records[-1]["rollouts"] - bar.n)
 
+    kw = dict(heldout=p.heldout, progress=base_progress, seed=s.seed, **p.common)
+    args = (p.theta0, p.base, p.param, s.obj_cfg, p.batch_fn, budget, B)
+    if name == "cma":
+        res = run_cma(*args, sigma0=_num(t["cma_sigma0"], "tune.cma_sigma0"),
+                      popsize=_int(t["cma_popsize"], "tune.cma_popsize", lo=2), **kw)
+    else:
+        res = run_random(*args, spread=_num(t["random_spread"], "tune.random_spread"),
+                         round_size=_int(t["random_round"], "tune.random_round"), **kw)
+    bar.close()
+    note.stop()
+    return res
+
+
+def write_gains(out: Path, results: dict) -> None:
+    """``gains_<tuner>.json`` for every tuner with gains, and ``gains.json`` (the
+    gradient tuner's)."""
     for name, r in results.items():
         if name != "paper" and "gains" in r:
-            _write_json(out / f"gains_{name}.json", {"tuner": name, "gains": r["gains"]})
+            write_json(out / f"gains_{name}.json", {"tuner": name, "gains": r["gains"]})
     if "gains" in results["gradient"]:
-        _write_json(out / "gains.json", {"tuner": "gradient", "gains": results["gradient"]["gains"]})
-    settings = {"tune": {k: (list(v) if isinstance(v, tuple) else v) for k, v in t.items()},
-                "budget": {"rollouts": budget.rollouts, "seconds": budget.seconds,
-                           "gradient_steps": cap},
-                "objective": dataclasses.asdict(obj_cfg), "scenarios": scen_cfg.to_dict(),
-                "dtype": args.dtype, "devices": [str(d) for d in jax.devices()]}
-    plot_curves(curves, out / "tuning.png", results)
+        write_json(out / "gains.json", {"tuner": "gradient", "gains": results["gradient"]["gains"]})
+
+
+def validate_tuned(s: Settings, p: Problem, results: dict) -> tuple:
+    """``(validation or None, result.md's lines)``: the held-out study of the
+    gradient tuner's gains against the starting gains (``validate_n`` > 0)."""
     md = [markdown_table(results)]
+    n_val, val_seed, val_t = s.validate_n, s.validate_seed, s.validate_t_final
+    if not n_val or "gains" not in results["gradient"]:
+        return None, md
+    from ftdo_jax.tune.validate import criteria, result_table, validate
 
-    validation = None
-    if n_val and "gains" in results["gradient"]:
-        from ftdo_jax.tune.validate import criteria, result_table, validate
+    from ftdo_jax.gains import gains_from_dict
 
-        tuned = gains_from_dict(results["gradient"]["gains"], base)
-        print(f"validating on {n_val} scenarios x {val_t:g} s, seed {val_seed} ...",
-              file=sys.stderr)
-        with compiling("the validation study"):
-            summ = validate({"paper": base, "tuned (gradient)": tuned}, scen_cfg, nominal,
-                            n=n_val, seed=val_seed, t_final=val_t, dt=obj_cfg.dt,
-                            eps=obj_cfg.eps, tol=obj_cfg.tol, dtype=dtype)
-        paper_t5 = float(results["paper"]["heldout"]["T5"])
-        crit = criteria(summ["paper"], summ["tuned (gradient)"], t5_max=paper_t5)
-        validation = {"n": n_val, "seed": val_seed, "t_final": val_t, "summaries": summ,
-                      "criteria": crit}
-        md = [result_table(summ, crit, n=n_val, seed=val_seed, t_final=val_t), "",
-              "Tuning (held-out set of the tuner, "
-              f"{H} scenarios x {obj_cfg.t_final:g} s):", ""] + md
-    _write_json(out / "history.json", histories)
-    _write_json(out / "result.json", {"settings": settings, "results": results,
-                                      "curves": curves,
-                                      "curve_columns": ["rollouts", "heldout_cost", "seconds"],
-                                      "validation": validation,
-                                      "wall_total_s": time.perf_counter() - t_total})
-    (out / "result.md").write_text("\n".join(md) + "\n")
+    obj_cfg = s.obj_cfg
+    tuned = gains_from_dict(results["gradient"]["gains"], p.base)
+    print(f"validating on {n_val} scenarios x {val_t:g} s, seed {val_seed} ...",
+          file=sys.stderr)
+    with compiling("the validation study"):
+        summ = validate({"paper": p.base, "tuned (gradient)": tuned}, s.scen_cfg, p.nominal,
+                        n=n_val, seed=val_seed, t_final=val_t, dt=obj_cfg.dt,
+                        eps=obj_cfg.eps, tol=obj_cfg.tol, dtype=s.dtype)
+    paper_t5 = float(results["paper"]["heldout"]["T5"])
+    crit = criteria(summ["paper"], summ["tuned (gradient)"], t5_max=paper_t5)
+    validation = {"n": n_val, "seed": val_seed, "t_final": val_t, "summaries": summ,
+                  "criteria": crit}
+    md = [result_table(summ, crit, n=n_val, seed=val_seed, t_final=val_t), "",
+          "Tuning (held-out set of the tuner, "
+          f"{s.heldout_size} scenarios x {obj_cfg.t_final:g} s):", ""] + md
+    return validation, md
+
+
+def write_results(s: Settings, results, curves, histories, validation, md, t_total) -> None:
+    """``history.json``, ``result.json`` (settings, results, curves, validation)
+    and ``result.md``."""
+    import jax
+    from ftdo_jax.tune.optimise import CURVE_COLUMNS
+
+    budget = s.budget
+    settings = {"tune": {k: (list(v) if isinstance(v, tuple) else v) for k, v in s.t.items()},
+                "budget": {"rollouts": budget.rollouts, "seconds": budget.seconds,
+                           "gradient_steps": s.cap},
+                "objective": dataclasses.asdict(s.obj_cfg), "scenarios": s.scen_cfg.to_dict(),
+                "dtype": s.dtype_name, "devices": [str(d) for d in jax.devices()]}
+    write_json(s.out / "history.json", histories)
+    write_json(s.out / "result.json", {"settings": settings, "results": results,
+                                       "curves": curves, "curve_columns": list(CURVE_COLUMNS),
+                                       "validation": validation,
+                                       "wall_total_s": time.perf_counter() - t_total})
+    (s.out / "result.md").write_text("\n".join(md) + "\n")
+
+
+def print_summary(s: Settings, results: dict, validation, t_total) -> None:
+    """The tuners' table, the held-out study's verdict, the files written and the
+    commands that validate the gains on a fresh seed."""
+    out, n_val, val_t, val_seed = s.out, s.validate_n, s.validate_t_final, s.validate_seed
     _print_table(results)
     if validation is not None:
         c = validation["criteria"]
@@ -582,11 +714,6 @@ def run(args) -> int:
               f"--seed {fresh_seed} --gains {out}/gains.json --out {out}/mc_tuned\n"
               f"  ftdo montecarlo --config {out}/scenarios.toml --n 512 --t-final 5 "
               f"--seed {fresh_seed} --out {out}/mc_paper")
-    return 0
-
-
-def _write_json(path, obj) -> None:
-    Path(path).write_text(json.dumps(obj, indent=2, default=float) + "\n")
 
 
 def _diverged(r: dict) -> int:
@@ -646,12 +773,14 @@ def plot_curves(curves: dict, path, results: dict | None = None) -> str:
     """Held-out cost of each tuner's incumbent against training rollouts and, where the
     points carry it, against tuning seconds (compilation excluded).
 
-    ``curves[name]`` is a list of (rollouts, held-out cost[, seconds]). Tuners that
-    did not run have no curve.
+    ``curves[name]`` is a list of :class:`~ftdo_jax.tune.optimise.CurvePoint`
+    ``(rollouts, held-out cost, seconds)`` (lists as ``result.json`` stores them;
+    points of files written without seconds give the first panel only). Tuners
+    that did not run have no curve.
     """
-    from ftdo_jax.plotting import _plt
+    from ftdo_jax.plotting import pyplot
 
-    plt = _plt()
+    plt = pyplot()
     timed = any(len(p) > 2 for pts in curves.values() for p in pts)
     fig, axes = plt.subplots(1, 2 if timed else 1, figsize=(11 if timed else 7, 4.2),
                              sharey=True, squeeze=False)

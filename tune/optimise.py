@@ -1,11 +1,17 @@
-"""Gradient-based tuning: optax.chain(clip_by_global_norm, adam) on the objective.
+"""The tuners' budget loop, and gradient-based tuning (Adam through the rollouts).
 
-The whole update (value, gradient through the rollouts of the batch,
-optimiser step) is one jitted function of
-``(theta, opt_state, scenarios)``; the Python loop around it only feeds
-scenarios, checks the gradient and records the history. A non-finite
-gradient stops the run with :class:`NonFiniteGradient`, naming the step and
-the parameter, before the gains are touched.
+Every tuner (the gradient tuners here, CMA-ES and random search in
+:mod:`ftdo_jax.tune.baselines`) is a :class:`Strategy`, a state and a
+``step`` function in optax's style, driven by one loop, :func:`run_budget`:
+take a step, evaluate it, offer its candidates to the :class:`Incumbent`,
+record it, check the :class:`Budget` (seconds, rollouts, steps). The loop
+writes one history schema (:class:`Record`, the same keys for every tuner)
+and one curve shape (:class:`CurvePoint`).
+
+A gradient step (value, gradient through the rollouts of the batch,
+optimiser update) is one jitted function; a non-finite gradient stops the
+run with :class:`NonFiniteGradient`, naming the step and the parameter,
+before the gains are touched.
 """
 
 from __future__ import annotations
@@ -205,6 +211,68 @@ class Incumbent:
         return False
 
 
+class CurvePoint(NamedTuple):
+    """A point of a tuner's curve: the incumbent's held-out cost after some training.
+
+    ``result.json`` stores each point as the list ``[rollouts, heldout_cost,
+    seconds]`` (:data:`CURVE_COLUMNS`).
+
+    Attributes:
+      rollouts: training rollouts used.
+      heldout_cost: held-out cost of the incumbent.
+      seconds: tuning seconds used (compilation and held-out scoring excluded).
+    """
+
+    rollouts: int
+    heldout_cost: float
+    seconds: float
+
+
+#: The columns of a curve point, in order.
+CURVE_COLUMNS = CurvePoint._fields
+
+
+class Record(NamedTuple):
+    """One entry of a tuner's history, the same keys for every tuner.
+
+    A history is a list of ``Record._asdict()`` (JSON-able, ``history.json``):
+    one per step (gradient step, CMA-ES generation, random-search round) and
+    member (the batched gradient tuner's members each have one).
+
+    Attributes:
+      step: index of the step, generation or round (from 0).
+      member: the member (0 but for the batched gradient tuner).
+      rollouts: training rollouts used, this step included.
+      seconds: tuning seconds used at the end of the step (compilation and
+        held-out scoring excluded).
+      objective: training objective of the step's candidate: the gradient
+        tuners' point where the gradient was taken, the population's best.
+      feasible: whether that candidate meets every constraint.
+      incumbent: training objective of the incumbent after the step (None
+        while no candidate was feasible).
+      train: the candidate's training :class:`Breakdown`, as a dict.
+      gains: the candidate's gains (:func:`ftdo_jax.gains.gains_to_dict`).
+      info: what only this tuner has: ``lr``, ``grad_norm`` (and
+        ``candidate_objectives``, ``lambda_tau``) for the gradient tuners,
+        ``median_objective`` and ``n_feasible`` for a population.
+    """
+
+    step: int
+    member: int
+    rollouts: int
+    seconds: float
+    objective: float
+    feasible: bool
+    incumbent: float | None
+    train: dict
+    gains: dict
+    info: dict
+
+
+#: The keys of every history entry, in order.
+HISTORY_KEYS = Record._fields
+
+
 class TunerResult(NamedTuple):
     """What a tuner returns.
 
@@ -213,13 +281,13 @@ class TunerResult(NamedTuple):
       theta: the chosen parameters (None if no candidate was feasible).
       train: the training :class:`Breakdown` of ``theta``.
       rollouts: training rollouts used.
-      wall_s: wall time [s] (compilation included, held-out scoring not).
-      curve: list of (rollouts used, seconds used, held-out cost of the
-        incumbent); seconds exclude compilation and held-out scoring.
-      history: per-step / per-round records (JSON-able).
+      wall_s: wall time [s] (compilation and held-out scoring included).
+      curve: list of :class:`CurvePoint`.
+      history: list of :class:`Record` dicts.
       compile_s: time spent compiling the tuner's jitted step [s].
       ran: False when not one step / generation / round fitted in the budget.
       seconds: tuning time used, compilation and held-out scoring excluded [s].
+      note: why the tuner did not run ("" when it ran).
     """
 
     name: str
@@ -232,6 +300,7 @@ class TunerResult(NamedTuple):
     compile_s: float = 0.0
     ran: bool = True
     seconds: float = 0.0
+    note: str = ""
 
 
 class Budget(NamedTuple):
@@ -299,7 +368,7 @@ def aot_compile(fn, *args, **static):
 
 def not_run(name: str, budget: Budget, compile_s: float, wall_s: float, why: str) -> TunerResult:
     """The result of a tuner that could not run one round within ``budget``."""
-    return TunerResult(name, None, None, 0, wall_s, [], [{"note": why}], compile_s, False, 0.0)
+    return TunerResult(name, None, None, 0, wall_s, [], [], compile_s, False, 0.0, why)
 
 
 def breakdown_to_dict(b: Breakdown) -> dict:
@@ -324,12 +393,142 @@ class HeldOut:
         return b
 
 
+class Evaluated(NamedTuple):
+    """What one step of a :class:`Strategy` evaluated.
+
+    Attributes:
+      rollouts: training rollouts the step used.
+      offers: ``[(slot, [(theta, Breakdown), ...]), ...]``: each list is
+        offered in order to incumbent ``slot`` until one is taken.
+      records: ``[(member, Breakdown, gains dict, info dict), ...]``: the
+        step's :class:`Record` entries, less what the loop adds.
+      error: raised by the loop once the step is recorded (a
+        :class:`NonFiniteGradient`), or None.
+    """
+
+    rollouts: int
+    offers: list
+    records: list
+    error: Exception | None = None
+
+
+class Strategy(NamedTuple):
+    """An optimiser as :func:`run_budget` drives it, in optax's style.
+
+    Attributes:
+      init: ``() -> state``.
+      step: ``(state, step, fraction) -> (state', Evaluated)``: evaluate step
+        ``step`` from ``state``; ``fraction`` is the share of the budget used
+        when the step starts (of the seconds, else of the steps the cap or
+        the rollout budget allows), for schedules that follow the budget.
+        The loop keeps ``state'`` only if the step ends within the budget.
+      rollouts: training rollouts of one step (the budget admits a step only
+        if they fit).
+    """
+
+    init: Callable[[], Any]
+    step: Callable[[Any, int, float], tuple]
+    rollouts: int
+
+
+def run_budget(name: str, strategy: Strategy, budget: Budget, cfg: ObjectiveConfig, *,
+               step_cap: int | None = None, compile_s: float = 0.0,
+               heldout: HeldOut | None = None, eval_every: int = 1, incumbents: int = 1,
+               select: str = "best", progress=None, unit: str = "step") -> list[TunerResult]:
+    """Run ``strategy`` within ``budget`` and at most ``step_cap`` steps; keep the incumbent.
+
+    Each step: ``strategy.step``, then (if it ended within the budget) count
+    its rollouts, offer its candidates, record it (one :class:`Record` per
+    member), raise its error if any, keep its state, call ``progress(records)``
+    with the step's records, and every ``eval_every`` steps score each
+    incumbent on ``heldout`` (a :class:`CurvePoint`; the clock paused). The
+    curve ends with the final incumbent's point.
+
+    A step starts only if, at the duration of the previous step, it ends
+    within the budget (:meth:`Budget.allows`); a step that ends past the
+    seconds budget is discarded. The clock starts here, after compilation
+    (``compile_s``, reported).
+
+    Args:
+      name: the tuner's name (results, held-out cache keys).
+      cfg: the objective's settings (feasibility of the candidates).
+      incumbents: how many incumbents (slots of :attr:`Evaluated.offers`):
+        one per member when the members solve different problems.
+      select: "best" or "latest"; see :class:`Incumbent`.
+      unit: what a step is called in the note of a tuner that did not run.
+
+    Returns:
+      One :class:`TunerResult` per incumbent (not run if no step fitted).
+    """
+    bests = [Incumbent(select) for _ in range(incumbents)]
+    curves: list[list[CurvePoint]] = [[] for _ in bests]
+    history: list[dict] = []
+    state = strategy.init()
+    total = step_cap if step_cap is not None else (
+        budget.rollouts // strategy.rollouts if budget.rollouts is not None else 1)
+    run = object()  # this run's part of the held-out cache keys
+    clock = Clock()
+    rollouts, step, last = 0, 0, 0.0
+
+    def score():
+        now = clock()  # the tuning time of this point; scoring is not tuning time
+        with clock.paused():
+            for i, best in enumerate(bests):
+                if best.theta is not None and (not curves[i] or curves[i][-1].rollouts != rollouts):
+                    cost = float(heldout(best.theta, (name, run, i, best.version)).cost)
+                    curves[i].append(CurvePoint(rollouts, cost, now))
+
+    while budget.allows(rollouts, strategy.rollouts, clock(), last) and (
+            step_cap is None or step < step_cap):
+        t_step = clock()
+        frac = t_step / budget.seconds if budget.seconds is not None else step / max(total - 1, 1)
+        new_state, ev = strategy.step(state, step, frac)
+        last = clock() - t_step
+        if budget.over_time(clock()):
+            break  # this step ended past the budget: not counted
+        rollouts += ev.rollouts
+        for slot, cands in ev.offers:
+            for theta, b in cands:
+                if bests[slot].offer(theta, b, cfg, step):
+                    break
+        now = clock()
+        records = []
+        for m, b, gains, info in ev.records:
+            best = bests[m if incumbents > 1 else 0]
+            records.append(Record(
+                step, m, rollouts, now, float(b.objective), is_feasible(b, cfg),
+                best.value if best.theta is not None else None, breakdown_to_dict(b), gains,
+                info)._asdict())
+        history.extend(records)
+        if ev.error is not None:
+            ev.error.history = history
+            raise ev.error
+        state = new_state
+        if progress is not None:
+            progress(records)
+        step += 1
+        if heldout is not None and step % eval_every == 0:
+            score()
+    if heldout is not None:
+        score()
+    wall = clock.wall() + compile_s
+    if step == 0 or rollouts == 0:
+        return [not_run(name, budget, compile_s, wall,
+                        f"not run: one {unit} does not fit in the budget") for _ in bests]
+    return [TunerResult(name, best.theta, best.train, rollouts, wall, curve, history, compile_s,
+                        True, clock()) for best, curve in zip(bests, curves, strict=True)]
+
+
+def _batch_size(scenarios, batch_size: int | None) -> int:
+    return batch_size or int(jax.tree_util.tree_leaves(scenarios)[0].shape[0])
+
+
 def run_gradient(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfig,
                  opt_cfg: OptimiserConfig, batch_fn: Callable[[int], Any], *,
                  heldout: HeldOut | None = None, eval_every: int = 10, model=None,
                  reference=None, progress=None, batch_size: int | None = None,
                  select: str = "best") -> TunerResult:
-    """Tune by Adam on the objective.
+    """Tune by Adam on the objective, ``opt_cfg.steps`` steps on the optax schedule.
 
     Args:
       theta0: starting parameters (e.g. ``encode(Gains(), param)``).
@@ -341,53 +540,51 @@ def run_gradient(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfi
         training set; a new one for fresh batches).
       heldout: if given, the incumbent's held-out cost is recorded every
         ``eval_every`` steps and at the end.
-      progress: optional callable ``(step, objective, grad_norm)``.
+      progress: optional callable, given each step's :class:`Record` dicts.
       batch_size: rollouts per step (default: the batch's leading size).
       select: "best" (fixed training set) or "latest" (fresh batches); see
         :class:`Incumbent`.
 
+    The step is compiled for the first batch before the clock starts; a
+    batch of another shape compiles it again, within the tuning time.
+
     Raises:
       NonFiniteGradient: naming the step and the parameter.
     """
-    t_start = time.perf_counter()
     theta = jax.tree_util.tree_map(jnp.asarray, theta0)
     opt_state = make_optimiser(opt_cfg).init(theta)
+    schedule = make_schedule(opt_cfg)
     base_arr = as_arrays(base)
-    best = Incumbent(select)
-    history, curve = [], []
-    rollouts = 0
+    static = dict(param=param, cfg=cfg, opt_cfg=opt_cfg)
     programs = {}  # update_step compiled once per batch shape (aot_compile)
-    for step in range(opt_cfg.steps):
-        scenarios = batch_fn(step)
-        bsz = batch_size or int(jax.tree_util.tree_leaves(scenarios)[0].shape[0])
-        args = (theta, opt_state, scenarios, base_arr, model, reference)
+
+    def program(args):
         shapes = (jax.tree_util.tree_structure(args),
                   tuple(map(_typeof, jax.tree_util.tree_leaves(args))))
         if shapes not in programs:
-            programs[shapes] = aot_compile(update_step, *args, param=param, cfg=cfg,
-                                           opt_cfg=opt_cfg)[0]
-        new_theta, new_state, b, grads, gnorm = programs[shapes](*args)
-        rollouts += bsz
+            programs[shapes] = aot_compile(update_step, *args, **static)
+        return programs[shapes][0]
+
+    scen0 = batch_fn(0)
+    program((theta, opt_state, scen0, base_arr, model, reference))
+    compile_s = sum(c for _, c in programs.values())
+
+    def step(state, k, frac):
+        theta, opt_state = state
+        scen = scen0 if k == 0 else batch_fn(k)
+        args = (theta, opt_state, scen, base_arr, model, reference)
+        new_theta, new_state, b, grads, gnorm = program(args)(*args)
         bad = first_non_finite(grads)
-        best.offer(theta, b, cfg, step)
-        history.append({
-            "step": step, "rollouts": rollouts, **breakdown_to_dict(b),
-            "grad_norm": float(gnorm), "feasible": is_feasible(b, cfg),
-            "wall_s": time.perf_counter() - t_start,
-            "gains": gains_to_dict(decode(theta, base, param)),
-        })
-        if bad is not None:
-            exc = NonFiniteGradient(step, *bad)
-            exc.history = history
-            raise exc
-        theta, opt_state = new_theta, new_state
-        if progress is not None:
-            progress(step, float(b.objective), float(gnorm))
-        if heldout is not None and best.theta is not None and (
-                (step + 1) % eval_every == 0 or step == opt_cfg.steps - 1):
-            curve.append((rollouts, float(heldout(best.theta, ("gradient", best.version)).cost)))
-    return TunerResult("gradient", best.theta, best.train, rollouts,
-                       time.perf_counter() - t_start, curve, history)
+        info = {"lr": float(schedule(k)), "grad_norm": float(gnorm)}
+        return (new_theta, new_state), Evaluated(
+            _batch_size(scen, batch_size), [(0, [(theta, b)])],
+            [(0, b, gains_to_dict(decode(theta, base, param)), info)],
+            None if bad is None else NonFiniteGradient(k, *bad))
+
+    strategy = Strategy(lambda: (theta, opt_state), step, _batch_size(scen0, batch_size))
+    return run_budget("gradient", strategy, Budget(), cfg, step_cap=opt_cfg.steps,
+                      compile_s=compile_s, heldout=heldout, eval_every=eval_every,
+                      select=select, progress=progress)[0]
 
 
 # --------------------------------------------------------------------------- batched Adam
@@ -495,73 +692,37 @@ def run_gradient_batch(theta0: dict, base, param: Parametrisation, cfg: Objectiv
     states = jax.vmap(_batched_optimiser(opt_cfg.clip_norm).init)(thetas)
     base_arr = as_arrays(base)
     scen0 = batch_fn(0)
-    bsz = batch_size or int(jax.tree_util.tree_leaves(scen0)[0].shape[0])
+    bsz = _batch_size(scen0, batch_size)
     static = dict(param=param, cfg=cfg, clip_norm=float(opt_cfg.clip_norm),
                   mode=opt_cfg.gradient_mode)
     lams_a = jnp.asarray(lams, dtype)
     step_fn, compile_s = aot_compile(batched_update_step, thetas, states, jnp.asarray(lrs, dtype),
                                      lams_a, scen0, base_arr, model, reference, **static)
-    clock = Clock()  # the budget's clock starts after compilation
-    cap = step_cap if step_cap is not None else (
-        None if (budget.rollouts is not None or budget.seconds is not None) else opt_cfg.steps)
-    total = cap if cap is not None else (budget.rollouts // (R * bsz) if budget.rollouts
-                                         is not None else 1)
-    bests = [Incumbent(select) for _ in range(R if per_member else 1)]
-    history, curves = [], [[] for _ in bests]
-    rollouts, step, last = 0, 0, 0.0
-    while budget.allows(rollouts, R * bsz, clock(), last) and (cap is None or step < cap):
-        t_round = clock()
-        if budget.seconds is not None:
-            frac = t_round / budget.seconds
-        else:
-            frac = step / max(total - 1, 1)
-        lr_t = jnp.asarray(lrs * lr_factor(frac, step, opt_cfg), dtype)
-        scen = scen0 if step == 0 else batch_fn(step)
+
+    def step(state, k, frac):
+        thetas, states = state
+        lr_t = jnp.asarray(lrs * lr_factor(frac, k, opt_cfg), dtype)
+        scen = scen0 if k == 0 else batch_fn(k)
         new_thetas, new_states, b, grads, gnorm = step_fn(thetas, states, lr_t, lams_a, scen,
                                                           base_arr, model, reference)
-        objs = np.asarray(b.objective)
-        last = clock() - t_round
-        if budget.over_time(clock()):
-            break  # this step ended past the budget: not counted
-        rollouts += R * bsz
+        offers, records, error = [], [], None
         for r in range(R):
+            th, br = member(thetas, r), Breakdown(*(v[r] for v in b))
+            offers.append((r if per_member else 0, [(th, br)]))
+            records.append((r, br, gains_to_dict(decode(th, base, param)),
+                            {"lr": float(lr_t[r]), "lambda_tau": float(lams[r]),
+                             "grad_norm": float(gnorm[r])}))
             bad = first_non_finite(member(grads, r))
-            br = Breakdown(*(v[r] for v in b))
-            bests[r if per_member else 0].offer(member(thetas, r), br, cfg, step)
-            history.append({"step": step, "member": r, "lr": float(lr_t[r]),
-                            "lambda_tau": float(lams[r]), "rollouts": rollouts,
-                            **breakdown_to_dict(br), "grad_norm": float(gnorm[r]),
-                            "feasible": is_feasible(br, cfg), "seconds": clock(),
-                            "gains": gains_to_dict(decode(member(thetas, r), base, param))})
-            if bad is not None:
-                exc = NonFiniteGradient(step, *bad)
-                exc.history = history
-                raise exc
-        thetas, states = new_thetas, new_states
-        if progress is not None:
-            progress(step, float(np.min(objs)), float(np.max(np.asarray(gnorm))))
-        if heldout is not None and (step + 1) % eval_every == 0:
-            with clock.paused():
-                for i, best in enumerate(bests):
-                    if best.theta is not None:
-                        curves[i].append((rollouts, clock(), float(
-                            heldout(best.theta, (name, i, best.version)).cost)))
-        step += 1
-    if heldout is not None:
-        with clock.paused():
-            for i, best in enumerate(bests):
-                if best.theta is not None and (not curves[i] or curves[i][-1][0] != rollouts):
-                    curves[i].append((rollouts, clock(), float(
-                        heldout(best.theta, (name, i, best.version)).cost)))
-    results = []
-    for i, best in enumerate(bests):
-        if step == 0 or rollouts == 0:
-            results.append(not_run(name, budget, compile_s, clock.wall() + compile_s,
-                                   "not run: one step does not fit in the budget"))
-        else:
-            results.append(TunerResult(name, best.theta, best.train, rollouts,
-                                       clock.wall() + compile_s, curves[i], history,
-                                       compile_s, True, clock()))
+            if bad is not None and error is None:
+                error = NonFiniteGradient(k, *bad)
+        return (new_thetas, new_states), Evaluated(R * bsz, offers, records, error)
+
+    cap = step_cap if step_cap is not None else (
+        None if (budget.rollouts is not None or budget.seconds is not None) else opt_cfg.steps)
+    results = run_budget(name, Strategy(lambda: (thetas, states), step, R * bsz), budget, cfg,
+                         step_cap=cap, compile_s=compile_s, heldout=heldout,
+                         eval_every=eval_every, incumbents=R if per_member else 1,
+                         select=select, progress=progress)
     return results if per_member else results[0]
 
 
@@ -621,68 +782,46 @@ def run_gradient_search(theta0: dict, base, param: Parametrisation, cfg: Objecti
     """
     theta = jax.tree_util.tree_map(jnp.asarray, theta0)
     dtype = jax.tree_util.tree_leaves(theta)[0].dtype
-    state = _batched_optimiser(opt_cfg.clip_norm).init(theta)
+    opt_state = _batched_optimiser(opt_cfg.clip_norm).init(theta)
     base_arr = as_arrays(base)
     scen0 = batch_fn(0)
-    bsz = batch_size or int(jax.tree_util.tree_leaves(scen0)[0].shape[0])
+    bsz = _batch_size(scen0, batch_size)
     K = int(n_scales)
     ratios = (np.asarray([1.0]) if K == 1 else
               scale_range ** (np.arange(K) / (K - 1) - 0.5))
     static = dict(param=param, cfg=cfg, clip_norm=float(opt_cfg.clip_norm),
                   mode=opt_cfg.gradient_mode)
-    step_fn, compile_s = aot_compile(search_step, theta, state, jnp.asarray(ratios, dtype), scen0,
-                                     base_arr, model, reference, **static)
-    clock = Clock()
+    step_fn, compile_s = aot_compile(search_step, theta, opt_state, jnp.asarray(ratios, dtype),
+                                     scen0, base_arr, model, reference, **static)
+
+    def step(state, k, frac):
+        theta, opt_state, lr = state
+        scen = scen0 if k == 0 else batch_fn(k)
+        scales = lr * ratios
+        cands, new_state, b, bc, grads, gnorm = step_fn(theta, opt_state,
+                                                        jnp.asarray(scales, dtype), scen,
+                                                        base_arr, model, reference)
+        vals = np.asarray(bc.objective, float)
+        rows = [Breakdown(*(v[j] for v in bc)) for j in range(K)]
+        feas = np.asarray([is_feasible(row, cfg) for row in rows])
+        order = np.argsort(np.where(np.isfinite(vals), vals, np.inf) + np.where(feas, 0, 1e300))
+        j = int(order[0])
+        if np.isfinite(vals[j]) and vals[j] < float(b.objective):
+            nxt = (member(cands, j), new_state, float(scales[j]))
+        else:
+            nxt = (theta, new_state, float(scales[0]))  # no candidate improves: a shorter step
+        bad = first_non_finite(grads)
+        info = {"lr": lr, "grad_norm": float(gnorm), "candidate_objectives": vals.tolist()}
+        return nxt, Evaluated(
+            (K + 1) * bsz,
+            [(0, [(theta, b)]), (0, [(member(cands, int(i)), rows[int(i)]) for i in order])],
+            [(0, b, gains_to_dict(decode(theta, base, param)), info)],
+            None if bad is None else NonFiniteGradient(k, *bad))
+
     cap = step_cap if step_cap is not None else (
         None if (budget.rollouts is not None or budget.seconds is not None) else opt_cfg.steps)
-    per_step = (K + 1) * bsz
-    best = Incumbent(select)
-    history, curve = [], []
-    rollouts, step, last, lr = 0, 0, 0.0, float(opt_cfg.learning_rate)
-    while budget.allows(rollouts, per_step, clock(), last) and (cap is None or step < cap):
-        t_round = clock()
-        scen = scen0 if step == 0 else batch_fn(step)
-        scales = lr * ratios
-        cands, new_state, b, bc, grads, gnorm = step_fn(theta, state, jnp.asarray(scales, dtype),
-                                                        scen, base_arr, model, reference)
-        vals = np.asarray(bc.objective, float)
-        last = clock() - t_round
-        if budget.over_time(clock()):
-            break
-        rollouts += per_step
-        bad = first_non_finite(grads)
-        best.offer(theta, b, cfg, step)
-        feas = np.asarray([is_feasible(Breakdown(*(v[k] for v in bc)), cfg) for k in range(K)])
-        order = np.argsort(np.where(np.isfinite(vals), vals, np.inf) + np.where(feas, 0, 1e300))
-        for k in order:
-            if best.offer(member(cands, int(k)), Breakdown(*(v[k] for v in bc)), cfg, step):
-                break
-        history.append({"step": step, "rollouts": rollouts, "lr": lr, **breakdown_to_dict(b),
-                        "grad_norm": float(gnorm), "feasible": is_feasible(b, cfg),
-                        "candidate_objectives": vals.tolist(), "seconds": clock(),
-                        "gains": gains_to_dict(decode(theta, base, param))})
-        if bad is not None:
-            exc = NonFiniteGradient(step, *bad)
-            exc.history = history
-            raise exc
-        k = int(order[0])
-        if np.isfinite(vals[k]) and vals[k] < float(b.objective):
-            theta, lr = member(cands, k), float(scales[k])
-        else:
-            lr = float(scales[0])  # no candidate improves: stay, with a shorter step
-        state = new_state
-        if progress is not None:
-            progress(step, float(b.objective), float(gnorm))
-        step += 1
-        if heldout is not None and best.theta is not None and step % eval_every == 0:
-            with clock.paused():
-                curve.append((rollouts, clock(),
-                              float(heldout(best.theta, (name, best.version)).cost)))
-    if step == 0:
-        return not_run(name, budget, compile_s, clock.wall() + compile_s,
-                       "not run: one step does not fit in the budget")
-    if heldout is not None and best.theta is not None and (not curve or curve[-1][0] != rollouts):
-        with clock.paused():
-            curve.append((rollouts, clock(), float(heldout(best.theta, (name, best.version)).cost)))
-    return TunerResult(name, best.theta, best.train, rollouts, clock.wall() + compile_s, curve,
-                       history, compile_s, True, clock())
+    strategy = Strategy(lambda: (theta, opt_state, float(opt_cfg.learning_rate)), step,
+                        (K + 1) * bsz)
+    return run_budget(name, strategy, budget, cfg, step_cap=cap, compile_s=compile_s,
+                      heldout=heldout, eval_every=eval_every, select=select,
+                      progress=progress)[0]

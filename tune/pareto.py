@@ -50,9 +50,9 @@ def non_dominated(points, keys=("ise", "peak_torque")) -> list[int]:
 def plot_pareto(points: list, paper: dict, path, dominated: list = ()) -> str:
     """ISE against peak torque: the front (each point named by its gains file),
     dominated results in grey, the paper's gains marked."""
-    from ftdo_jax.plotting import _plt
+    from ftdo_jax.plotting import pyplot
 
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.8))
     pts = sorted(points, key=lambda p: p["peak_torque"])
     ax.plot([p["peak_torque"] for p in pts], [p["ise"] for p in pts], "-o", color="C0",
@@ -85,7 +85,6 @@ def _point(b, lam, gains) -> dict:
 def run_pareto_command(K, theta0, base, param, obj_cfg, opt_cfg, batch_fn, budget, cap, heldout,
                        out: Path, *, t: dict, nominal, scen_cfg, show=True, t_total=None) -> int:
     """The ``--pareto K`` branch of ``ftdo tune`` (arguments as ``tune.cli.run`` resolves them)."""
-    from ftdo_jax.tune.cli import _tqdm, _write_json
     from ftdo_jax.tune.optimise import (
         HeldOut,
         NonFiniteGradient,
@@ -93,6 +92,7 @@ def run_pareto_command(K, theta0, base, param, obj_cfg, opt_cfg, batch_fn, budge
         run_gradient_batch,
     )
     from ftdo_jax.tune.params import decode
+    from ftdo_jax.tune.reporting import progress_bar, write_json
 
     from ftdo_jax.errors import ConfigError
     from ftdo_jax.gains import gains_to_dict
@@ -104,10 +104,10 @@ def run_pareto_command(K, theta0, base, param, obj_cfg, opt_cfg, batch_fn, budge
     lams = np.geomspace(float(lo), float(hi), K) if K > 1 else np.asarray([float(lo)])
     cfg = dataclasses.replace(obj_cfg, lambda_peak=0.0)  # tracking against ∫‖τ‖² only
     scorer = HeldOut(heldout.scenarios, base, param, cfg, model=nominal)
-    bar = _tqdm(show, total=cap, desc=f"pareto x{K}")
+    bar = progress_bar(show, total=cap, desc=f"pareto x{K}")
 
-    def progress(step, value, gnorm):
-        bar.set_postfix(best=f"{value:.5g}")
+    def progress(records):
+        bar.set_postfix(best=f"{min(r['objective'] for r in records):.5g}")
         bar.update(1)
 
     try:
@@ -121,7 +121,7 @@ def run_pareto_command(K, theta0, base, param, obj_cfg, opt_cfg, batch_fn, budge
         return 1
     bar.close()
     if not res[0].ran:
-        print(f"pareto: {res[0].history[0]['note']}; nothing written", file=sys.stderr)
+        print(f"pareto: {res[0].note}; nothing written", file=sys.stderr)
         return 1
     paper_b = scorer(theta0)
     paper = _point(paper_b, cfg.lambda_tau, gains_to_dict(decode(theta0, base, param)))
@@ -145,7 +145,7 @@ def run_pareto_command(K, theta0, base, param, obj_cfg, opt_cfg, batch_fn, budge
     for i, p in enumerate(cands):
         if i in keep:
             p["gains_file"] = f"gains_pareto_{p['member']}.json"
-            _write_json(out / p["gains_file"], {"tuner": "pareto", "lambda_tau": p["lambda_tau"],
+            write_json(out / p["gains_file"], {"tuner": "pareto", "lambda_tau": p["lambda_tau"],
                                                 "gains": p["gains"]})
             front.append(p)
         else:
@@ -153,7 +153,7 @@ def run_pareto_command(K, theta0, base, param, obj_cfg, opt_cfg, batch_fn, budge
     front.sort(key=lambda p: p["lambda_tau"])
     (out / "pareto.json").write_text(json.dumps(front, indent=2, default=float) + "\n")
     plot_pareto(front, paper, out / "pareto.png", dominated)
-    _write_json(out / "pareto_result.json", {
+    write_json(out / "pareto_result.json", {
         "lambda_tau": lams.tolist(), "paper": paper, "front": front,
         "dominated": dominated, "diverged": diverged, "rollouts": res[0].rollouts,
         "seconds": res[0].seconds, "compile_s": res[0].compile_s, "history": res[0].history,
