@@ -20,6 +20,7 @@ nav:
       - Gain tuning: tuning.md
       - Performance: performance.md
       - Arms with n links: planar.md
+      - Sampled-data control: sampled.md
       - Fixed-time bounds: bounds.md
   - Library:
       - Using the library: library.md

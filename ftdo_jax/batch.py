@@ -24,7 +24,7 @@ import jax.numpy as jnp
 
 from ftdo_jax._pytree import as_arrays
 from ftdo_jax.arm import TwoLinkArm
-from ftdo_jax.closed_loop import LoopArgs, LoopState, make_vector_field
+from ftdo_jax.closed_loop import LoopArgs
 from ftdo_jax.controllers import get_controller
 from ftdo_jax.disturbance import as_disturbance
 from ftdo_jax.errors import ConfigError
@@ -32,6 +32,7 @@ from ftdo_jax.integrate import FINAL_STATE, SAMPLE, SOA, Recorder, Rollout, roll
 from ftdo_jax.online import sums_recorder
 from ftdo_jax.powers import DEFAULT_EPS
 from ftdo_jax.reference import as_reference
+from ftdo_jax.sampled import make_loop
 from ftdo_jax.soa import soa_call, tree_batched, tree_shared, tree_unbatch
 
 #: The inputs that may carry a leading batch axis.
@@ -65,7 +66,7 @@ BATCH_LAYOUTS = ("soa", "vmap")
 def closed_loop_batch(controller, eps: float, setup, inputs, shared_inputs, *,
                       recorder: Recorder = FINAL_STATE, dt: float, n_steps, layout: str = "soa",
                       model_is_plant: bool = False, q_bound=100.0, include_final: bool = False,
-                      checkpoint=False) -> Rollout:
+                      checkpoint=False, control=None, max_delay: int | None = None) -> Rollout:
     """The one rollout of the closed loop over a batch (batch-leading results).
 
     Args:
@@ -84,22 +85,24 @@ def closed_loop_batch(controller, eps: float, setup, inputs, shared_inputs, *,
         :func:`~ftdo_jax.closed_loop.make_vector_field`).
       q_bound: |q| beyond this [rad] counts as divergence (may be traced).
       include_final, checkpoint: as for :func:`~ftdo_jax.integrate.rollout`.
+      control: a :class:`~ftdo_jax.sampled.ControlConfig` (None: the continuous loop).
+      max_delay: the sampled controller's numbers come per sample from
+        ``LoopArgs.control`` (:func:`ftdo_jax.sampled.make_sampled_loop`).
 
     Returns:
       A :class:`~ftdo_jax.integrate.Rollout` whose leaves have a leading batch axis.
     """
     if layout not in BATCH_LAYOUTS:
         raise ConfigError("layout", layout, f"allowed: {', '.join(BATCH_LAYOUTS)}")
-    f = make_vector_field(controller, eps, model_is_plant=model_is_plant)
-
-    def init(args, q0, dq0):
-        return LoopState(q0, dq0, controller.init(args.gains, q0, dq0))
+    loop = make_loop(controller, eps, dt=dt, control=control, model_is_plant=model_is_plant,
+                     max_delay=max_delay)
+    f, init = loop.vector_field, loop.init
 
     def bounded(y):
         return jnp.all(jnp.abs(y.q) <= q_bound)
 
     kw = dict(dt=dt, n_steps=n_steps, recorder=recorder, bounded=bounded,
-              include_final=include_final, checkpoint=checkpoint)
+              include_final=include_final, checkpoint=checkpoint, tick=loop.tick)
     if layout == "vmap":
         def one(x):
             args, q0, dq0 = setup(x, shared_inputs)

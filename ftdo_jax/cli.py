@@ -117,13 +117,15 @@ def _run_simulate(args) -> int:
         traj = simulate(
             s.arm, s.gains, np.asarray(q0, dtype), np.asarray(dq0, dtype), t_final=s.t_final,
             dt=s.dt, controller=s.controller, eps=s.eps, reference=s.reference,
-            disturbance=s.disturbance, save_every=save_every,
+            disturbance=s.disturbance, save_every=save_every, control=s.control,
         )
     bounds = fixed_time_bounds(s.gains) if isinstance(s.gains, Gains) else None
     t_obs = float(bounds.T4) if bounds is not None else 0.0
     m = {k: float(v) for k, v in trajectory_metrics(traj, tol=tol, t_obs=t_obs)._asdict().items()}
     report = {"controller": s.controller, "t_final": s.t_final, "dt": s.dt, "eps": s.eps,
               "dtype": args.dtype, "tol": tol, "metrics": m, "diverged": bool(traj.diverged)}
+    if s.control is not None:
+        report["control"] = s.control.to_dict()
     if bounds is not None:
         report["bounds"] = {k: float(v) for k, v in bounds._asdict().items()}
     if bool(traj.diverged):
@@ -150,6 +152,15 @@ def _run_simulate(args) -> int:
 def _print_report(r: dict) -> None:
     print(f"controller {r['controller']}, t_final {r['t_final']} s, dt {r['dt']} s, "
           f"eps {r['eps']}, {r['dtype']}")
+    if "control" in r:
+        c = r["control"]
+        parts = [f"period {c['period']:g} s", f"delay {c['delay_ticks']} ticks",
+                 f"velocity {c['velocity']}"]
+        if c["encoder_counts"] is not None:
+            parts.append(f"{c['encoder_counts']} counts/rev")
+        if c["torque_limit"] is not None:
+            parts.append(f"|tau| <= {c['torque_limit']:g} N m")
+        print(f"  sampled controller: {', '.join(parts)}")
     from ftdo_jax.metrics import UNITS as units
     t5 = r.get("bounds", {}).get("T5")
     for k, v in r["metrics"].items():

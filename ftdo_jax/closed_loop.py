@@ -35,13 +35,19 @@ class LoopState(NamedTuple):
 
 
 class LoopArgs(NamedTuple):
-    """Everything the vector field reads that is not state."""
+    """Everything the vector field reads that is not state.
+
+    ``control`` holds a sampled controller's per-sample numbers
+    (:class:`ftdo_jax.sampled.TickParams`, a study's ``sampling`` family);
+    None: those of the loop's :class:`~ftdo_jax.sampled.ControlConfig`.
+    """
 
     plant: Any
     model: Any
     gains: Any
     reference: Any
     disturbance: Any
+    control: Any = None
 
 
 class LoopOutputs(NamedTuple):

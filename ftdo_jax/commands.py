@@ -59,6 +59,57 @@ def add_loop_options(p: argparse.ArgumentParser, *, t_final: float | None = 5.0)
     p.add_argument("--dt", type=float, help="RK4 step in seconds (default 1e-3)")
     p.add_argument("--eps", type=float, help="signed-power regularisation; 0 = exact paper form "
                    "(default 1e-4)")
+    add_control_options(p)
+
+
+#: ``--flag`` -> :class:`~ftdo_jax.sampled.ControlConfig` field (the ``[control]`` keys).
+CONTROL_FLAGS = {"control_period": "period", "delay_ticks": "delay_ticks",
+                 "encoder_counts": "encoder_counts", "velocity": "velocity",
+                 "velocity_cutoff_hz": "velocity_cutoff_hz", "torque_limit": "torque_limit",
+                 "observer_torque": "observer_torque"}
+
+
+def add_control_options(p: argparse.ArgumentParser) -> None:
+    """The sampled controller's options (a ``[control]`` table in ``--config`` sets
+    them too; options override it). Without ``--control-period`` the loop is the
+    paper's continuous one."""
+    g = p.add_argument_group("sampled-data control (docs/sampled.md)")
+    g.add_argument("--control-period", type=float, metavar="S",
+                   help="the controller's tick [s], a whole multiple of --dt (default: none, "
+                        "the continuous loop)")
+    g.add_argument("--delay-ticks", type=int, metavar="K",
+                   help="torque computed at a tick is applied K ticks later (default 0)")
+    g.add_argument("--encoder-counts", type=int, metavar="N",
+                   help="the law sees q rounded to 2π/N (default: exact angles)")
+    g.add_argument("--velocity", choices=("true", "difference", "filtered"),
+                   help="the law's q̇: the true one, the backward difference of the measured "
+                        "angles, or that difference low-passed (default true)")
+    g.add_argument("--velocity-cutoff-hz", type=float, metavar="HZ",
+                   help="cut-off of --velocity filtered (default 100)")
+    g.add_argument("--torque-limit", type=float, metavar="NM",
+                   help="|τ| limit on the applied torque [N m] (default: none)")
+    g.add_argument("--observer-torque", choices=("applied", "commanded"),
+                   help="the torque the FTDO integrates: the applied one (anti-windup, "
+                        "default) or the law's own")
+
+
+def resolve_control(args, table: dict | None, dt: float):
+    """The :class:`~ftdo_jax.sampled.ControlConfig` of ``[control]`` and the options
+    (None: the continuous loop), checked against the plant step ``dt``."""
+    from ftdo_jax.sampled import ControlConfig
+
+    d = dict(table or {})
+    for flag, key in CONTROL_FLAGS.items():
+        v = getattr(args, flag, None)
+        if v is not None:
+            d[key] = v
+    if not d:
+        return None
+    control = ControlConfig.from_dict(d)
+    if not control.sampled:
+        return None
+    control.ticks(dt)
+    return control
 
 
 class LoopSettings(dict):
@@ -128,14 +179,16 @@ def resolve_loop(args, *, t_final_default: float = 5.0) -> LoopSettings:
     n_steps = validate.steps(t_final, dt)
     dtype = getattr(args, "dtype", None) or "float64"
     validate.check_float32_steps(n_steps, dtype, t_final)
-    check_stable_dt(gains, float(dt), eps)
+    control = resolve_control(args, cfg.get("control"), float(dt))
+    if control is None:  # a sampled loop's stability is what the run shows
+        check_stable_dt(gains, float(dt), eps)
     warn_short_horizon(float(t_final), gains)
     return LoopSettings(
         controller=controller.name, arm=arm, gains=gains, t_final=float(t_final),
         dt=float(dt), eps=float(eps), n_steps=n_steps,
         reference=reference,
         disturbance=disturbance_from_table(cfg.get("disturbance")) if "disturbance" in cfg else None,
-        sim=sim,
+        sim=sim, control=control,
     )
 
 

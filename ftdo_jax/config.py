@@ -38,6 +38,7 @@ from ftdo_jax.errors import ConfigError
 from ftdo_jax.gains import Gains, gains_from_dict
 from ftdo_jax.planar import planar_arm_from_table
 from ftdo_jax.reference import SinusoidReference
+from ftdo_jax.sampled import CONTROL_KEYS
 from ftdo_jax.scenarios import SCENARIO_KEYS
 
 SIMULATION_KEYS = ("controller", "t_final", "dt", "eps", "q0", "dq0", "save_every", "dtype")
@@ -50,6 +51,7 @@ TABLES: dict[str, tuple | None] = {
     "reference": None,
     "disturbance": None,
     "scenarios": SCENARIO_KEYS,
+    "control": CONTROL_KEYS,
 }
 
 DISTURBANCES = {

@@ -186,10 +186,12 @@ class Rollout(NamedTuple):
 
 def rollout(f, y0, args, *, dt: float, n_steps, recorder: Recorder = FINAL_STATE,
             layout: Layout = SAMPLE, bounded=None, t0=0.0, include_final: bool = False,
-            save_every: int = 1, compact: bool = False, checkpoint=True) -> Rollout:
+            save_every: int = 1, compact: bool = False, checkpoint=True, tick=None) -> Rollout:
     """Integrate ``f`` with RK4 for ``n_steps`` steps: the one step loop.
 
-    Iteration k (t_k = t0 + k·dt) takes one RK4 step from y_k, hands
+    Iteration k (t_k = t0 + k·dt) first applies ``tick`` (a discrete update of
+    the state, e.g. a sampled controller's: :mod:`ftdo_jax.sampled`), then takes
+    one RK4 step from y_k, hands
     ``Sample(k, t_k, last, y_k, aux_k)`` to the recorder, and keeps the new
     state unless it is non-finite or fails ``bounded``: then the rollout is
     marked diverged at t_k + dt and the state stays frozen at its last good
@@ -220,6 +222,8 @@ def rollout(f, y0, args, *, dt: float, n_steps, recorder: Recorder = FINAL_STATE
         also checkpoint chunks of K iterations, which keeps one carry per
         chunk plus one chunk's (O(N/K + K)); ``False``: none. Values are the
         same either way, and nothing changes without differentiation.
+      tick: optional per-sample ``tick(k, t, y, args) -> y``, applied at every
+        iteration before the step (None: none, the continuous loop).
 
     Returns:
       A :class:`Rollout`.
@@ -270,6 +274,8 @@ def rollout(f, y0, args, *, dt: float, n_steps, recorder: Recorder = FINAL_STATE
         if not (isinstance(t0, (int, float)) and t0 == 0):
             t = t0 + t
         last = k >= n_steps
+        if tick is not None:
+            y = call(tick, k, t, y, args, spread=True)
         y_new, out = rk4_step(vector_field, t, y, dt, args, compact=compact)
         sample = Sample(k, t, last, y, out)
         rec = call(update, rec, sample, k >= n_record, spread=True)

@@ -59,11 +59,18 @@ from ftdo_jax.controllers import Controller, get_controller
 from ftdo_jax.errors import ConfigError
 from ftdo_jax.planar import PlanarArm, n_perturbation_factors, perturb_planar_arm
 from ftdo_jax.runtime import unroll_threefry
+from ftdo_jax.sampled import ControlConfig, TickParams
 from ftdo_jax.stability import check_stable_dt
 from ftdo_jax.tracing import concrete_array, is_concrete
 
 DISTURBANCE_FAMILIES = ("sinusoid", "multisine", "step", "pulse")
-FAMILIES = (*DISTURBANCE_FAMILIES, "model_error", "payload", "initial_state", "noise", "saturation")
+#: The families drawn from the split of a sample's key (their order fixes the draws).
+_SPLIT_FAMILIES = (*DISTURBANCE_FAMILIES, "model_error", "payload", "initial_state", "noise",
+                   "saturation")
+FAMILIES = (*_SPLIT_FAMILIES, "sampling")
+#: ``fold_in`` of a sample's key for the ``sampling`` family (a stream of its own,
+#: so the other families' draws are those of earlier versions).
+_SAMPLING_STREAM = 0x53414D50
 
 # --------------------------------------------------------------------------- forces
 
@@ -123,7 +130,25 @@ def force_amplitude(force: ScenarioForce):
 # --------------------------------------------------------------------------- scenario
 
 
-@pytree_dataclass(static=("noisy", "saturated"))
+@pytree_dataclass
+class SamplingDraw:
+    """A scenario's sampled controller (the ``sampling`` family).
+
+    Attributes:
+      period: () the controller's tick [s] (run as the nearest whole number of
+        plant steps, at least one).
+      delay: () int, ticks between computing a torque and applying it.
+      resolution: () the encoder's step 2π/2^bits [rad].
+      limit: () the applied torque's bound [N m].
+    """
+
+    period: Any
+    delay: Any
+    resolution: Any
+    limit: Any
+
+
+@pytree_dataclass(static=("noisy", "saturated", "max_delay"))
 class Scenario:
     """One closed-loop run of a study (batched: a leading axis on every leaf).
 
@@ -135,8 +160,11 @@ class Scenario:
       noise_q, noise_dq: () standard deviations of the noise on q [rad] and
         q̇ [rad/s].
       tau_max: () actuator limit [N m] (+inf when unsaturated).
+      sampling: a :class:`SamplingDraw` (the ``sampling`` family), else None.
       noisy, saturated: static flags, whether the noise / saturation wrappers
         apply.
+      max_delay: static, the largest delay the ``sampling`` family draws
+        (None: the family is off).
     """
 
     q0: Any
@@ -147,8 +175,10 @@ class Scenario:
     noise_q: Any
     noise_dq: Any
     tau_max: Any
+    sampling: Any = None
     noisy: bool = False
     saturated: bool = False
+    max_delay: int | None = None
 
 
 # --------------------------------------------------------------------------- config
@@ -202,6 +232,13 @@ class ScenarioConfig:
       noise_hold: the noise is held constant over intervals of this length [s]
         (the integration step by default: one draw per step).
       tau_max: actuator limit [N m].
+      sampling_period: range of the sampled controller's tick [s], drawn
+        log-uniformly (``sampling``; the loop's ``[control]`` gives the
+        velocity estimate and the observer's torque).
+      sampling_delay: range of its delay [ticks], integers, both ends included.
+      sampling_bits: range of its encoder's resolution [bits per revolution],
+        integers, both ends included.
+      sampling_torque_limit: range of its torque limit [N m].
     """
 
     families: tuple = ("sinusoid", "model_error", "initial_state")
@@ -225,6 +262,10 @@ class ScenarioConfig:
     noise_dq: float = 1e-3
     noise_hold: float | None = None
     tau_max: float = 50.0
+    sampling_period: tuple = (5e-4, 5e-3)
+    sampling_delay: tuple = (0, 2)
+    sampling_bits: tuple = (12, 20)
+    sampling_torque_limit: tuple = (50.0, 500.0)
 
     def __post_init__(self):
         fams = self.families
@@ -278,6 +319,18 @@ class ScenarioConfig:
         if h is not None and (isinstance(h, bool) or not isinstance(h, (int, float))
                               or not math.isfinite(h) or h <= 0):
             raise ConfigError("noise_hold", h, "must be a number > 0 (or omitted: the step)")
+        for name in ("sampling_period", "sampling_torque_limit"):
+            set_(self, name, _pair(getattr(self, name), name))
+            if getattr(self, name)[0] <= 0:
+                raise ConfigError(name, list(getattr(self, name)), "must be > 0")
+        for name, (lo, hi) in (("sampling_delay", (0, 1000)), ("sampling_bits", (2, 40))):
+            v = getattr(self, name)
+            if (not isinstance(v, (list, tuple)) or len(v) != 2 or any(
+                    isinstance(x, bool) or not isinstance(x, int) or not lo <= x <= hi for x in v)
+                    or v[0] > v[1]):
+                raise ConfigError(name, v, f"must be a pair [low, high] of integers in "
+                                  f"[{lo}, {hi}], low <= high")
+            set_(self, name, (int(v[0]), int(v[1])))
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "ScenarioConfig":
@@ -385,7 +438,7 @@ def draw_scenario(key, config: ScenarioConfig, nominal_arm=None, dtype=None) -> 
     arm = TwoLinkArm() if nominal_arm is None else nominal_arm
     dtype = jnp.result_type(float) if dtype is None else dtype
     n = arm.n_joints
-    ks = dict(zip(FAMILIES, jax.random.split(key, len(FAMILIES)), strict=True))
+    ks = dict(zip(_SPLIT_FAMILIES, jax.random.split(key, len(_SPLIT_FAMILIES)), strict=True))
     u = functools.partial(_uniform, dtype=dtype)
     zeros2 = jnp.zeros(2, dtype)
     two_pi = (0.0, 2 * math.pi)
@@ -451,6 +504,8 @@ def draw_scenario(key, config: ScenarioConfig, nominal_arm=None, dtype=None) -> 
         q0 = jnp.asarray(_joint_box(cfg.q0, n, "q0"), dtype)
         dq0 = jnp.asarray(_joint_box(cfg.dq0, n, "dq0"), dtype)
 
+    sampling = draw_sampling(jax.random.fold_in(key, _SAMPLING_STREAM), cfg, dtype) \
+        if cfg.has("sampling") else None
     noisy, saturated = cfg.has("noise"), cfg.has("saturation")
     return Scenario(
         q0=q0, dq0=dq0, plant=plant, disturbance=force,
@@ -458,8 +513,22 @@ def draw_scenario(key, config: ScenarioConfig, nominal_arm=None, dtype=None) -> 
         noise_q=jnp.asarray(cfg.noise_q if noisy else 0.0, dtype),
         noise_dq=jnp.asarray(cfg.noise_dq if noisy else 0.0, dtype),
         tau_max=jnp.asarray(cfg.tau_max if saturated else jnp.inf, dtype),
-        noisy=noisy, saturated=saturated,
+        sampling=sampling, noisy=noisy, saturated=saturated,
+        max_delay=cfg.sampling_delay[1] if cfg.has("sampling") else None,
     )
+
+
+def draw_sampling(key, cfg: ScenarioConfig, dtype) -> SamplingDraw:
+    """The ``sampling`` family's draw: a log-uniform tick, integer delay and
+    encoder bits, a uniform torque limit."""
+    k = jax.random.split(key, 4)
+    lo, hi = (math.log(x) for x in cfg.sampling_period)
+    period = jnp.exp(_uniform(k[0], (), (lo, hi), dtype))
+    delay = jax.random.randint(k[1], (), cfg.sampling_delay[0], cfg.sampling_delay[1] + 1)
+    bits = jax.random.randint(k[2], (), cfg.sampling_bits[0], cfg.sampling_bits[1] + 1)
+    resolution = (2 * math.pi) * jnp.exp2(-bits.astype(dtype))
+    limit = _uniform(k[3], (), cfg.sampling_torque_limit, dtype)
+    return SamplingDraw(period, delay.astype(jnp.int32), resolution, limit)
 
 
 def _is_typed_key(k) -> bool:
@@ -560,6 +629,10 @@ def scenario_parameters(scenario: Scenario) -> dict:
             if f.name not in static:
                 out[f"{prefix}_{f.name}"] = getattr(part, f.name)
     out.update(noise_q=scenario.noise_q, noise_dq=scenario.noise_dq, tau_max=scenario.tau_max)
+    if scenario.sampling is not None:
+        d = scenario.sampling
+        out.update(sampling_period=d.period, sampling_delay=d.delay,
+                   sampling_resolution=d.resolution, sampling_torque_limit=d.limit)
     return out
 
 
@@ -623,7 +696,8 @@ def with_measurement_noise(controller: Controller) -> Controller:
         return ctrl.law(t, qm, dqm, cstate, gains.inner, model, reference, eps)
 
     return Controller(f"{ctrl.name}+noise", NoisyGains, init, law,
-                      f"{ctrl.description}, with measurement noise")
+                      f"{ctrl.description}, with measurement noise",
+                      torque_feedback=ctrl.torque_feedback)
 
 
 @functools.lru_cache(maxsize=None)
@@ -660,23 +734,53 @@ def wrap_for_scenario(controller, gains, scenario: Scenario, dt: float):
     return ctrl, gains
 
 
-def scenario_setup(controller, dt: float):
+def scenario_setup(controller, dt: float, control=None):
     """``setup(scenario, (gains, model, reference)) -> (LoopArgs, q0, dq0)`` of one
     scenario, for :func:`ftdo_jax.batch.closed_loop_batch`: the true plant, the
-    scenario's force, and the gains wrapped as the scenario asks
-    (:func:`wrap_for_scenario`)."""
+    scenario's force, the gains wrapped as the scenario asks
+    (:func:`wrap_for_scenario`) and, for the ``sampling`` family, its sampled
+    controller's numbers (the velocity filter's cut-off from ``control``)."""
 
     def setup(s, shared):
         gains, model, reference = shared
         _, wgains = wrap_for_scenario(controller, gains, s, dt)
-        return LoopArgs(s.plant, model, wgains, reference, s.disturbance), s.q0, s.dq0
+        ticks = None if s.sampling is None else sampling_params(s.sampling, dt, control)
+        return (LoopArgs(s.plant, model, wgains, reference, s.disturbance, ticks), s.q0,
+                s.dq0)
 
     return setup
 
 
+def sampled_control(control, scenario: Scenario, dt: float):
+    """The loop's :class:`~ftdo_jax.sampled.ControlConfig` for ``scenario``: a
+    ``sampling`` scenario runs a sampled controller whatever ``control`` says
+    (its velocity estimate and observer torque from ``control`` if sampled,
+    else the defaults; its numbers from the draw), others run ``control``."""
+    if scenario.max_delay is None:
+        return control
+    return control if control is not None and control.sampled else ControlConfig(period=dt)
+
+
+def sampling_params(draw: SamplingDraw, dt: float, control=None) -> TickParams:
+    """The :class:`~ftdo_jax.sampled.TickParams` of a ``sampling`` draw at plant step ``dt``."""
+    steps = jnp.maximum(jnp.round(draw.period / dt), 1.0).astype(jnp.int32)
+    cutoff = 100.0 if control is None else float(control.velocity_cutoff_hz)
+    return TickParams(steps, draw.delay, draw.resolution, draw.limit, cutoff)
+
+
+def sampling_control(draw: SamplingDraw, dt: float, control=None) -> ControlConfig:
+    """One concrete ``sampling`` draw as a :class:`~ftdo_jax.sampled.ControlConfig`
+    (for ``simulate``): the same tick, delay, encoder and limit."""
+    base = ControlConfig(period=dt) if control is None or not control.sampled else control
+    steps = max(int(round(float(draw.period) / dt)), 1)
+    bits = int(round(math.log2(2 * math.pi / float(draw.resolution))))
+    return dataclasses.replace(base, period=steps * dt, delay_ticks=int(draw.delay),
+                               encoder_counts=2**bits, torque_limit=float(draw.limit))
+
+
 def simulate_scenario(scenario: Scenario, gains=None, *, controller="bfttc_ftdo", model=None,
                       t_final: float, dt: float = 1e-3, eps: float | None = None,
-                      reference=None, noise_hold: float | None = None, **kw):
+                      reference=None, noise_hold: float | None = None, control=None, **kw):
     """One (unbatched) scenario through :func:`ftdo_jax.simulate`.
 
     Args:
@@ -686,6 +790,8 @@ def simulate_scenario(scenario: Scenario, gains=None, *, controller="bfttc_ftdo"
       model: the controller's nominal arm (default ``TwoLinkArm()``).
       t_final, dt, eps, reference: as for ``simulate``.
       noise_hold: hold interval of the measurement noise (default ``dt``).
+      control: the loop's :class:`~ftdo_jax.sampled.ControlConfig` (a
+        ``sampling`` scenario runs its own draw, :func:`sampling_control`).
       **kw: passed to ``simulate`` (``save_every``, ``q_bound``, ``check_dt``).
 
     Returns:
@@ -705,17 +811,21 @@ def simulate_scenario(scenario: Scenario, gains=None, *, controller="bfttc_ftdo"
             gains = gains.for_joints(n)  # the default gains on the scenario's joints
     model = TwoLinkArm() if model is None else model
     eps = DEFAULT_EPS if eps is None else eps
-    if kw.get("check_dt", True):  # simulate cannot check through the wrappers
+    if scenario.sampling is not None:
+        control = sampling_control(scenario.sampling, dt, control)
+    sampled = control is not None and control.sampled
+    if kw.get("check_dt", True) and not sampled:  # simulate cannot check through the wrappers
         check_stable_dt(gains, dt, eps)
     wctrl, wgains = wrap_for_scenario(ctrl, gains, scenario,
                                       dt if noise_hold is None else noise_hold)
     return simulate(scenario.plant, wgains, scenario.q0, scenario.dq0, t_final=t_final, dt=dt,
-                    controller=wctrl, eps=eps,
-                    reference=reference, disturbance=scenario.disturbance, model=model, **kw)
+                    controller=wctrl, eps=eps, reference=reference,
+                    disturbance=scenario.disturbance, model=model, control=control, **kw)
 
 
 __all__ = [
-    "FAMILIES", "NoisyGains", "SCENARIO_KEYS", "SaturatedGains", "Scenario", "ScenarioConfig",
+    "FAMILIES", "NoisyGains", "SCENARIO_KEYS", "SamplingDraw", "SaturatedGains", "Scenario",
+    "ScenarioConfig", "draw_sampling", "sampled_control", "sampling_control", "sampling_params",
     "ScenarioForce", "check_draw_inputs", "draw_from_indices", "draw_scenario", "draw_scenarios", "force_amplitude", "measurement_noise",
     "perturb_arm", "sample_keys", "scenario_parameters", "scenario_setup",
     "simulate_scenario",

@@ -18,7 +18,7 @@ import numpy as np
 from ftdo_jax import validate
 from ftdo_jax._pytree import as_arrays
 from ftdo_jax.arm import validate_arm
-from ftdo_jax.closed_loop import LoopArgs, LoopState, make_vector_field
+from ftdo_jax.closed_loop import LoopArgs
 from ftdo_jax.controllers import get_controller
 from ftdo_jax.disturbance import as_disturbance
 from ftdo_jax.errors import ConfigError, warn
@@ -26,6 +26,7 @@ from ftdo_jax.gains import Gains, validate_gains
 from ftdo_jax.integrate import rollout, trajectory_recorder
 from ftdo_jax.powers import DEFAULT_EPS
 from ftdo_jax.reference import as_reference
+from ftdo_jax.sampled import ControlConfig, make_loop
 from ftdo_jax.stability import (  # noqa: F401  (fastest_rate, max_stable_dt: public here too)
     check_stable_dt,
     fastest_rate,
@@ -121,7 +122,7 @@ def check_inputs(*, q0, dq0, n: int, t_final, dt, eps_value, save_every, gains,
     warn_exact_gradient(gains, eps_value)
 
 
-_STATIC = ("controller", "eps", "dt", "n_steps", "save_every", "q_bound")
+_STATIC = ("controller", "eps", "dt", "n_steps", "save_every", "q_bound", "control")
 
 #: XLA CPU options for one rollout called with concrete arrays (no vmap, jit or
 #: grad around it). Such a program is compile-bound, and XLA's older fusion
@@ -137,13 +138,13 @@ SINGLE_ROLLOUT_MAX_STEPS = 200_000
 
 
 def _simulate_impl(plant, model, gains, q0, dq0, reference, disturbance, *,
-                   controller, eps, dt, n_steps, save_every, q_bound):
-    f = make_vector_field(controller, eps)
+                   controller, eps, dt, n_steps, save_every, q_bound, control=None):
+    loop = make_loop(controller, eps, dt=dt, control=control)
     args = LoopArgs(plant, model, gains, reference, disturbance)
-    y0 = LoopState(q0, dq0, controller.init(gains, q0, dq0))
-    r = rollout(f, y0, args, dt=dt, n_steps=n_steps, recorder=trajectory_recorder(),
-                save_every=save_every, bounded=lambda y: jnp.all(jnp.abs(y.q) <= q_bound),
-                include_final=True, compact=True)
+    r = rollout(loop.vector_field, loop.init(args, q0, dq0), args, dt=dt, n_steps=n_steps,
+                recorder=trajectory_recorder(), save_every=save_every,
+                bounded=lambda y: jnp.all(jnp.abs(y.q) <= q_bound), include_final=True,
+                compact=True, tick=loop.tick)
     ys, outs = r.saved
     n_samples = n_steps // save_every
     t = jnp.arange(n_samples + 1, dtype=q0.dtype) * (dt * save_every)
@@ -169,7 +170,7 @@ def _single_rollout_jit():
 def simulate(arm, gains=None, q0=(0.2, 0.2), dq0=None, *, t_final: float, dt: float = 1e-3,
              controller: str = "bfttc_ftdo", eps: float = DEFAULT_EPS, reference=None,
              disturbance=None, model=None, save_every: int = 1, q_bound: float = 100.0,
-             check_dt: bool = True) -> Trajectory:
+             check_dt: bool = True, control: ControlConfig | None = None) -> Trajectory:
     """Roll out the closed loop with fixed-step RK4 inside ``lax.scan`` (jitted).
 
     Args:
@@ -188,7 +189,13 @@ def simulate(arm, gains=None, q0=(0.2, 0.2), dq0=None, *, t_final: float, dt: fl
       model: the arm the controller believes in; default the plant.
       save_every: keep every k-th sample (must divide the number of steps).
       q_bound: |q| beyond this [rad] counts as divergence.
-      check_dt: refuse a step too large for RK4 stability with these gains.
+      check_dt: refuse a step too large for RK4 stability with these gains
+        (the continuous loop only: a sampled loop's stability is what it shows).
+      control: a :class:`~ftdo_jax.sampled.ControlConfig` with a ``period``:
+        the controller runs at that tick, with its delay, encoder, velocity
+        estimate and torque limit (:mod:`ftdo_jax.sampled`); ``ctrl_state`` is
+        then its :class:`~ftdo_jax.sampled.SampledState` and ``tau`` the
+        applied torque. None (default): the continuous loop.
 
     Returns:
       A :class:`Trajectory` in the dtype of ``q0`` (JAX's default float when
@@ -219,9 +226,16 @@ def simulate(arm, gains=None, q0=(0.2, 0.2), dq0=None, *, t_final: float, dt: fl
         validate_arm(model)
     if ctrl.validate is not None and is_concrete(gains):
         ctrl.validate(gains)
+    if control is not None and not isinstance(control, ControlConfig):
+        raise ConfigError("control", type(control).__name__, "must be a ControlConfig or None")
+    sampled = control is not None and control.sampled
+    if sampled:
+        control.ticks(dt)  # the period is a whole number of plant steps
+    else:
+        control = None
     if isinstance(gains, Gains):
         validate_gains(gains, n)
-        if check_dt:
+        if check_dt and not sampled:
             check_stable_dt(gains, dt, eps)
     inputs = (arm, model, gains, q0, dq0, reference, disturbance)
     single = is_concrete(inputs) and n_steps <= SINGLE_ROLLOUT_MAX_STEPS
@@ -229,7 +243,7 @@ def simulate(arm, gains=None, q0=(0.2, 0.2), dq0=None, *, t_final: float, dt: fl
         as_arrays(arm, dtype), as_arrays(model, dtype), as_arrays(gains, dtype), q0, dq0,
         as_arrays(as_reference(reference, n), dtype), as_arrays(as_disturbance(disturbance), dtype),
         controller=ctrl, eps=float(eps), dt=float(dt), n_steps=n_steps,
-        save_every=save_every, q_bound=float(q_bound),
+        save_every=save_every, q_bound=float(q_bound), control=control,
     )
     if is_concrete(traj.diverged) and bool(traj.diverged):
         warnings.warn(f"rollout diverged at t = {float(traj.t_diverged):.4g} s", RuntimeWarning,

@@ -52,10 +52,12 @@ from ftdo_jax.metrics import DEFAULT_T_SS, DEFAULT_TOL, Metrics
 from ftdo_jax.online import metrics_recorder
 from ftdo_jax.powers import DEFAULT_EPS
 from ftdo_jax.reference import as_reference, check_reference
+from ftdo_jax.sampled import ControlConfig
 from ftdo_jax.scenarios import (
     Scenario,
     ScenarioConfig,
     draw_from_indices,
+    sampled_control,
     scenario_parameters,
     scenario_setup,
     wrap_for_scenario,
@@ -83,6 +85,8 @@ class LoopSpec:
         the closed loop's fast path (``make_vector_field(model_is_plant=True)``),
         equal to the full form to rounding. :func:`run_study` sets it from the
         scenario families.
+      control: a :class:`~ftdo_jax.sampled.ControlConfig`: every sample runs
+        the sampled controller (None: the continuous loop).
     """
 
     controller: str = "bfttc_ftdo"
@@ -94,6 +98,7 @@ class LoopSpec:
     t_ss: float = DEFAULT_T_SS
     q_bound: float = 100.0
     model_is_plant: bool = False
+    control: ControlConfig | None = None
 
     @property
     def n_steps(self) -> int:
@@ -159,11 +164,12 @@ def batch_metrics(scenarios: Scenario, gains, model, reference, spec: LoopSpec,
     ctrl, _ = wrap_for_scenario(spec.controller, gains, proto, spec.dt)
     recorder = metrics_recorder(n, dtype, h=spec.dt, tol=values.tol, t_obs=values.t_obs,
                                 t_ss=values.t_ss)
-    r = closed_loop_batch(ctrl, spec.eps, scenario_setup(spec.controller, spec.dt), scenarios,
-                          (gains, model, reference), recorder=recorder, dt=spec.dt,
+    control = sampled_control(spec.control, proto, spec.dt)
+    r = closed_loop_batch(ctrl, spec.eps, scenario_setup(spec.controller, spec.dt, control),
+                          scenarios, (gains, model, reference), recorder=recorder, dt=spec.dt,
                           n_steps=values.n_steps, layout=layout,
                           model_is_plant=spec.model_is_plant, q_bound=values.q_bound,
-                          include_final=True)
+                          include_final=True, control=control, max_delay=proto.max_delay)
     return {**r.record._asdict(), "diverged": r.diverged, "t_diverged": r.t_diverged}
 
 
@@ -600,8 +606,14 @@ class StudySpec:
         gains = ctrl.gains_type() if self.gains is None else self.gains
         if self.gains is None and n_joints != 2 and hasattr(gains, "for_joints"):
             gains = gains.for_joints(n_joints)
+        loop = dataclasses.asdict(self.loop)
+        if loop["control"] is None:
+            del loop["control"]  # the continuous loop: the fingerprint of earlier versions
+        scen = self.scenarios.to_dict()
+        if not self.scenarios.has("sampling"):  # the fingerprint of earlier versions
+            scen = {k: v for k, v in scen.items() if not k.startswith("sampling_")}
         return {
-            "loop": dataclasses.asdict(self.loop), "scenarios": self.scenarios.to_dict(),
+            "loop": loop, "scenarios": scen,
             "n": int(self.n), "seed": int(self.seed), "chunk": int(self.chunk),
             "block": int(self.block or default_block()),
             "dtype": str(np.dtype(jnp.result_type(float) if dtype is None else dtype)),
@@ -640,7 +652,13 @@ class StudySpec:
         check_arm(model, "model")
         nj = model.n_joints
         gains = ctrl.gains_for(self.gains, nj)
-        check_stable_dt(gains, loop.dt, eps_value)
+        control = loop.control
+        if control is not None and not isinstance(control, ControlConfig):
+            raise ConfigError("control", type(control).__name__, "must be a ControlConfig or None")
+        if control is not None and control.sampled:
+            control.ticks(loop.dt)  # a sampled loop's stability is what the study measures
+        else:
+            check_stable_dt(gains, loop.dt, eps_value)
         ref = check_reference(self.reference, nj)
         if not isinstance(self.scenarios, ScenarioConfig):
             raise ConfigError("scenarios", type(self.scenarios).__name__,

@@ -47,7 +47,8 @@ from ftdo_jax.errors import ConfigError
 from ftdo_jax.integrate import Recorder
 from ftdo_jax.online import sums_recorder
 from ftdo_jax.reference import as_reference
-from ftdo_jax.scenarios import scenario_setup, wrap_for_scenario
+from ftdo_jax.sampled import ControlConfig
+from ftdo_jax.scenarios import sampled_control, scenario_setup, wrap_for_scenario
 from ftdo_jax.stability import RK4_REAL_STABILITY, loop_rates
 
 
@@ -107,6 +108,10 @@ class ObjectiveConfig:
         the starting gains' value, so that torque is cut without losing tracking.
       q_bound: |q| beyond this [rad] counts as divergence (as in ``simulate``);
         a diverged rollout's cost is +inf.
+      control: a :class:`~ftdo_jax.sampled.ControlConfig` (``[control]``): the
+        rollouts run the sampled controller; None: the continuous loop. The
+        stability constraint is then explicit Euler's at the period,
+        ρ·T ≤ c·2, instead of RK4's at dt.
     """
 
     t_final: float = DEFAULTS["t_final"]
@@ -129,6 +134,7 @@ class ObjectiveConfig:
     conv_sharpness: float = 0.1
     ise_max: float = math.inf
     q_bound: float = 100.0
+    control: Any = None
 
     def __post_init__(self):
         for name in ("t_final", "dt", "T_target", "tau_max", "penalty_sharpness",
@@ -165,6 +171,13 @@ class ObjectiveConfig:
                             (k > 0 and n % k)):
             raise ConfigError("objective.checkpoint_chunk", k,
                               f'must be "auto", 0 (off) or a positive divisor of the {n} steps')
+        c = self.control
+        if c is not None:
+            if not isinstance(c, ControlConfig):
+                raise ConfigError("objective.control", type(c).__name__,
+                                  "must be a ControlConfig (a [control] table) or none")
+            if c.sampled:
+                c.ticks(self.dt)
 
     @property
     def n_steps(self) -> int:
@@ -269,11 +282,13 @@ def batch_terms(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=No
     reference = as_arrays(as_reference(reference, n), dtype)
     proto = jax.tree_util.tree_map(lambda x: x[0], scenarios)
     ctrl, _ = wrap_for_scenario(get_controller(cfg.controller), gains, proto, cfg.dt)
-    r = closed_loop_batch(ctrl, float(cfg.eps), scenario_setup(cfg.controller, cfg.dt), scenarios,
-                          (gains, model, reference), recorder=terms_recorder(cfg, n, dtype),
-                          dt=float(cfg.dt), n_steps=cfg.n_steps, layout=layout,
-                          q_bound=float(cfg.q_bound), include_final=True,
-                          checkpoint=cfg.chunk or True)
+    control = sampled_control(cfg.control, proto, cfg.dt)
+    r = closed_loop_batch(ctrl, float(cfg.eps), scenario_setup(cfg.controller, cfg.dt, control),
+                          scenarios, (gains, model, reference),
+                          recorder=terms_recorder(cfg, n, dtype), dt=float(cfg.dt),
+                          n_steps=cfg.n_steps, layout=layout, q_bound=float(cfg.q_bound),
+                          include_final=True, checkpoint=cfg.chunk or True, control=control,
+                          max_delay=proto.max_delay)
     return r.record._replace(diverged=r.diverged)
 
 
@@ -339,11 +354,18 @@ class Breakdown(NamedTuple):
     median_ise: Any = 0.0
 
 
+#: Explicit Euler's stability limit on the negative real axis: |λ T| ≤ 2.
+EULER_REAL_STABILITY = 2.0
+
+
 def constraint_values(gains, cfg: ObjectiveConfig):
-    """(T5, ρ·dt/2.785) of ``gains``."""
+    """(T5, ρ·dt/2.785) of ``gains`` (ρ·T/2 for a sampled controller of period T,
+    whose state is integrated by explicit Euler)."""
     t5 = jnp.max(jnp.asarray(fixed_time_bounds(gains).T5))
-    rate = jnp.max(loop_rates(gains, float(cfg.eps))) * cfg.dt / RK4_REAL_STABILITY
-    return t5, rate
+    rho = jnp.max(loop_rates(gains, float(cfg.eps)))
+    if cfg.control is not None and cfg.control.sampled:
+        return t5, rho * cfg.control.period / EULER_REAL_STABILITY
+    return t5, rho * cfg.dt / RK4_REAL_STABILITY
 
 
 def breakdown(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=None,

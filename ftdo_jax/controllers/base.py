@@ -44,6 +44,11 @@ class Controller(NamedTuple):
     #: When the model is the plant, the closed loop then uses q̈ = a + ω exactly
     #: (eq. (8) with the law substituted) instead of solving M q̈ = τ − C q̇ − G.
     accel: Callable[..., tuple] | None = None
+    #: optional, for controllers whose state is an observer driven by the torque:
+    #: ``torque_feedback(dcstate, model, q, dtau) -> dcstate``, the state's rate when
+    #: the torque applied differs from the law's by ``dtau`` (a limit, a delay:
+    #: :mod:`ftdo_jax.sampled`'s anti-windup).
+    torque_feedback: Callable[..., Any] | None = None
 
     def gains_for(self, gains, n: int):
         """This controller's gains on ``n`` joints (None: its defaults, put on n

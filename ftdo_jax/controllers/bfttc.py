@@ -17,7 +17,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ftdo_jax.arm import inverse_dynamics
+from ftdo_jax.arm import inverse_dynamics, mass_matrix, solve_small
 from ftdo_jax.controllers.base import Controller
 from ftdo_jax.gains import Gains
 from ftdo_jax.observer import observer_error, observer_estimate, observer_init, observer_rate
@@ -95,7 +95,13 @@ BFTTC = Controller(
     "bfttc", Gains, _bfttc_init, _bfttc_law,
     "B-FTTC without observer, eqs. (15), (19), (21)", accel=_bfttc_accel,
 )
+def _ftdo_torque_feedback(dgamma, model, q, dtau):
+    """Γ̇ of eq. (31) with the applied torque τ + Δτ: Γ̇ + M⁻¹Δτ."""
+    return dgamma + solve_small(mass_matrix(model, q), dtau)
+
+
 BFTTC_FTDO = Controller(
     "bfttc_ftdo", Gains, _bfttc_ftdo_init, _bfttc_ftdo_law,
     "B-FTTC with FTDO compensation, eqs. (15), (19), (31), (38)", accel=_bfttc_ftdo_accel,
+    torque_feedback=_ftdo_torque_feedback,
 )
