@@ -6,8 +6,10 @@ The B-FTTC + FTDO loop on the paper's case (RK4, dt = 1 ms, eps = 1e-4), timed a
   arrays) on one device (``jax``), float64 and float32;
 * the study engine (:func:`ftdo_jax.study.run_study`, every device): the
   default scenario families with model error (``study``), without
-  (``study_nominal``), and a three-link planar arm (``planar3``), with CPU
-  time per sample-step with and without compilation;
+  (``study_nominal``), a three-link planar arm (``planar3``), and the default
+  families under the sampled controller of docs/sampled.md (``study_sampled``:
+  1 ms tick, one tick of delay, 2^16 encoder counts, difference velocity,
+  50 N m limit), with CPU time per sample-step with and without compilation;
 * one step of the default tuner (``tune_step``: the objective's gradient in
   the tuner's default mode, forward, and an Adam update; ``tune_step_reverse``:
   the same in reverse mode) against the forward objective, compiled as the
@@ -60,6 +62,9 @@ REPEATS = {"quick": 3, "full": 7}
 #: study rows: (batch, horizon [s])
 STUDY = {"quick": (4096, 0.5), "full": (4096, 10.0)}
 PLANAR3 = STUDY  # the same batch and horizon as the two-link study it is compared with
+#: the ``study_sampled`` row's controller (``ftdo_jax.sampled.ControlConfig`` keywords)
+SAMPLED_CONTROL = {"period": 1e-3, "delay_ticks": 1, "encoder_counts": 2**16,
+                   "velocity": "difference", "torque_limit": 50.0}
 #: diffrax against batch_rollout: (batch, horizon [s])
 DIFFRAX = {"quick": (1024, 0.2), "full": (4096, 1.0)}
 #: vmap(simulate), recording every sample: (batch, horizon)
@@ -200,14 +205,17 @@ def bench_jax(dtype: str, batch: int, t_final: float, repeats: int) -> dict:
                    repeats=walls, n_devices=1, diverged=int(np.sum(np.asarray(res.diverged))))
 
 
-def bench_study(impl: str, batch: int, t_final: float, *, families=None, arm=None) -> dict:
+def bench_study(impl: str, batch: int, t_final: float, *, families=None, arm=None,
+                control=None) -> dict:
     """The study engine (``ftdo montecarlo``'s) on ``batch`` random scenarios over
-    every device: the first call (compile included) and a second one."""
+    every device: the first call (compile included) and a second one.
+    ``control``: ``ControlConfig`` keywords of a sampled controller."""
     import dataclasses
 
     import jax
 
     from ftdo_jax.gains import Gains
+    from ftdo_jax.sampled import ControlConfig
     from ftdo_jax.scenarios import ScenarioConfig
     from ftdo_jax.study import LoopSpec, StudySpec, run_study
 
@@ -215,7 +223,9 @@ def bench_study(impl: str, batch: int, t_final: float, *, families=None, arm=Non
     cfg = ScenarioConfig() if families is None else dataclasses.replace(
         ScenarioConfig(), families=tuple(families))
     n_joints = 2 if arm is None else arm.n_joints
-    spec = StudySpec(loop=LoopSpec(t_final=t_final, dt=DT, eps=EPS), scenarios=cfg, n=batch,
+    loop = LoopSpec(t_final=t_final, dt=DT, eps=EPS,
+                    control=None if control is None else ControlConfig(**control))
+    spec = StudySpec(loop=loop, scenarios=cfg, n=batch,
                      seed=SEED, chunk=batch, model=arm,
                      gains=None if arm is None else Gains().for_joints(n_joints))
     n_steps = int(round(t_final / DT))
@@ -229,7 +239,8 @@ def bench_study(impl: str, batch: int, t_final: float, *, families=None, arm=Non
     return _record(impl, "float64", batch, n_steps, w2, c2, compile_s=max(w1 - w2, 0.0),
                    cpu_ns_per_step_with_compile=c1 / steps * 1e9, wall_s_with_compile=w1,
                    n_devices=jax.device_count(), families=list(cfg.families),
-                   n_joints=n_joints, diverged=int(np.sum(res.samples["diverged"])))
+                   n_joints=n_joints, diverged=int(np.sum(res.samples["diverged"])),
+                   **({} if control is None else {"control": dict(control)}))
 
 
 def bench_tune_step(repeats: int, reverse: bool = True, options: bool = True) -> list[dict]:
@@ -1122,6 +1133,8 @@ def format_table(report: dict) -> str:
                      f"with compile ({r['wall_s_with_compile']:.1f} s wall)")
         if "vs_two_link" in r:
             note += f", {r['vs_two_link']:.2f}x the two-link study"
+        if "vs_continuous" in r:
+            note += f", {r['vs_continuous']:.2f}x the continuous study"
         if r.get("diverged"):
             note += f" {r['diverged']} diverged"
         comp = f"{r['compile_s']:10.2f}" if "compile_s" in r else f"{'-':>10}"
@@ -1222,13 +1235,16 @@ def run_bench(quick: bool = True, log=print) -> dict:
     for impl, kw, (b, t) in (
             ("study", {}, STUDY[mode]),
             ("study_nominal", {"families": ("sinusoid", "initial_state")}, STUDY[mode]),
-            ("planar3", {"arm": default_planar_arm(3)}, PLANAR3[mode])):
+            ("planar3", {"arm": default_planar_arm(3)}, PLANAR3[mode]),
+            ("study_sampled", {"control": SAMPLED_CONTROL}, STUDY[mode])):
         res.append(bench_study(impl, b, t, **kw))
         log(f"  {impl} B={b} {t} s: CPU {res[-1]['cpu_ns_per_step']:.4g} ns/step, "
             f"{res[-1]['cpu_ns_per_step_with_compile']:.4g} with compile")
     by_impl = {r["impl"]: r for r in res}
     by_impl["planar3"]["vs_two_link"] = (by_impl["planar3"]["cpu_ns_per_step"]
                                          / by_impl["study"]["cpu_ns_per_step"])
+    by_impl["study_sampled"]["vs_continuous"] = (by_impl["study_sampled"]["cpu_ns_per_step"]
+                                                 / by_impl["study"]["cpu_ns_per_step"])
     for b in BATCHES:
         res.append(bench_numpy(b, NUMPY_HORIZON[mode][b], 1 if quick else 3))
         log(f"  numpy B={b}: {res[-1]['steps_per_s']:.4g} steps/s")

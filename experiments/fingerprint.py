@@ -7,13 +7,15 @@ changes no bit of what ``ftdo reproduce`` and a study write.
 The runs are those a refactoring must keep bit for bit:
 
 - ``ftdo reproduce --no-plots`` (the paper's cases over 40 s): the SHA-256 of
-  ``metrics.json`` without its wall-clock ``timing_s``;
+  every value of ``metrics.json`` (by its JSON path) but the wall-clock
+  ``timing_s``;
 - ``ftdo montecarlo --n 4096 --t-final 2 --seed 7 --no-plots``: the SHA-256 of
   every array of ``samples.npz`` (per-sample metrics and scenario parameters).
 
 Each run is a child process of the ``ftdo`` of this interpreter, so the
-fingerprint belongs to the installed code. ``--compare`` exits 1 and names
-every entry that differs.
+fingerprint belongs to the installed code. ``--compare`` names every entry
+that differs and exits 1; entries on one side only (a metric added or
+removed) are listed apart, and only a removed one fails the comparison.
 """
 
 from __future__ import annotations
@@ -43,11 +45,21 @@ def file_fingerprint(run: str, folder: Path) -> dict:
     if run == "reproduce":
         metrics = json.loads((folder / "metrics.json").read_text())
         metrics.pop("timing_s", None)  # wall-clock seconds, not results
-        return {"reproduce/metrics.json": _sha(json.dumps(metrics, sort_keys=True).encode())}
+        return {f"reproduce/{path}": _sha(json.dumps(v).encode())
+                for path, v in _leaves(metrics, "metrics.json")}
     with np.load(folder / "samples.npz", allow_pickle=False) as z:
         return {f"montecarlo/{k}": _sha(np.ascontiguousarray(z[k]).tobytes() + str(z[k].dtype)
                                         .encode() + str(z[k].shape).encode())
                 for k in sorted(z.files)}
+
+
+def _leaves(obj, path):
+    """(JSON path, value) of every leaf of a JSON document (lists are leaves)."""
+    if isinstance(obj, dict):
+        for k in sorted(obj):
+            yield from _leaves(obj[k], f"{path}/{k}")
+    else:
+        yield path, obj
 
 
 def fingerprint(out: Path) -> dict:
@@ -68,8 +80,13 @@ def _load(path: Path) -> dict:
 
 
 def compare(a: dict, b: dict) -> list[str]:
-    """The entries that differ (or are missing on one side)."""
-    return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    """The entries of both that differ, and those of ``a`` missing from ``b``."""
+    return sorted(k for k in a if a[k] != b.get(k))
+
+
+def added(a: dict, b: dict) -> list[str]:
+    """The entries of ``b`` that ``a`` does not have."""
+    return sorted(set(b) - set(a))
 
 
 def main(argv=None) -> int:
@@ -81,10 +98,14 @@ def main(argv=None) -> int:
                    help="compare two fingerprint.json files (or the folders holding them)")
     args = p.parse_args(argv)
     if args.compare:
-        diff = compare(_load(args.compare[0]), _load(args.compare[1]))
+        a, b = _load(args.compare[0]), _load(args.compare[1])
+        diff, new = compare(a, b), added(a, b)
         for k in diff:
             print(f"differs: {k}")
-        print("bit-identical" if not diff else f"{len(diff)} entries differ")
+        for k in new:
+            print(f"only in {args.compare[1]}: {k}")
+        print(f"bit-identical ({len(a)} entries)" if not diff
+              else f"{len(diff)} of {len(a)} entries differ")
         return 1 if diff else 0
     args.out.mkdir(parents=True, exist_ok=True)
     fp = fingerprint(args.out)

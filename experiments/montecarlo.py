@@ -3,7 +3,7 @@
     ftdo montecarlo --controller bfttc_ftdo --controller bfttc --n 10000 \\
         --seed 0 --t-final 10 [--family sinusoid model_error initial_state] \\
         [--model-error 20] [--chunk 1024] [--gains FILE] [--config FILE.toml] \\
-        [--out DIR] [--resume DIR]
+        [--control-period S --delay-ticks K ...] [--out DIR] [--resume DIR]
 
 Every controller runs on the same scenarios (same seed). Writes to DIR:
 ``summary.json`` (n, n_diverged, the fraction converged within T5, mean and
@@ -14,7 +14,11 @@ for ``--resume``) and ``chunks/<controller>/`` (finished chunks, written
 atomically; ``--resume DIR`` continues from them).
 
 A ``[montecarlo]`` table in ``--config`` sets the keys below, a ``[scenarios]``
-table the :class:`~ftdo_jax.scenarios.ScenarioConfig`; options override both.
+table the :class:`~ftdo_jax.scenarios.ScenarioConfig`, a ``[control]`` table
+(or the sampled-control options) the controller every sample runs
+(:class:`~ftdo_jax.sampled.ControlConfig`, docs/sampled.md); options override
+them. The ``sampling`` family draws each sample's period, delay, encoder and
+torque limit instead (``[scenarios]`` ``sampling_*`` ranges).
 """
 
 from __future__ import annotations
@@ -39,9 +43,13 @@ DEFAULTS = {
 }
 MONTECARLO_KEYS = tuple(DEFAULTS)
 
+#: The sampled-control options (``ftdo_jax.commands.CONTROL_FLAGS``), as ``run.json`` keys.
+CONTROL_RESUMED = ("control_period", "delay_ticks", "encoder_counts", "velocity",
+                   "velocity_cutoff_hz", "torque_limit", "observer_torque")
+
 #: The options that ``run.json`` records and ``--resume`` restores.
 RESUMED = ("controller", "n", "seed", "t_final", "family", "model_error", "chunk", "block", "gains",
-           "config", "arm", "dt", "eps", "tol", "dtype", "plots")
+           "config", "arm", "dt", "eps", "tol", "dtype", "plots", *CONTROL_RESUMED)
 
 
 #: The config tables this command adds (``load_toml``'s ``tables``).
@@ -59,7 +67,8 @@ def register(sub, common):
     p.add_argument("--family", nargs="+", action="extend", metavar="F",
                    help="scenario families (default sinusoid model_error initial_state); "
                         "any of sinusoid multisine step pulse model_error payload "
-                        "initial_state noise saturation")
+                        "initial_state noise saturation sampling (each sample's controller "
+                        "period, delay, encoder and torque limit, docs/sampled.md)")
     p.add_argument("--model-error", type=float, metavar="P",
                    help="model error ±P %% (default 20; 0 <= P < 100)")
     p.add_argument("--chunk", type=int, help="samples per chunk, written to disk as it finishes "
@@ -123,7 +132,10 @@ def start_distributed(args) -> None:
 
 
 def add_study_options(p):
-    """Loop options shared with ``ftdo sweep`` (``--controller`` may repeat)."""
+    """Loop options shared with ``ftdo sweep`` (``--controller`` may repeat), with
+    the sampled controller's (:func:`ftdo_jax.commands.add_control_options`)."""
+    from ftdo_jax.commands import add_control_options
+
     p.add_argument("--config", metavar="FILE.toml", help="settings from a TOML file "
                    "([simulation], [gains], [montecarlo], [scenarios], ...)")
     p.add_argument("--controller", action="append", metavar="NAME",
@@ -136,6 +148,7 @@ def add_study_options(p):
     p.add_argument("--eps", type=float, help="signed-power regularisation (default 1e-4)")
     p.add_argument("--tol", type=float, help="convergence tolerance on |e1| [rad] (default 1e-3)")
     p.add_argument("--out", metavar="DIR", help="output directory")
+    add_control_options(p)
 
 
 def resolve_controllers(args, table: dict, t_final: float):
@@ -329,7 +342,7 @@ def _prepare(args):
     for name, s in loops.items():
         spec = StudySpec(
             loop=LoopSpec(controller=name, t_final=s.t_final, dt=s.dt, eps=s.eps, tol=float(tol),
-                          t_obs=float(t_obs), t_ss=float(t_ss)),
+                          t_obs=float(t_obs), t_ss=float(t_ss), control=s.control),
             scenarios=scenarios, n=n, seed=seed, chunk=chunk, block=block, gains=s.gains,
             model=s.arm, reference=s.reference,
         )
@@ -383,7 +396,7 @@ def run(args) -> int:
         "settings": {"n": n, "seed": seed, "t_final": float(t_final), "tol": float(tol),
                      "chunk": chunk, "block": block, "dtype": args.dtype,
                      "dt": next(iter(loops.values())).dt, "eps": next(iter(loops.values())).eps,
-                     "scenarios": scenarios.to_dict()},
+                     "scenarios": scenarios.to_dict(), "control": _control_json(loops)},
         "bounds": bounds,
         "devices": {"count": jax.device_count(), "platform": jax.default_backend(),
                     "processes": jax.process_count()},
@@ -414,6 +427,12 @@ def run(args) -> int:
         print(f"process {jax.process_index()} of {jax.process_count()}: done "
               f"(process 0 writes {out})")
     return 0
+
+
+def _control_json(loops):
+    """The loop's sampled controller as a dict (None: the continuous loop)."""
+    control = next(iter(loops.values())).control
+    return None if control is None else control.to_dict()
 
 
 _METRIC_KEYS = ("convergence_time", "rmse", "iae", "ise", "peak_torque", "chattering",

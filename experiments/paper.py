@@ -11,7 +11,9 @@ same initial states, to show what the observer buys.
 Each controller is compiled once: the initial states (and, for the static
 NSTSMC, the reaching exponents of its sensitivity check) are ``jax.vmap``-ed
 inside one ``jax.jit``. Outputs in ``--out`` (default results/paper/): the seven figures,
-``metrics.json`` and ``metrics.md``. Also ``python -m experiments.paper``.
+``metrics.json`` and ``metrics.md``; and the sampled controller's period study
+(:mod:`ftdo_jax.experiments.period`): ``sampled.json`` and ``fig_period.png``
+(``--no-period`` skips it). Also ``python -m experiments.paper``.
 """
 
 from __future__ import annotations
@@ -394,8 +396,13 @@ def write_figures(runs, out: Path, bounds, t_final, tol) -> list[str]:
 
 
 def reproduce(out, *, t_final=T_FINAL, dt=DT, eps=EPS, save_every=SAVE_EVERY, tol=None,
-              dtype="float64", plots=True, gains=None) -> dict:
-    """Run both cases, write figures and metrics to ``out``; return the report."""
+              dtype="float64", plots=True, gains=None, period=True) -> dict:
+    """Run both cases, write figures and metrics to ``out``; return the report.
+
+    With ``period``, then the period study of :mod:`ftdo_jax.experiments.period`
+    (its own dt and horizon, these gains and eps) to ``out``/sampled.json and,
+    with ``plots``, ``out``/fig_period.png; metrics.json does not depend on it.
+    Its report is returned as ``report["period"]`` (not in metrics.json)."""
     from ftdo_jax import Gains, fixed_time_bounds, gains_to_dict
     from ftdo_jax.metrics import DEFAULT_TOL
 
@@ -423,6 +430,14 @@ def reproduce(out, *, t_final=T_FINAL, dt=DT, eps=EPS, save_every=SAVE_EVERY, to
     report["timing_s"] = timing
     (out / "metrics.json").write_text(json.dumps(_json_safe(report), indent=2) + "\n")
     (out / "metrics.md").write_text(metrics_markdown(report))
+    if period:
+        from ftdo_jax.experiments.period import write_period_outputs
+
+        _log(f"period study: the sampled controller at periods of 0.1-10 ms -> {out}/")
+        t0 = time.perf_counter()
+        study = write_period_outputs(out, gains, plots=plots, eps=eps, q0=CASE1_Q0[0])
+        _log(f"      done in {time.perf_counter() - t0:.1f} s (compile + run)")
+        report = {**report, "period": study}
     return report
 
 
@@ -445,6 +460,9 @@ def register(sub, common) -> None:
                    help="convergence tolerance on max_j |e1_j| in rad (default 1e-3, "
                         "ftdo_jax.metrics.DEFAULT_TOL)")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
+    p.add_argument("--no-period", action="store_true",
+                   help="skip the sampled controller's period study (sampled.json, "
+                        "fig_period.png)")
     p.add_argument("--gains", metavar="FILE", help="B-FTTC/FTDO gains from a JSON (ftdo tune's "
                    "gains.json) or TOML file instead of the paper's")
     p.set_defaults(func=run)
@@ -463,12 +481,17 @@ def run(args) -> int:
         gains = validate_gains(load_gains_file(args.gains), 2)
     report = reproduce(args.out, t_final=args.t_final, dt=args.dt, eps=args.eps,
                        save_every=args.save_every, tol=args.tol, dtype=args.dtype,
-                       plots=not args.no_plots, gains=gains)
+                       plots=not args.no_plots, gains=gains, period=not args.no_period)
     print()
     print("\n".join(table_lines(report)))
     print(f"\nwrote {args.out}/metrics.json, metrics.md"
           + (f" and {len(report.get('figures', []))} figures" if "figures" in report else "")
           + f" in {report['timing_s']['total']:.0f} s")
+    if "period" in report:
+        from ftdo_jax.experiments.period import period_summary
+
+        print(f"wrote {args.out}/sampled.json" + (", fig_period.png" if "figure" in report["period"]
+                                                 else "") + ": " + period_summary(report["period"]))
     diverged = [n for n, m in report["runs"].items() if m["diverged"]]
     if diverged:
         print(f"ftdo: diverged: {', '.join(diverged)}", file=sys.stderr)

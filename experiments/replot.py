@@ -110,15 +110,11 @@ def _study(path: Path, out: Path) -> str:
 
 def _sweep(path: Path, out: Path) -> str:
     import numpy as np
-    from ftdo_jax.experiments.study_plots import heatmap_figure
+    from ftdo_jax.experiments.sweep import sweep_figure
 
     report = json.loads((path / "sweep.json").read_text())
-    t5 = (report.get("bounds") or {}).get("T5")
     with np.load(path / "sweep.npz") as z:
-        q1, q2 = z["q1"], z["q2"]
-        grids = {name: z[f"{name}__convergence_time"] for name in report["controllers"]}
-    return heatmap_figure(q1, q2, grids, out, t5=t5, t_final=report["t_final"],
-                          title=f"Convergence time over q(0), q̇(0) = {report.get('dq0')}")
+        return sweep_figure(report, {k: z[k] for k in z.files}, out)
 
 
 def _tuning(path: Path, out: Path) -> str:

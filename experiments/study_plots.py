@@ -148,3 +148,57 @@ def heatmap_figure(q1, q2, grids: dict, path, *, t5: float | None = None, t_fina
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return str(path)
+
+
+def metric_heatmap(x, y, grids: dict, path, *, xlabel: str, ylabel: str, label: str,
+                   title: str = ""):
+    """A metric over a two-dimensional grid, one panel per controller.
+
+    ``grids[c]`` has shape (len(y), len(x)). ``x`` and ``y`` are numbers (a
+    grid of values) or strings (one labelled column or row per entry, e.g.
+    controller periods and delays); small grids print each cell's value. The
+    colour scale spans the finite values of all panels, logarithmic when they
+    are positive and span more than two decades; +inf (diverged, or not
+    converged) is drawn in the colour map's "over" colour (red).
+    """
+    from matplotlib.colors import LogNorm, Normalize
+
+    plt = _plt()
+    k = len(grids)
+    categorical = isinstance(x[0], str)
+    xs = np.arange(len(x)) if categorical else np.asarray(x, float)
+    ys = np.arange(len(y)) if categorical else np.asarray(y, float)
+    fig, axes = plt.subplots(1, k, figsize=(5.2 * k + 1, 4.4), squeeze=False)
+    finite = np.concatenate([g[np.isfinite(g)].ravel() for g in grids.values()])
+    if finite.size == 0:
+        finite = np.array([0.0, 1.0])
+    vmin, vmax = float(finite.min()), float(finite.max())
+    if vmax - vmin < 1e-12 * max(1.0, abs(vmax)):
+        vmin, vmax = vmin - 0.5e-3 * max(1.0, abs(vmin)), vmax + 0.5e-3 * max(1.0, abs(vmax))
+    log = vmin > 0 and vmax / vmin > 100
+    norm = LogNorm(vmin, vmax) if log else Normalize(vmin, vmax)
+    cmap = plt.get_cmap("viridis").with_extremes(over="tab:red")
+    im = None
+    for ax, (name, g) in zip(axes[0], grids.items(), strict=False):
+        fin = np.isfinite(g)
+        shown = np.where(fin, g, vmax * 10 + 1)
+        im = ax.pcolormesh(xs, ys, shown, cmap=cmap, norm=norm, shading="nearest")
+        if categorical:
+            ax.set_xticks(xs, list(x))
+            ax.set_yticks(ys, list(y))
+        if g.size <= 150:
+            for (i, j), v in np.ndenumerate(g):
+                dark = np.isfinite(v) and norm(v) < 0.6  # white text on the dark colours
+                ax.text(xs[j], ys[i], f"{v:.3g}" if np.isfinite(v) else "inf", ha="center",
+                        va="center", fontsize=7, color="w" if dark else "k")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.set_title(f"{name}: {np.min(g[fin]) if fin.any() else float('nan'):.3g} … "
+                     f"{np.max(g[fin]) if fin.any() else float('nan'):.3g}"
+                     + (f", {int((~fin).sum())} inf" if (~fin).any() else ""), fontsize=9)
+    cb = fig.colorbar(im, ax=axes[0].tolist(), extend="max")
+    cb.set_label(f"{label}; red: diverged (or not converged)", fontsize=8)
+    fig.suptitle(title)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return str(path)

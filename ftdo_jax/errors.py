@@ -49,6 +49,7 @@ class InputWarning(UserWarning):
     """A legal but suspicious input (the CLI prints it as one line)."""
 
 
-def warn(message: str) -> None:
-    """Issue ``message`` as an :class:`InputWarning` (attributed to the caller's caller)."""
-    warnings.warn(message, InputWarning, stacklevel=3)
+def warn(message: str, *, depth: int = 1) -> None:
+    """Issue ``message`` as an :class:`InputWarning`, attributed to the caller's
+    caller (``depth`` = 1), or to the frame ``depth`` − 1 levels above it."""
+    warnings.warn(message, InputWarning, stacklevel=2 + depth)

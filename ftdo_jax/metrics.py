@@ -22,7 +22,7 @@ DEFAULT_T_SS = 1.745
 UNITS = {
     "convergence_time": "s", "rmse": "rad", "iae": "rad s", "ise": "rad^2 s",
     "peak_torque": "N m", "chattering": "N m/s", "chattering_ss": "N m/s",
-    "observer_rms": "rad/s^2",
+    "observer_rms": "rad/s^2", "rmse_ss": "rad",
 }
 
 
@@ -47,6 +47,8 @@ class Metrics(NamedTuple):
       chattering_ss: the same sum over the steady state only, the steps
         whose start t_k ≥ t_ss, divided by their duration [N m/s]; 0 when
         the run ends before t_ss.
+      rmse_ss: √(mean over the samples with t_k ≥ t_ss, and joints, of e1²),
+        the steady-state residual error [rad]; 0 when the run ends before t_ss.
     """
 
     convergence_time: float
@@ -57,6 +59,7 @@ class Metrics(NamedTuple):
     chattering: float
     observer_rms: float
     chattering_ss: float
+    rmse_ss: float = 0.0
 
     def to_dict(self) -> dict:
         """The metrics as a dict of Python floats (nested lists for a batch)."""
@@ -91,7 +94,8 @@ def trajectory_metrics(traj, tol=DEFAULT_TOL, t_obs=0.0, t_ss=DEFAULT_T_SS) -> M
       tol: convergence tolerance on max_j |e1_j| [rad].
       t_obs: observer error is measured on samples with t ≥ t_obs (e.g. T4).
       t_ss: steady-state chattering is measured on the steps that start at
-        t ≥ t_ss (e.g. T5; default :data:`DEFAULT_T_SS`, the paper gains' T5).
+        t ≥ t_ss, and the steady-state error on the samples at t ≥ t_ss (e.g.
+        T5; default :data:`DEFAULT_T_SS`, the paper gains' T5).
 
     Example:
       >>> import jax.numpy as jnp
@@ -124,4 +128,8 @@ def _trajectory_metrics(traj, tol, t_obs, t_ss) -> Metrics:
     err2 = jnp.where(mask, (traj.omega_hat - traj.omega) ** 2, 0.0)
     count = jnp.maximum(jnp.sum(mask) * traj.omega.shape[-1], 1)
     obs = jnp.sqrt(jnp.sum(err2) / count)
-    return Metrics(convergence_time(t, e1, tol), rmse, iae, ise, peak, chat, obs, chat_ss)
+    steady = (t >= t_ss)[:, None]
+    rmse_ss = jnp.sqrt(jnp.sum(jnp.where(steady, e1**2, 0.0))
+                       / jnp.maximum(jnp.sum(steady) * e1.shape[-1], 1))
+    return Metrics(convergence_time(t, e1, tol), rmse, iae, ise, peak, chat, obs, chat_ss,
+                   rmse_ss)

@@ -16,6 +16,7 @@ rounding, ~1e-12 relative in float64):
     chattering       = Σ_{1≤k≤N} Σ_j |τ_k − τ_{k−1}| / t_N
     observer_rms     = √(Σ_{t_k ≥ t_obs} Σ_j (ω̂ − ω)² / max(count, 1))
     chattering_ss    = Σ_{t_{k−1} ≥ t_ss} Σ_j |τ_k − τ_{k−1}| / (h · max(count_ss, 1))
+    rmse_ss          = √(Σ_{t_k ≥ t_ss} Σ_j e1² / max(count, 1))
 
 Three further sums serve the tuner's objective (``tune/objective.py``): Σ_{k<N} ‖τ‖²,
 the log-sum-exp of |τ|/T over every sample (a smooth peak torque) and
@@ -53,6 +54,8 @@ class Accumulator(NamedTuple):
       ss_chatter, ss_count: Σ_j |τ_k − τ_{k−1}| summed over the steps that
         start at t_{k−1} ≥ t_ss, and their number.
       prev_in_ss: whether the previous sample's time was ≥ t_ss.
+      ss_sq, ss_sq_count: Σ Σ_j e1² and the number of terms over the samples
+        with t_k ≥ t_ss.
       tau_sq: Σ_{k<N} Σ_j τ².
       lse: log Σ_{k≤N} Σ_j exp(|τ|/T) (−inf before any sample).
       soft_out: Σ_{k<N} σ(log(max_j |e1_j| / tol) / s).
@@ -70,6 +73,8 @@ class Accumulator(NamedTuple):
     ss_chatter: Any = None
     ss_count: Any = None
     prev_in_ss: Any = None
+    ss_sq: Any = None
+    ss_sq_count: Any = None
     tau_sq: Any = None
     lse: Any = None
     soft_out: Any = None
@@ -77,7 +82,8 @@ class Accumulator(NamedTuple):
 
 #: The sums :func:`finalize` needs for :class:`~ftdo_jax.metrics.Metrics`.
 METRIC_SUMS = ("last_over", "sum_abs", "sum_sq", "sum_sq_all", "peak", "chatter", "prev_tau",
-               "obs_sum", "obs_count", "ss_chatter", "ss_count", "prev_in_ss")
+               "obs_sum", "obs_count", "ss_chatter", "ss_count", "prev_in_ss", "ss_sq",
+               "ss_sq_count")
 #: Sums that need τ of the previous sample.
 _NEEDS_PREV = ("chatter", "ss_chatter")
 
@@ -94,10 +100,12 @@ def init_accumulator(n_joints: int, dtype, fields=METRIC_SUMS) -> Accumulator:
         fields.update(("ss_count", "prev_in_ss"))
     if "obs_sum" in fields:
         fields.add("obs_count")
+    if "ss_sq" in fields:
+        fields.add("ss_sq_count")
     z = jnp.zeros((), dtype)
     zi = jnp.zeros((), jnp.int32)
     empty = {"last_over": jnp.asarray(-1, jnp.int32), "prev_tau": jnp.zeros(n_joints, dtype),
-             "obs_count": zi, "ss_count": zi, "prev_in_ss": jnp.asarray(False),
+             "obs_count": zi, "ss_count": zi, "ss_sq_count": zi, "prev_in_ss": jnp.asarray(False),
              "lse": jnp.asarray(-jnp.inf, dtype)}
     return Accumulator(**{f: empty.get(f, z) for f in Accumulator._fields if f in fields})
 
@@ -150,6 +158,11 @@ def accumulate(acc: Accumulator, k, t, e1, tau, omega, omega_hat, *, tol, t_obs,
         new["ss_chatter"] = acc.ss_chatter + jnp.where(ss_step, dtau, 0.0)
         new["ss_count"] = acc.ss_count + ss_step.astype(jnp.int32)
         new["prev_in_ss"] = jnp.asarray(t >= t_ss)
+    if has("ss_sq"):
+        a_ss = jnp.sum(e1**2)
+        in_ss = t >= t_ss
+        new["ss_sq"] = acc.ss_sq + jnp.where(in_ss, a_ss, 0.0)
+        new["ss_sq_count"] = acc.ss_sq_count + jnp.where(in_ss, e1.shape[-1], 0).astype(jnp.int32)
     if has("tau_sq"):
         new["tau_sq"] = jnp.where(last, acc.tau_sq, acc.tau_sq + jnp.sum(tau**2))
     if has("lse"):
@@ -178,6 +191,7 @@ def finalize(acc: Accumulator, *, n_samples: int, h: float, n_joints: int) -> Me
         convergence_time=tc, rmse=rmse, iae=h * acc.sum_abs, ise=h * acc.sum_sq,
         peak_torque=acc.peak, chattering=acc.chatter / t_last, observer_rms=obs,
         chattering_ss=acc.ss_chatter / (jnp.maximum(acc.ss_count, 1).astype(dtype) * h),
+        rmse_ss=jnp.sqrt(acc.ss_sq / jnp.maximum(acc.ss_sq_count, 1)),
     )
 
 

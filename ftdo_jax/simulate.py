@@ -99,12 +99,12 @@ def check_initial_state(name: str, v, n: int, q_bound: float | None = None) -> N
                           "would count as diverged at once; allowed: |q0| <= q_bound")
 
 
-def warn_exact_gradient(gains, eps_value: float) -> None:
+def warn_exact_gradient(gains, eps_value: float, depth: int = 1) -> None:
     """Warn when a rollout with exact signed powers (eps = 0) is differentiated."""
     if eps_value == 0 and is_differentiated(gains):
         warn("eps = 0 under differentiation: gradients through exact signed powers are "
              "wrong by orders of magnitude (|e1|^(m/n - 1) is unbounded at e1 = 0); "
-             "use eps > 0, e.g. 1e-4")
+             "use eps > 0, e.g. 1e-4", depth=depth)
 
 
 def check_inputs(*, q0, dq0, n: int, t_final, dt, eps_value, save_every, gains,
@@ -119,7 +119,7 @@ def check_inputs(*, q0, dq0, n: int, t_final, dt, eps_value, save_every, gains,
     if isinstance(save_every, int) and save_every >= 1:
         validate.check_resources(n_steps=n_steps, n_joints=n, itemsize=np.dtype(dtype).itemsize,
                                  stored_samples=n_steps // save_every + 1, value=t_final)
-    warn_exact_gradient(gains, eps_value)
+    warn_exact_gradient(gains, eps_value, depth=3)  # simulate's caller
 
 
 _STATIC = ("controller", "eps", "dt", "n_steps", "save_every", "q_bound", "control")

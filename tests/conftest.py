@@ -146,6 +146,8 @@ SLOW = (
     "test_tune.py::test_gradient_matches_central_differences",
     "test_tune.py::test_non_finite_gradient_stops_the_run",
     "test_tune.py::test_online_terms_equal_trajectory_metrics",
+    "test_tune.py::test_sampled_objective_gradient_matches_central_differences",
+    "test_tune.py::test_quantiser_is_straight_through_forward_unchanged",
     "test_tune.py::test_tuner_beats_the_paper_on_held_out_within_constraints",
     "test_tune.py::test_tuner_compiler_options_change_no_bit",
     "test_worst_case.py::test_worst_case_found_is_at_least_the_monte_carlo_worst",

@@ -4,7 +4,7 @@ not results, every array of a study is."""
 import json
 
 import numpy as np
-from ftdo_jax.experiments.fingerprint import compare, file_fingerprint
+from ftdo_jax.experiments.fingerprint import added, compare, file_fingerprint
 
 
 def test_fingerprint_ignores_timings_and_sees_every_bit(tmp_path):
@@ -18,3 +18,7 @@ def test_fingerprint_ignores_timings_and_sees_every_bit(tmp_path):
     np.savez(b / "samples.npz", ise=np.nextafter(x, 2.0), q0=x)  # one unit in the last place
     assert compare(file_fingerprint("montecarlo", a), file_fingerprint("montecarlo", b)) == [
         "montecarlo/ise"]
+    np.savez(b / "samples.npz", ise=x, q0=x, rmse_ss=x)  # a metric added: no difference
+    fa, fb = file_fingerprint("montecarlo", a), file_fingerprint("montecarlo", b)
+    assert not compare(fa, fb) and added(fa, fb) == ["montecarlo/rmse_ss"]
+    assert compare(fb, fa) == ["montecarlo/rmse_ss"]  # a metric removed: a difference

@@ -197,3 +197,148 @@ def test_refused_different_study_rewrites_nothing_then_resumes(tmp_path, capsys)
     assert main(["montecarlo", "--resume", str(out), "--seed", "1"]) == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["controllers"]["bfttc_ftdo"]["n_computed"] == 0
+
+
+# --------------------------------------------------------------------------- sampled control
+
+SAMPLED = ["--control-period", "0.002", "--delay-ticks", "1", "--velocity", "difference",
+           "--torque-limit", "50"]
+
+
+def test_montecarlo_sampled_control_records_and_resumes_bit_identically(tmp_path, capsys):
+    from ftdo_jax.experiments.montecarlo import CONTROL_RESUMED
+
+    from ftdo_jax.commands import CONTROL_FLAGS
+
+    assert CONTROL_RESUMED == tuple(CONTROL_FLAGS)
+    out, full = tmp_path / "mc", tmp_path / "full"
+    argv = ["montecarlo", "--n", "8", "--t-final", "0.1", "--chunk", "4", "--block", "2",
+            "--seed", "2", "--family", "sinusoid", "initial_state", "--no-plots", *SAMPLED]
+    assert main([*argv, "--out", str(full)]) == 0
+    run = json.loads((full / "run.json").read_text())
+    assert run["control_period"] == 0.002 and run["delay_ticks"] == 1
+    assert run["velocity"] == "difference" and run["torque_limit"] == 50
+    s = json.loads((full / "summary.json").read_text())
+    assert s["settings"]["control"]["period"] == 0.002
+    assert s["settings"]["control"]["torque_limit"] == 50
+    z = np.load(full / "samples.npz")
+    assert np.all(z["bfttc_ftdo__peak_torque"] <= 50.0)
+    # an interrupted study: its first chunk only, then --resume restores the control flags
+    assert main([*argv, "--out", str(out)]) == 0
+    (out / "chunks" / "bfttc_ftdo" / "chunk_00001.npz").unlink()
+    (out / "summary.json").unlink()
+    capsys.readouterr()
+    assert main(["montecarlo", "--resume", str(out), "--torque-limit", "60"]) == 2
+    assert "torque-limit" in capsys.readouterr().err
+    assert main(["montecarlo", "--resume", str(out)]) == 0
+    resumed = json.loads((out / "summary.json").read_text())
+    assert resumed["controllers"]["bfttc_ftdo"]["n_computed"] == 4
+    assert resumed["settings"]["control"] == s["settings"]["control"]
+    a = np.load(out / "samples.npz")
+    for k in z.files:
+        np.testing.assert_array_equal(a[k], z[k], err_msg=k)
+    # the continuous loop is another study
+    cont = tmp_path / "cont"
+    assert main([*argv[:-len(SAMPLED)], "--out", str(cont)]) == 0
+    c = np.load(cont / "samples.npz")
+    assert not np.array_equal(c["bfttc_ftdo__rmse"], z["bfttc_ftdo__rmse"])
+    assert json.loads((cont / "summary.json").read_text())["settings"]["control"] is None
+
+
+def test_montecarlo_sampling_family_from_flags_and_toml(tmp_path):
+    out = tmp_path / "mc"
+    assert main(["montecarlo", "--n", "4", "--t-final", "0.1", "--chunk", "4", "--block", "2",
+                 "--family", "sinusoid", "sampling", "--no-plots", "--out", str(out)]) == 0
+    z = np.load(out / "samples.npz")
+    assert z["scenario__sampling_period"].shape == (4,)
+    assert np.all((z["scenario__sampling_delay"] >= 0) & (z["scenario__sampling_delay"] <= 2))
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[scenarios]\nfamilies = ['sinusoid', 'sampling']\n"
+                   "sampling_period = [0.002, 0.002]\nsampling_delay = [1, 1]\n"
+                   "sampling_bits = [16, 16]\nsampling_torque_limit = [40.0, 40.0]\n")
+    out2 = tmp_path / "mc2"
+    assert main(["montecarlo", "--config", str(cfg), "--n", "4", "--t-final", "0.1",
+                 "--block", "2", "--no-plots", "--out", str(out2)]) == 0
+    z = np.load(out2 / "samples.npz")
+    np.testing.assert_allclose(z["scenario__sampling_period"], 0.002)
+    assert np.all(z["scenario__sampling_delay"] == 1)
+    assert np.all(z["bfttc_ftdo__peak_torque"] <= 40.0)
+    s = json.loads((out2 / "summary.json").read_text())
+    assert s["settings"]["scenarios"]["sampling_bits"] == [16, 16]
+
+
+@pytest.mark.parametrize("command", ["montecarlo", "sweep"])
+@pytest.mark.parametrize("flags, needles", [
+    (["--control-period", "0.0015"], ["control.period", "0.0015", "multiple"]),
+    (["--control-period", "0.002", "--delay-ticks", "-1"], ["control.delay_ticks", "-1"]),
+    (["--control-period", "0.002", "--velocity", "kalman"], ["--velocity", "kalman"]),
+    (["--controller", "ctpd", "--control-period", "0.002", "--torque-limit", "50"],
+     ["control.observer_torque", "commanded"]),
+])
+def test_bad_control_flags_are_one_line_and_exit_2(command, flags, needles, tmp_path, capsys):
+    out = tmp_path / "out"
+    try:
+        rc = main([command, "--t-final", "0.1", *flags, "--out", str(out)])
+    except SystemExit as exc:  # argparse
+        rc = exc.code
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.startswith("ftdo: error:") and "\n" not in err, err
+    for needle in needles:
+        assert needle in err, (needle, err)
+    assert not out.exists()
+
+
+def test_sweep_period_grid_matches_simulate(tmp_path):
+    import jax
+
+    from ftdo_jax import Gains, TwoLinkArm, simulate, trajectory_metrics
+    from ftdo_jax.bounds import fixed_time_bounds
+    from ftdo_jax.disturbance import SinusoidForce
+    from ftdo_jax.sampled import ControlConfig
+
+    out = tmp_path / "sw"
+    rc = main(["sweep", "--sweep", "period", "--periods", "0.001", "0.003", "--delays", "0", "2",
+               "1", "--metric", "rmse", "--t-final", "0.3", "--block", "2", "--out", str(out)])
+    assert rc == 0
+    z = np.load(out / "sweep.npz")
+    grid = z["bfttc_ftdo__rmse"]
+    assert grid.shape == (3, 2) and np.all(np.isfinite(grid))
+    np.testing.assert_allclose(z["periods"], [0.001, 0.003])
+    np.testing.assert_array_equal(z["delays"], [0, 2, 1])
+    report = json.loads((out / "sweep.json").read_text())
+    c = report["controllers"]["bfttc_ftdo"]
+    assert report["sweep"] == "period" and c["n_diverged"] == 0
+    assert c["largest_stable_period"] == {"0": 0.003, "2": 0.003, "1": 0.003}
+    assert "period" not in report["control"]
+    assert (out / "sweep_heatmap.png").stat().st_size > 10_000
+    # the cell period = dt, no delay, against one simulate with that ControlConfig
+    jax.config.update("jax_enable_x64", True)
+    b = fixed_time_bounds(Gains())
+    tr = simulate(TwoLinkArm(), Gains(), np.array([0.2, 0.2]), np.zeros(2), t_final=0.3,
+                  dt=1e-3, control=ControlConfig(period=1e-3), disturbance=SinusoidForce())
+    m = trajectory_metrics(tr, tol=1e-3, t_obs=float(b.T4), t_ss=float(b.T5))
+    assert abs(grid[0, 0] - float(m.rmse)) <= 1e-10
+    assert not np.allclose(grid[1], grid[0])  # two ticks of delay change the run
+
+
+@pytest.mark.parametrize("argv, needles", [
+    (["--periods", "0.0015"], ["periods", "0.0015", "multiple"]),
+    (["--delays", "-1"], ["delays", "-1"]),
+    (["--delays", "1", "1"], ["delays", "repeats"]),
+    (["--q1", "-1", "1", "3"], ["q1", "--sweep q0"]),
+    (["--control-period", "0.002"], ["control-period", "--periods"]),
+    (["--metric", "speed"], ["--metric", "speed"]),
+])
+def test_sweep_period_refuses_bad_values(argv, needles, tmp_path, capsys):
+    out = tmp_path / "out"
+    try:
+        rc = main(["sweep", "--sweep", "period", "--t-final", "0.1", *argv, "--out", str(out)])
+    except SystemExit as exc:  # argparse
+        rc = exc.code
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.startswith("ftdo: error:") and "\n" not in err, err
+    for needle in needles:
+        assert needle in err, (needle, err)
+    assert not out.exists()
+    assert main(["sweep", "--periods", "0.001", "--out", str(out)]) == 2
+    assert "--sweep period" in capsys.readouterr().err

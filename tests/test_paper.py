@@ -53,6 +53,30 @@ def test_writes_every_figure_and_the_metrics(reproduced):
     assert "ours, NSTSMC static | ours, NSTSMC rate (47)" in table and "| 1.745 |" in table
 
 
+def test_writes_the_period_study_beside_the_metrics(reproduced):
+    """sampled.json and fig_period.png (ftdo_jax.experiments.period: 5 s at
+    dt = 0.1 ms, whatever --t-final says); metrics.json does not mention them."""
+    _, out, report = reproduced
+    assert "period" not in report and not any("fig_period" in f for f in report["figures"])
+    saved = json.loads((out / "sampled.json").read_text())
+    assert saved["steps"][0] == 1 and saved["steps"][-1] == 100
+    assert saved["settings"]["dt"] == 1e-4 and saved["settings"]["t_final"] == 5.0
+    assert saved["settings"]["q0"] == list(paper.CASE1_Q0[0])
+    true, diff = saved["velocity"]["true"], saved["velocity"]["difference"]
+    assert true["stable_over_whole_grid"] and true["largest_stable_period_s"] == pytest.approx(1e-2)
+    assert 2e-3 < diff["largest_stable_period_s"] < 1e-2
+    data = (out / "fig_period.png").read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+
+
+def test_no_period_option():
+    from ftdo_jax.cli import build_parser
+
+    parser = build_parser()
+    assert parser.parse_args(["reproduce", "--no-period"]).no_period
+    assert not parser.parse_args(["reproduce"]).no_period
+
+
 def test_bfttc_ftdo_faster_than_nstsmc_and_within_min_T5(reproduced):
     _, _, report = reproduced
     t5 = report["bounds"]["T5"]

@@ -210,8 +210,10 @@ def test_sampling_family_samples_equal_simulate_with_their_own_controller(veloci
         traj = simulate_scenario(one, Gains(), t_final=0.3, control=control)
         m = trajectory_metrics(traj, t_obs=0.1, t_ss=0.2)
         for name in Metrics._fields:
+            # the encoder's rounding may resolve a last-place difference of the two
+            # layouts (sin and cos) to the other count, a 1e-9 relative effect
             np.testing.assert_allclose(res.samples[name][i], float(getattr(m, name)),
-                                       rtol=1e-10, atol=1e-12, err_msg=f"sample {i}: {name}")
+                                       rtol=1e-8, atol=1e-12, err_msg=f"sample {i}: {name}")
     lim = res.samples["sampling_torque_limit"]
     assert np.all((lim >= 20.0) & (lim <= 200.0))
 

@@ -178,6 +178,80 @@ def test_gradient_matches_central_differences(train):
         assert abs(fd - ad) <= 1e-4 * abs(ad), (v, fd, ad)
 
 
+# --------------------------------------------------------------------------- sampled controller
+
+from ftdo_jax.sampled import ControlConfig  # noqa: E402
+
+#: The objective under a sampled controller: 2 ms ticks (two plant steps), one tick of
+#: delay, the backward-difference velocity and a 60 N m limit, with the steady-state
+#: terms after t_ss on; a short horizon (250 ticks) keeps the compiles small.
+SAMPLED = ControlConfig(period=2e-3, delay_ticks=1, velocity="difference", torque_limit=60.0)
+CFG_S = dataclasses.replace(CFG, t_final=0.5, checkpoint_chunk=0, control=SAMPLED,
+                            lambda_ise_ss=1e3, lambda_chattering_ss=1e-4, t_ss=0.25)
+
+
+def _value_cfg(theta, scenarios, cfg):
+    return float(evaluate_theta(theta, scenarios, _base(), None, None, param=PARAM,
+                                cfg=cfg).objective)
+
+
+def test_sampled_objective_gradient_matches_central_differences(train):
+    """Gradients pass through the hold, the delay and the limit: the tuner's gradient
+    (forward mode) of the objective under a sampled controller, steady-state terms
+    included, against central differences along the largest coordinate and a random
+    direction (float64); and the steady-state terms are trajectory_metrics' chattering
+    after t_ss and the rectangle rule of ‖e1‖² over t_ss ≤ t_k < t_final."""
+    theta = encode(BASE, PARAM)
+    b, grads = _grads(theta, train, CFG_S)
+    x, layout = flatten(theta)
+    g_ad = np.asarray(flatten(grads)[0])
+    assert np.all(np.isfinite(g_ad)) and np.any(g_ad != 0)
+    v_rand = np.random.default_rng(1).normal(size=x.size)
+    h = 1e-5
+    for v in (np.eye(x.size)[int(np.argmax(np.abs(g_ad)))], v_rand / np.linalg.norm(v_rand)):
+        d = jnp.asarray(h * v)
+        fd = (_value_cfg(layout(x + d), train, CFG_S)
+              - _value_cfg(layout(x - d), train, CFG_S)) / (2 * h)
+        ad = float(g_ad @ v)
+        assert abs(fd - ad) <= 1e-4 * abs(ad), (v, fd, ad)
+    ise_ss, chat_ss = [], []
+    for i in range(B):
+        one = jax.tree_util.tree_map(lambda a, i=i: a[i], train)
+        tr = simulate_scenario(one, BASE, t_final=CFG_S.t_final, dt=CFG_S.dt, eps=CFG_S.eps,
+                               control=SAMPLED)
+        t, e1 = np.asarray(tr.t), np.asarray(tr.q) - np.asarray(tr.q_ref)
+        inside = (t >= CFG_S.t_ss) & (np.arange(t.size) < t.size - 1)
+        ise_ss.append(CFG_S.dt * np.sum(e1[inside] ** 2))
+        chat_ss.append(float(trajectory_metrics(tr, t_ss=CFG_S.t_ss).chattering_ss))
+    np.testing.assert_allclose([float(b.ise_ss), float(b.chattering_ss)],
+                               [np.mean(ise_ss), np.mean(chat_ss)], rtol=1e-9)
+    assert float(b.chattering_ss) > 0
+
+
+def test_quantiser_is_straight_through_forward_unchanged(train):
+    """With an encoder (2^16 counts) the gradient passes the rounding straight through
+    (d q_m / dq = 1): finite, and not the "zero" quantiser's; the forward value is the
+    same as with quantiser_gradient = "zero" (q + (q_m − q) against q_m: equal to
+    rounding), only the derivative differs."""
+    enc = dataclasses.replace(SAMPLED, encoder_counts=2**16)
+    st = dataclasses.replace(CFG_S, control=enc)
+    zero = dataclasses.replace(st, control=dataclasses.replace(enc, quantiser_gradient="zero"))
+    theta = encode(BASE, PARAM)
+    b_st, g_st = _grads(theta, train, st)
+    b_z, g_z = _grads(theta, train, zero)
+    g_st, g_z = (np.asarray(flatten(g)[0]) for g in (g_st, g_z))
+    assert np.all(np.isfinite(g_st)) and np.all(np.isfinite(g_z))
+    for field in ("objective", "ise", "tau2", "chattering", "ise_ss", "chattering_ss", "peak"):
+        assert float(getattr(b_st, field)) == pytest.approx(float(getattr(b_z, field)),
+                                                            rel=1e-12, abs=1e-15), field
+    assert not np.allclose(g_st, g_z, rtol=1e-3)
+    # straight through, the encoder's gradient stays near the exact-angle one
+    _, g_exact = _grads(theta, train, CFG_S)
+    g_exact = np.asarray(flatten(g_exact)[0])
+    cos = g_st @ g_exact / (np.linalg.norm(g_st) * np.linalg.norm(g_exact))
+    assert cos > 0.9, cos
+
+
 # --------------------------------------------------------------------------- the loop
 
 
@@ -403,9 +477,13 @@ def test_cli_toml_and_library_defaults_agree(capsys):
         assert getattr(library, key) == value, key
     assert objective_config(load_config()) == library
     ScenarioConfig.from_dict(DEFAULTS["scenarios"])
+    # [control] is empty: the continuous loop, in the command and in the library
+    assert toml["control"] == {} and library.control is None
     args = build_parser().parse_args(["tune", "--out", "x"])
+    from ftdo_jax.commands import CONTROL_FLAGS
+
     for flag in ("config", "steps", "budget", "baseline", "budget_seconds", "pareto",
-                 "validate_n", "seed"):
+                 "validate_n", "seed", *CONTROL_FLAGS):
         assert getattr(args, flag) is None, flag
     with pytest.raises(SystemExit):
         main(["tune", "--help"])
@@ -537,3 +615,61 @@ def test_cli_writes_one_history_schema_and_curve_shape(tmp_path):
         assert curve[0] == [0, paper, 0.0] and all(len(c) == 3 for c in curve), name
     if "gains" in result["results"]["gradient"]:  # the curve ends at the rollouts used
         assert result["curves"]["gradient"][-1][0] == result["results"]["gradient"]["rollouts"]
+
+
+@pytest.mark.slow
+def test_cli_tune_and_worst_case_run_the_sampled_controller(tmp_path):
+    """`ftdo tune` under a [control] table (an option overriding one key) trains,
+    validates and records the sampled controller: result.json's settings, result.md's
+    first line and scenarios.toml's [control]; `ftdo worst-case --config scenarios.toml`
+    searches under it and records it."""
+    import json
+
+    from ftdo_jax.cli import main
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY.replace("validate_n = 0", "validate_n = 2\nvalidate_t_final = 0.1")
+                   + "[control]\nperiod = 0.001\ndelay_ticks = 1\nencoder_counts = 65536\n"
+                   "velocity = \"difference\"\ntorque_limit = 50.0\n")
+    out = tmp_path / "t"
+    assert main(["tune", "--config", str(cfg), "--steps", "2", "--torque-limit", "40",
+                 "--baseline", "none", "--no-progress", "--out", str(out)]) == 0
+    want = ControlConfig(period=0.001, delay_ticks=1, encoder_counts=65536,
+                         velocity="difference", torque_limit=40.0)
+    result = json.loads((out / "result.json").read_text())
+    assert result["settings"]["control"] == want.to_dict()
+    assert result["settings"]["objective"]["control"] == want.to_dict()
+    val = result["validation"]["summaries"]
+    for label in ("paper", "tuned (gradient)"):
+        assert val[label]["metrics"]["peak_torque"]["q99"] <= 40.0, label
+    md = (out / "result.md").read_text()
+    assert md.startswith("Loop: the sampled controller, period = 0.001") and "chattering after T5" in md
+    scen = tomllib.loads((out / "scenarios.toml").read_text())
+    assert ControlConfig.from_dict(scen["control"]) == want
+    wc = tmp_path / "w"
+    assert main(["worst-case", "--config", str(out / "scenarios.toml"), "--metric",
+                 "peak_torque", "--starts", "2", "--steps", "1", "--t-final", "0.05",
+                 "--out", str(wc)]) == 0
+    res = json.loads((wc / "worst_case.json").read_text())
+    assert res["control"] == want.to_dict() and res["worst_found"] <= 40.0
+
+
+def test_sampled_validation_judges_the_steady_state():
+    """Under a sampled controller the check is the steady-state RMS error and
+    chattering (both >= 30 % lower), not ISE or peak (the limit caps the peak)."""
+    from ftdo_jax.tune.validate import criteria
+
+    def summary(rmse_ss, chat_ss, ise=0.05, peak=50.0):
+        q = lambda v: {"q50": v, "q95": v}  # noqa: E731
+        return {"T5": 1.5, "fraction_converged_within_T5": 1.0, "n_diverged": 0,
+                "metrics": {"rmse_ss": q(rmse_ss), "chattering_ss": q(chat_ss), "ise": q(ise),
+                            "peak_torque": q(peak)}}
+
+    paper = summary(1e-3, 7e4)
+    ok = criteria(paper, summary(1e-4, 1e4), t5_max=1.745, sampled=True)
+    assert ok["passed"] and ok["rmse_ss_median_change"] == pytest.approx(-0.9)
+    assert not criteria(paper, summary(1e-4, 6e4), t5_max=1.745, sampled=True)["passed"]
+    # the continuous check on the same numbers fails: same ISE, peak at the limit
+    assert not criteria(paper, summary(1e-4, 1e4), t5_max=1.745)["passed"]
+    assert criteria(summary(0.0, 0.0), summary(0.0, 0.0), t5_max=1.745,
+                    sampled=True)["rmse_ss_median_change"] == 0.0

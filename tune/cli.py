@@ -109,9 +109,11 @@ def register(sub, common) -> None:
                     "descent through batched closed-loop rollouts, under T5 <= T_target and "
                     "peak |tau| <= tau_max; compare with CMA-ES and random search at an equal "
                     "budget of rollouts, scored on held-out scenarios.")
+    from ftdo_jax.commands import add_control_options
+
     p.add_argument("--config", metavar="FILE.toml", help="settings ([tune], [objective], "
-                   "[scenarios], [gains] = starting gains, [arm] = nominal arm); "
-                   f"default: {default_config_file()}")
+                   "[control] = the sampled controller, [scenarios], [gains] = starting gains, "
+                   f"[arm] = nominal arm); default: {default_config_file()}")
     d = DEFAULTS["tune"]
     p.add_argument("--steps", type=int, help=f"gradient steps (default {d['steps']}; or "
                    "--budget / batch)")
@@ -132,13 +134,18 @@ def register(sub, common) -> None:
     p.add_argument("--seed", type=int, help="seed of the scenarios and the baselines")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    add_control_options(p)
     p.set_defaults(func=run)
 
 
 def _settings(args) -> dict:
-    from ftdo_jax.commands import tables
+    from ftdo_jax.commands import CONTROL_FLAGS, tables
 
     cfg = load_config(args.config, tables(args))
+    for flag, key in CONTROL_FLAGS.items():  # the options override [control]
+        v = getattr(args, flag, None)
+        if v is not None:
+            cfg.setdefault("control", {})[key] = v
     t = cfg["tune"]
     if args.seed is not None:
         t["seed"] = args.seed
@@ -154,14 +161,25 @@ def _settings(args) -> dict:
     return cfg
 
 
+def control_config(cfg: dict):
+    """The :class:`~ftdo_jax.sampled.ControlConfig` of ``cfg["control"]`` (the
+    ``[control]`` table, with the options merged in), checked against the
+    objective's ``dt``; None for the continuous loop (no table, or no period)."""
+    from ftdo_jax.commands import resolve_control
+
+    return resolve_control(None, cfg.get("control"), float(cfg["objective"]["dt"]))
+
+
 def check_settings(cfg: dict) -> None:
     """Types, ranges, RK4 stability and memory of a tuning run, before anything runs.
 
     Flags must be booleans (``tune_exponents = "yes"`` is refused), ranges
     pairs of finite numbers, the objective's horizon a whole number of steps,
     its step within RK4's stability limit for the starting gains (as
-    ``ftdo simulate`` checks it), the starting gains one value per joint of the
-    nominal arm, and the gradient's estimated memory within the limit.
+    ``ftdo simulate`` checks it; a sampled controller's stability at its period
+    is the objective's constraint instead), the ``[control]`` table, the
+    starting gains one value per joint of the nominal arm, and the gradient's
+    estimated memory within the limit.
     """
     from ftdo_jax import validate
     from ftdo_jax.config import arm_from_spec
@@ -199,7 +217,8 @@ def check_settings(cfg: dict) -> None:
     nj = nominal.n_joints
     base = Gains().for_joints(nj) if nj != 2 else Gains()
     base = validate_gains(gains_from_dict(cfg["gains"], base) if "gains" in cfg else base, nj)
-    check_stable_dt(base, float(o["dt"]), eps, name="objective.dt")
+    if control_config(cfg) is None:
+        check_stable_dt(base, float(o["dt"]), eps, name="objective.dt")
     for pair in mn_pairs(t.get("mn_pairs", []), base):
         validate_gains(dataclasses.replace(base, m=pair[0], n=pair[1]), nj)
     b = int(t.get("train_size", 1))
@@ -239,9 +258,10 @@ def _budget(args, t) -> tuple:
     return Budget(rollouts, secs), cap, Budget(rollouts, secs)
 
 
-def scenarios_toml(scen_cfg) -> str:
+def scenarios_toml(scen_cfg, control=None) -> str:
     """``[scenarios]`` of ``scen_cfg`` as TOML (every key, so the file is the whole
-    distribution: ``ftdo montecarlo --config scenarios.toml`` draws from it)."""
+    distribution: ``ftdo montecarlo --config scenarios.toml`` draws from it), and
+    the ``[control]`` table of a sampled ``control`` (the loop it was tuned in)."""
     def fmt(v):
         if isinstance(v, bool):
             return "true" if v else "false"
@@ -257,6 +277,10 @@ def scenarios_toml(scen_cfg) -> str:
     for k, v in scen_cfg.to_dict().items():
         if v is not None:
             lines.append(f"{k} = {fmt(v)}")
+    if control is not None:
+        lines += ["", "# The sampled controller the gains were tuned under (docs/sampled.md).",
+                  "[control]"]
+        lines += [f"{k} = {fmt(v)}" for k, v in control.to_dict().items() if v is not None]
     return "\n".join(lines) + "\n"
 
 
@@ -310,7 +334,8 @@ class Settings:
 def objective_config(cfg: dict):
     """The :class:`~ftdo_jax.tune.objective.ObjectiveConfig` of a configuration:
     its ``[objective]`` table, with ``[tune] objective`` and ``cvar_level`` as
-    ``risk`` and ``cvar_level``."""
+    ``risk`` and ``cvar_level``, and ``[control]`` as ``control``
+    (:func:`control_config`)."""
     from ftdo_jax.tune.objective import ObjectiveConfig
 
     t = cfg["tune"]
@@ -318,7 +343,8 @@ def objective_config(cfg: dict):
     if risk not in ("mean", "cvar"):
         raise ConfigError("tune.objective", risk, "allowed: mean, cvar")
     return ObjectiveConfig.from_dict({**cfg["objective"], "risk": risk,
-                                      "cvar_level": t["cvar_level"]})
+                                      "cvar_level": t["cvar_level"],
+                                      "control": control_config(cfg)})
 
 
 def parse_settings(args) -> Settings:
@@ -403,7 +429,7 @@ def build_problem(s: Settings) -> Problem:
     train_key, held_key = jax.random.fold_in(key, 0), jax.random.fold_in(key, 1)
     fixed_train = draw_scenarios(train_key, B, scen_cfg, nominal, dtype=dtype)
     heldout_set = draw_scenarios(held_key, s.heldout_size, scen_cfg, nominal, dtype=dtype)
-    (s.out / "scenarios.toml").write_text(scenarios_toml(scen_cfg))
+    (s.out / "scenarios.toml").write_text(scenarios_toml(scen_cfg, s.obj_cfg.control))
 
     def batch_fn(i):
         if not s.fresh or i == 0:
@@ -436,6 +462,7 @@ def run(args) -> int:
     write_gains(s.out, results)
     plot_curves(curves, s.out / "tuning.png", results)
     validation, md = validate_tuned(s, p, results)
+    md = [control_line(s.obj_cfg.control), ""] + md
     write_results(s, results, curves, histories, validation, md, t_total)
     print_summary(s, results, validation, t_total)
     return 0
@@ -647,7 +674,7 @@ def write_gains(out: Path, results: dict) -> None:
 def validate_tuned(s: Settings, p: Problem, results: dict) -> tuple:
     """``(validation or None, result.md's lines)``: the held-out study of the
     gradient tuner's gains against the starting gains (``validate_n`` > 0)."""
-    md = [markdown_table(results)]
+    md = [markdown_table(results, sampled=s.obj_cfg.control is not None)]
     n_val, val_seed, val_t = s.validate_n, s.validate_seed, s.validate_t_final
     if not n_val or "gains" not in results["gradient"]:
         return None, md
@@ -662,15 +689,26 @@ def validate_tuned(s: Settings, p: Problem, results: dict) -> tuple:
     with compiling("the validation study"):
         summ = validate({"paper": p.base, "tuned (gradient)": tuned}, s.scen_cfg, p.nominal,
                         n=n_val, seed=val_seed, t_final=val_t, dt=obj_cfg.dt,
-                        eps=obj_cfg.eps, tol=obj_cfg.tol, dtype=s.dtype)
+                        eps=obj_cfg.eps, tol=obj_cfg.tol, dtype=s.dtype,
+                        control=obj_cfg.control)
     paper_t5 = float(results["paper"]["heldout"]["T5"])
-    crit = criteria(summ["paper"], summ["tuned (gradient)"], t5_max=paper_t5)
+    crit = criteria(summ["paper"], summ["tuned (gradient)"], t5_max=paper_t5,
+                    sampled=obj_cfg.control is not None and obj_cfg.control.sampled)
     validation = {"n": n_val, "seed": val_seed, "t_final": val_t, "summaries": summ,
                   "criteria": crit}
-    md = [result_table(summ, crit, n=n_val, seed=val_seed, t_final=val_t), "",
+    md = [result_table(summ, crit, n=n_val, seed=val_seed, t_final=val_t,
+                       control=obj_cfg.control), "",
           "Tuning (held-out set of the tuner, "
           f"{s.heldout_size} scenarios x {obj_cfg.t_final:g} s):", ""] + md
     return validation, md
+
+
+def control_line(control) -> str:
+    """``result.md``'s first line: the loop the gains were tuned (and validated) in."""
+    if control is None:
+        return "Loop: the paper's continuous controller (no [control] period)."
+    return "Loop: the sampled controller, " + ", ".join(
+        f"{k} = {v}" for k, v in control.to_dict().items() if v is not None) + "."
 
 
 def write_results(s: Settings, results, curves, histories, validation, md, t_total) -> None:
@@ -684,6 +722,7 @@ def write_results(s: Settings, results, curves, histories, validation, md, t_tot
                 "budget": {"rollouts": budget.rollouts, "seconds": budget.seconds,
                            "gradient_steps": s.cap},
                 "objective": dataclasses.asdict(s.obj_cfg), "scenarios": s.scen_cfg.to_dict(),
+                "control": None if s.obj_cfg.control is None else s.obj_cfg.control.to_dict(),
                 "dtype": s.dtype_name, "devices": [str(d) for d in jax.devices()]}
     write_json(s.out / "history.json", histories)
     write_json(s.out / "result.json", {"settings": settings, "results": results,
@@ -698,12 +737,17 @@ def print_summary(s: Settings, results: dict, validation, t_total) -> None:
     commands that validate the gains on a fresh seed."""
     out, n_val, val_t, val_seed = s.out, s.validate_n, s.validate_t_final, s.validate_seed
     _print_table(results)
+    if s.obj_cfg.control is not None:
+        print(control_line(s.obj_cfg.control))
     if validation is not None:
         c = validation["criteria"]
-        print(f"held-out study ({n_val} x {val_t:g} s, seed {val_seed}): ISE median "
-              f"{100 * c['ise_median_change']:+.1f} %, peak |tau| q95 "
-              f"{100 * c['peak_q95_change']:+.1f} % against the paper's gains: "
-              + ("passed" if c["passed"] else "not passed: " + ", ".join(
+        vs = (f"RMSE after T5 median {100 * c['rmse_ss_median_change']:+.1f} %, chattering "
+              f"after T5 median {100 * c['chattering_ss_median_change']:+.1f} %"
+              if c.get("sampled") else
+              f"ISE median {100 * c['ise_median_change']:+.1f} %, peak |tau| q95 "
+              f"{100 * c['peak_q95_change']:+.1f} %")
+        print(f"held-out study ({n_val} x {val_t:g} s, seed {val_seed}): {vs} against the "
+              "paper's gains: " + ("passed" if c["passed"] else "not passed: " + ", ".join(
                   k for k, v in c["checks"].items() if not v)))
     print(f"wrote {out}/gains.json, result.json, result.md, history.json, tuning.png, "
           f"scenarios.toml ({time.perf_counter() - t_total:.0f} s)")
@@ -749,11 +793,13 @@ def _print_table(results: dict) -> None:
                   "(result.json: feasible_heldout false)", file=sys.stderr)
 
 
-def markdown_table(results: dict) -> str:
+def markdown_table(results: dict, *, sampled: bool = False) -> str:
     """The comparison as a Markdown table (what docs/tuning.md shows); a result
-    whose held-out rollouts diverged shows how many instead of a cost and peak."""
+    whose held-out rollouts diverged shows how many instead of a cost and peak.
+    ``sampled``: the stability column is explicit Euler's ρ·T/2 at the period."""
+    rate = "Euler ρ·T/2" if sampled else "RK4 ρ·dt/2.785"
     lines = ["| gains | training cost | held-out cost | held-out peak \\|τ\\| [N m] | T5 bound [s] "
-             "| RK4 ρ·dt/2.785 | rollouts | tuning [s] | compile [s] |",
+             f"| {rate} | rollouts | tuning [s] | compile [s] |",
              "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for name, r in results.items():
         if "heldout" not in r:

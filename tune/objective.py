@@ -3,11 +3,16 @@
 For gains g and a batch of scenarios s_1 … s_B (initial state, true plant,
 force; :mod:`ftdo_jax.scenarios`), the cost is
 
-    J(g) = (1/B) Σ_b [ ∫‖e1‖² dt + λ_τ ∫‖τ‖² dt + λ_c · chattering ]_b
+    J(g) = (1/B) Σ_b [ ∫‖e1‖² dt + λ_τ ∫‖τ‖² dt + λ_c · chattering + λ_p · τ̂_peak
+                      + λ_ss ∫_{t ≥ t_ss} ‖e1‖² dt + λ_cs · chattering_ss ]_b
 
 with the integrals and the chattering exactly as :func:`ftdo_jax.trajectory_metrics`
 defines them (rectangle rule over samples 0 … N−1; chattering Σ_k Σ_j
-|τ_{k+1} − τ_k| / t_final over samples 0 … N). The training objective adds
+|τ_{k+1} − τ_k| / t_final over samples 0 … N; chattering_ss the same sum over
+the steps that start at t ≥ t_ss, per second of that window). The last two
+terms weigh the steady state after t_ss (e.g. T5): the residual error band and
+the chattering that a sampled controller (``control``) leaves there; they are
+off (weight 0) by default. The training objective adds
 smooth penalties for the user's constraints,
 
     P(g) = μ · [ h(T5(g)/T_target − 1) + (1/B) Σ_b h(τ̂_peak,b/τ_max − 1)
@@ -108,6 +113,11 @@ class ObjectiveConfig:
         the starting gains' value, so that torque is cut without losing tracking.
       q_bound: |q| beyond this [rad] counts as divergence (as in ``simulate``);
         a diverged rollout's cost is +inf.
+      lambda_ise_ss: weight λ_ss of the steady-state ISE ∫_{t ≥ t_ss} ‖e1‖² dt.
+      lambda_chattering_ss: weight λ_cs of the steady-state chattering
+        [rad² s / (N m/s)].
+      t_ss: start of the steady-state window [s] (< t_final when a
+        steady-state weight is on).
       control: a :class:`~ftdo_jax.sampled.ControlConfig` (``[control]``): the
         rollouts run the sampled controller; None: the continuous loop. The
         stability constraint is then explicit Euler's at the period,
@@ -130,6 +140,9 @@ class ObjectiveConfig:
     lambda_peak: float = DEFAULTS["lambda_peak"]
     risk: str = DEFAULTS["risk"]
     cvar_level: float = DEFAULTS["cvar_level"]
+    lambda_ise_ss: float = DEFAULTS["lambda_ise_ss"]
+    lambda_chattering_ss: float = DEFAULTS["lambda_chattering_ss"]
+    t_ss: float = DEFAULTS["t_ss"]
     tol: float = 1e-3
     conv_sharpness: float = 0.1
     ise_max: float = math.inf
@@ -143,7 +156,8 @@ class ObjectiveConfig:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
                     or v <= 0:
                 raise ConfigError(f"objective.{name}", v, "must be a finite number > 0")
-        for name in ("lambda_tau", "lambda_chattering", "penalty_weight", "lambda_peak"):
+        for name in ("lambda_tau", "lambda_chattering", "penalty_weight", "lambda_peak",
+                     "lambda_ise_ss", "lambda_chattering_ss"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
                     or v < 0:
@@ -159,6 +173,11 @@ class ObjectiveConfig:
         a = self.cvar_level
         if isinstance(a, bool) or not isinstance(a, (int, float)) or not 0 < a < 1:
             raise ConfigError("objective.cvar_level", a, "must lie in (0, 1)")
+        v = self.t_ss
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                or v < 0 or (self.steady_state and v >= self.t_final):
+            raise ConfigError("objective.t_ss", v, "must be a number >= 0 [s], below "
+                              f"t_final = {self.t_final:g} s when a steady-state weight is on")
         c = self.stability_margin
         if isinstance(c, bool) or not isinstance(c, (int, float)) or not 0 < c <= 1:
             raise ConfigError("objective.stability_margin", c, "must lie in (0, 1]")
@@ -182,6 +201,12 @@ class ObjectiveConfig:
     @property
     def n_steps(self) -> int:
         return int(round(self.t_final / self.dt))
+
+    @property
+    def steady_state(self) -> bool:
+        """Whether the cost weighs the steady state (λ_ss or λ_cs > 0): the
+        rollouts then also keep its sums."""
+        return bool(self.lambda_ise_ss or self.lambda_chattering_ss)
 
     @property
     def chunk(self) -> int:
@@ -225,6 +250,10 @@ class RolloutTerms(NamedTuple):
         the tolerance band once and for all [s].
       diverged: the rollout diverged (non-finite, or |q| beyond ``q_bound``);
         its state, and so its terms, froze at the last good step.
+      ise_ss: ∫_{t ≥ t_ss} ‖e1‖² dt (rectangle rule over the samples
+        t_ss ≤ t_k < t_final) [rad² s]; 0 unless kept (``steady_state``).
+      chattering_ss: Σ|Δτ| over the steps that start at t ≥ t_ss, per second
+        of them [N m/s] (as :func:`ftdo_jax.trajectory_metrics`); 0 unless kept.
     """
 
     ise: Any
@@ -235,30 +264,65 @@ class RolloutTerms(NamedTuple):
     t_conv: Any = 0.0
     soft_conv: Any = 0.0
     diverged: Any = False
+    ise_ss: Any = 0.0
+    chattering_ss: Any = 0.0
 
 
 #: The online sums of :mod:`ftdo_jax.online` that the objective's terms need.
 TERM_SUMS = ("last_over", "sum_sq", "peak", "chatter", "prev_tau", "tau_sq", "lse", "soft_out")
+#: ... and those of the steady-state terms (``ObjectiveConfig.steady_state``).
+STEADY_SUMS = ("ss_chatter",)
 
 
-def terms_recorder(cfg: ObjectiveConfig, n_joints: int, dtype) -> Recorder:
+def terms_recorder(cfg: ObjectiveConfig, n_joints: int, dtype, *,
+                   steady_state: bool | None = None) -> Recorder:
     """The :class:`~ftdo_jax.integrate.Recorder` of the objective's terms: the
     online sums of :mod:`ftdo_jax.online` (the study's accumulator), turned into
-    :class:`RolloutTerms` (without ``diverged``, which the rollout adds)."""
-    dt, temp = float(cfg.dt), float(cfg.peak_temperature)
+    :class:`RolloutTerms` (without ``diverged``, which the rollout adds).
 
-    def finish(acc, n_steps):
+    With ``steady_state`` (default ``cfg.steady_state``) it also keeps the
+    steady-state terms after ``cfg.t_ss``: the accumulator's chattering over
+    that window and, beside the accumulator, Σ_{t_ss ≤ t_k < t_N} ‖e1‖²."""
+    dt, temp = float(cfg.dt), float(cfg.peak_temperature)
+    steady = cfg.steady_state if steady_state is None else steady_state
+    t_ss = float(cfg.t_ss)
+
+    def finish_sums(acc, n_steps):
         t_fin = jnp.asarray(n_steps, dtype) * dt
         t_conv = jnp.maximum(acc.last_over, 0).astype(dtype) * dt
-        return RolloutTerms(dt * acc.sum_sq, dt * acc.tau_sq, acc.chatter / t_fin, acc.peak,
-                            temp * acc.lse, t_conv, dt * acc.soft_out)
+        zero = jnp.zeros_like(acc.peak)
+        terms = RolloutTerms(dt * acc.sum_sq, dt * acc.tau_sq, acc.chatter / t_fin, acc.peak,
+                             temp * acc.lse, t_conv, dt * acc.soft_out, ise_ss=zero,
+                             chattering_ss=zero)
+        if steady:
+            ss = acc.ss_chatter / (jnp.maximum(acc.ss_count, 1).astype(dtype) * dt)
+            terms = terms._replace(chattering_ss=ss)
+        return terms
 
-    return sums_recorder(n_joints, dtype, TERM_SUMS, finish, tol=float(cfg.tol),
-                         temperature=temp, sharpness=float(cfg.conv_sharpness))
+    sums = sums_recorder(n_joints, dtype, TERM_SUMS + (STEADY_SUMS if steady else ()),
+                         finish_sums, tol=float(cfg.tol), temperature=temp,
+                         sharpness=float(cfg.conv_sharpness), t_ss=t_ss)
+    if not steady:
+        return sums
+
+    def init(y0):
+        return sums.init(y0), jnp.zeros((), dtype)
+
+    def update(state, s):
+        acc, ise_ss = state
+        e1 = s.y.q - s.out.q_ref
+        inside = jnp.logical_and(s.t >= t_ss, jnp.logical_not(s.last))
+        return sums.update(acc, s), ise_ss + jnp.where(inside, jnp.sum(e1 ** 2), 0.0)
+
+    def finish(state, n_steps):
+        acc, ise_ss = state
+        return finish_sums(acc, n_steps)._replace(ise_ss=dt * ise_ss)
+
+    return Recorder(init, update, finish)
 
 
 def batch_terms(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=None, *,
-                layout: str = "soa") -> RolloutTerms:
+                layout: str = "soa", steady_state: bool | None = None) -> RolloutTerms:
     """The running integrals of a batch of scenarios (leading axis B), O(B) memory.
 
     The one rollout of the closed loop (:func:`ftdo_jax.batch.closed_loop_batch`,
@@ -272,6 +336,7 @@ def batch_terms(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=No
       model: the controller's nominal arm (default ``TwoLinkArm()``).
       reference: q_d(t) (default [sin t, cos t]).
       layout: ``"soa"`` (struct of arrays) or ``"vmap"``.
+      steady_state: keep the steady-state terms (default ``cfg.steady_state``).
 
     Returns:
       :class:`RolloutTerms` of (B,) arrays.
@@ -285,7 +350,8 @@ def batch_terms(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=No
     control = sampled_control(cfg.control, proto, cfg.dt)
     r = closed_loop_batch(ctrl, float(cfg.eps), scenario_setup(cfg.controller, cfg.dt, control),
                           scenarios, (gains, model, reference),
-                          recorder=terms_recorder(cfg, n, dtype), dt=float(cfg.dt),
+                          recorder=terms_recorder(cfg, n, dtype, steady_state=steady_state),
+                          dt=float(cfg.dt),
                           n_steps=cfg.n_steps, layout=layout, q_bound=float(cfg.q_bound),
                           include_final=True, checkpoint=cfg.chunk or True, control=control,
                           max_delay=proto.max_delay)
@@ -300,13 +366,18 @@ def rollout_terms(gains, scenario, cfg: ObjectiveConfig, model=None, reference=N
 
 
 def per_scenario_cost(terms: RolloutTerms, cfg: ObjectiveConfig, lambda_tau=None):
-    """∫‖e1‖² + λ_τ ∫‖τ‖² + λ_c · chattering + λ_p · τ̂_peak, per scenario
-    (``lambda_tau`` overrides cfg's, and may be traced: the Pareto tuner);
-    +inf for a diverged rollout, so that it counts in ``Breakdown.n_bad``."""
+    """∫‖e1‖² + λ_τ ∫‖τ‖² + λ_c · chattering + λ_p · τ̂_peak + λ_ss ∫_{t≥t_ss} ‖e1‖²
+    + λ_cs · chattering_ss, per scenario (``lambda_tau`` overrides cfg's, and may
+    be traced: the Pareto tuner); +inf for a diverged rollout, so that it counts
+    in ``Breakdown.n_bad``."""
     lam = cfg.lambda_tau if lambda_tau is None else lambda_tau
     cost = terms.ise + lam * terms.tau2 + cfg.lambda_chattering * terms.chattering
     if cfg.lambda_peak:
         cost = cost + cfg.lambda_peak * terms.soft_peak
+    if cfg.lambda_ise_ss:
+        cost = cost + cfg.lambda_ise_ss * terms.ise_ss
+    if cfg.lambda_chattering_ss:
+        cost = cost + cfg.lambda_chattering_ss * terms.chattering_ss
     return jnp.where(terms.diverged, jnp.inf, cost)
 
 
@@ -338,6 +409,8 @@ class Breakdown(NamedTuple):
       n_bad: number of scenarios with a non-finite cost.
       t_conv: max over the batch of the convergence time [s].
       median_ise: median over the batch of ∫‖e1‖² dt.
+      ise_ss, chattering_ss: means of the steady-state terms (0 unless the
+        cost weighs them).
     """
 
     objective: Any
@@ -352,6 +425,8 @@ class Breakdown(NamedTuple):
     n_bad: Any
     t_conv: Any = 0.0
     median_ise: Any = 0.0
+    ise_ss: Any = 0.0
+    chattering_ss: Any = 0.0
 
 
 #: Explicit Euler's stability limit on the negative real axis: |λ T| ≤ 2.
@@ -387,7 +462,8 @@ def breakdown(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=None
     return Breakdown(cost + pen, cost, pen, jnp.mean(terms.ise), jnp.mean(terms.tau2),
                      jnp.mean(terms.chattering), jnp.max(terms.peak), t5, rate,
                      jnp.sum(~jnp.isfinite(per)), jnp.max(terms.t_conv),
-                     jnp.median(terms.ise))
+                     jnp.median(terms.ise), jnp.mean(terms.ise_ss),
+                     jnp.mean(terms.chattering_ss))
 
 
 def objective(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=None):

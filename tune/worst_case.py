@@ -26,6 +26,12 @@ Metrics (the ascent follows a smooth surrogate where the metric is not smooth):
 The worst found is reported against the worst of a Monte Carlo sample with as
 many rollouts as the search used (drawn from another key), and, for the
 convergence time, against T5.
+
+Under a ``[control]`` table (or ``--control-period`` and the other options of
+``ftdo simulate``) every rollout, of the search and of the Monte Carlo sample,
+runs the sampled controller (:mod:`ftdo_jax.sampled`); the ascent's gradient
+passes through the hold, and through the encoder's rounding by its
+``quantiser_gradient``.
 """
 
 from __future__ import annotations
@@ -172,7 +178,7 @@ def search(gains, scen_cfg, *, metric: str = "convergence_time", starts: int = 1
            steps: int = 20, step0: float = 0.1, t_final: float = 3.0, dt: float = 1e-3,
            eps: float = 1e-4, tol: float = 1e-3, seed: int = 0, nominal=None,
            controller: str = "bfttc_ftdo", dtype=jnp.float64, progress=None,
-           gradient_mode: str = "forward") -> dict:
+           gradient_mode: str = "forward", control=None) -> dict:
     """Worst-case search and the equal-size Monte Carlo comparison.
 
     Args:
@@ -187,6 +193,8 @@ def search(gains, scen_cfg, *, metric: str = "convergence_time", starts: int = 1
       seed: seeds the starts; the Monte Carlo sample (S·steps scenarios) is
         drawn from ``fold_in(PRNGKey(seed), 1)``.
       gradient_mode: "forward" or "reverse" (the same gradient to round-off).
+      control: a :class:`~ftdo_jax.sampled.ControlConfig`: the rollouts run the
+        sampled controller (None: the continuous loop).
 
     Returns:
       A JSON-able dict: the worst scenarios found (sorted, worst first), the
@@ -212,7 +220,7 @@ def search(gains, scen_cfg, *, metric: str = "convergence_time", starts: int = 1
         raise ConfigError("arm", type(nominal).__name__, "worst-case search supports TwoLinkArm")
     gains = as_arrays(gains, dtype)
     cfg = ObjectiveConfig(t_final=t_final, dt=dt, eps=eps, tol=tol, controller=controller,
-                          checkpoint_chunk=0)
+                          checkpoint_chunk=0, control=control)
     key = jax.random.PRNGKey(seed)
     start = draw_scenarios(jax.random.fold_in(key, 0), starts, scen_cfg, nominal, dtype=dtype)
     boxes = scenario_boxes(scen_cfg, nominal.n_joints, dtype)
@@ -261,6 +269,7 @@ def search(gains, scen_cfg, *, metric: str = "convergence_time", starts: int = 1
         "metric": metric, "starts": starts, "steps": steps, "rollouts": n_mc,
         "t_final": t_final, "dt": dt, "tol": tol, "seed": seed, "T5": t5,
         "gradient_mode": gradient_mode,
+        "control": None if control is None else control.to_dict(),
         "worst_found": found[0]["value"], "found": found,
         "monte_carlo": {"n": n_mc, "worst": float(mc_vals[i_mc]),
                         "worst_params": {k: np.asarray(v[i_mc]).tolist()
@@ -319,7 +328,8 @@ def register(sub, common) -> None:
     p.add_argument("--gains", metavar="FILE", help="gains (ftdo tune's gains.json or TOML); "
                    "default the paper's")
     p.add_argument("--config", metavar="FILE.toml", help="the distribution: a [scenarios] "
-                   "table (e.g. ftdo tune's scenarios.toml); default ScenarioConfig's")
+                   "table (e.g. ftdo tune's scenarios.toml), and a [control] table for the "
+                   "sampled controller; default ScenarioConfig's, the continuous loop")
     p.add_argument("--metric", default="convergence_time", choices=METRICS,
                    help="metric to maximise (default convergence_time)")
     p.add_argument("--starts", type=int, default=16, help="starts ascended together (default 16)")
@@ -334,29 +344,33 @@ def register(sub, common) -> None:
                    help="how the ascent's gradient is taken: forward (jax.jacfwd, default) "
                         "or reverse (jax.grad); the same gradient")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    from ftdo_jax.commands import add_control_options
+
+    add_control_options(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from ftdo_jax.commands import tables
+    from ftdo_jax.commands import resolve_control, tables
     from ftdo_jax.config import load_gains_file, load_toml
     from ftdo_jax.gains import Gains
     from ftdo_jax.scenarios import ScenarioConfig
 
     gains = load_gains_file(args.gains, Gains()) if args.gains else Gains()
-    scen = ScenarioConfig.from_dict(load_toml(args.config, tables(args)).get("scenarios", {})
-                                    if args.config else {})
+    data = load_toml(args.config, tables(args)) if args.config else {}
+    scen = ScenarioConfig.from_dict(data.get("scenarios", {}))
     for name in ("step0", "t_final", "dt", "tol"):
         v = getattr(args, name)
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             raise ConfigError(name.replace("_", "-"), v, "must be a finite number > 0")
+    control = resolve_control(args, data.get("control"), float(args.dt))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     res = search(gains, scen, metric=args.metric, starts=args.starts, steps=args.steps,
                  step0=args.step0, t_final=args.t_final, dt=args.dt, tol=args.tol,
                  seed=args.seed, dtype=dtype, gradient_mode=args.gradient_mode,
-                 progress=lambda k, v: print(f"  step {k}: worst so far {v:.6g}",
+                 control=control, progress=lambda k, v: print(f"  step {k}: worst so far {v:.6g}",
                                              file=sys.stderr))
     res["gains_file"] = args.gains
     (out / "worst_case.json").write_text(json.dumps(res, indent=2, default=float) + "\n")
@@ -369,6 +383,9 @@ def run(args) -> int:
     if args.metric == "convergence_time" and res["worst_found"] > res["T5"]:
         print(f"  the bound is broken: a scenario converges after T5 "
               f"(t_final {args.t_final:g} s; see worst_case.json)")
+    if control is not None:
+        print("  sampled controller: " + ", ".join(
+            f"{k} = {v}" for k, v in control.to_dict().items() if v is not None))
     print(f"wrote {out}/worst_case.json, worst_case.png "
           f"(search {res['search_s']:.0f} s, Monte Carlo {res['monte_carlo_s']:.0f} s)")
     return 0
