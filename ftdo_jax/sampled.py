@@ -29,7 +29,9 @@ At tick j, in order:
    actually applied over the period — ċ is corrected by M⁻¹(τ_a − τ_c)
    (``Controller.torque_feedback``) — so that neither the limit nor the delay
    is mistaken for a disturbance (anti-windup); ``"commanded"`` integrates the
-   law's own τ_c.
+   law's own τ_c. A controller without such an observer (no
+   ``torque_feedback``: B-FTTC alone, the PD law, the NSTSMC) integrates its
+   own state as the law says, either way.
 
 Between ticks the plant integrates with RK4 at the plant step dt; the period
 is a whole number of steps. ``period = None`` is the continuous loop,
@@ -268,11 +270,6 @@ def make_sampled_loop(controller, eps: float, control: ControlConfig, dt: float,
     per_sample = max_delay is not None
     static = None if per_sample else tick_params(control, dt)
     K = max_delay if per_sample else control.delay_ticks
-    if control.observer_torque == "applied" and controller.torque_feedback is None and (
-            per_sample or control.delay_ticks or control.torque_limit is not None):
-        raise ConfigError("control.observer_torque", "applied",
-                          f"controller {controller.name!r} has no observer that takes the "
-                          "applied torque; use observer_torque = \"commanded\"")
 
     def params(args) -> TickParams:
         return args.control if per_sample else static

@@ -716,7 +716,8 @@ def with_saturation(controller: Controller) -> Controller:
 
     return Controller(f"{ctrl.name}+sat", SaturatedGains,
                       lambda gains, q0, dq0: ctrl.init(gains.inner, q0, dq0), law,
-                      f"{ctrl.description}, with actuator saturation")
+                      f"{ctrl.description}, with actuator saturation",
+                      torque_feedback=ctrl.torque_feedback)
 
 
 def wrap_for_scenario(controller, gains, scenario: Scenario, dt: float):

@@ -358,7 +358,6 @@ CASES = [
     ("mc-control-period-multiple", ["montecarlo", "--out", E, "--control-period", "0.0015"], ["control.period", "0.0015", "multiple"]),
     ("mc-delay-ticks-negative", ["montecarlo", "--out", E, "--control-period", "0.002", "--delay-ticks", "-1"], ["control.delay_ticks", "-1"]),
     ("mc-velocity-kalman", ["montecarlo", "--out", E, "--velocity", "kalman"], ["--velocity", "kalman"]),
-    ("mc-ctpd-applied-torque", ["montecarlo", "--out", E, "--controller", "ctpd", "--family", "sampling"], ["control.observer_torque", "commanded"]),
     ("sweep-periods-multiple", ["sweep", "--out", E, "--sweep", "period", "--periods", "0.0015"], ["periods", "0.0015", "multiple"]),
     ("sweep-delays-negative", ["sweep", "--out", E, "--sweep", "period", "--delays", "-1"], ["delays", "-1"]),
     ("sweep-period-control-period", ["sweep", "--out", E, "--sweep", "period", "--control-period", "0.002"], ["control-period", "--periods"]),

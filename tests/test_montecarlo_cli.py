@@ -272,8 +272,6 @@ def test_montecarlo_sampling_family_from_flags_and_toml(tmp_path):
     (["--control-period", "0.0015"], ["control.period", "0.0015", "multiple"]),
     (["--control-period", "0.002", "--delay-ticks", "-1"], ["control.delay_ticks", "-1"]),
     (["--control-period", "0.002", "--velocity", "kalman"], ["--velocity", "kalman"]),
-    (["--controller", "ctpd", "--control-period", "0.002", "--torque-limit", "50"],
-     ["control.observer_torque", "commanded"]),
 ])
 def test_bad_control_flags_are_one_line_and_exit_2(command, flags, needles, tmp_path, capsys):
     out = tmp_path / "out"

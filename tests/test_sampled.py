@@ -167,12 +167,17 @@ def test_bad_settings_are_refused_naming_the_field(kw, field):
         run(ControlConfig(**kw))
 
 
-def test_applied_torque_feedback_needs_an_observer_that_takes_it():
-    with pytest.raises(ConfigError, match="observer_torque"):
-        simulate(ARM, Gains(), Q0, t_final=0.01, controller="bfttc",
-                 control=ControlConfig(period=1e-3, torque_limit=10.0))
-    simulate(ARM, Gains(), Q0, t_final=0.01, controller="bfttc",
-             control=ControlConfig(period=1e-3, torque_limit=10.0, observer_torque="commanded"))
+def test_applied_torque_changes_only_a_controller_whose_observer_takes_it():
+    """observer_torque = "applied" corrects the FTDO's rate by M⁻¹(τ_a − τ_c); a
+    controller without such an observer (B-FTTC alone) runs the same either way."""
+    kw = dict(period=1e-3, delay_ticks=1, torque_limit=10.0)
+    runs = {(c, o): simulate(ARM, Gains(), Q0, t_final=0.05, controller=c,
+                             control=ControlConfig(**kw, observer_torque=o))
+            for c in ("bfttc", "bfttc_ftdo") for o in ("applied", "commanded")}
+    np.testing.assert_array_equal(np.asarray(runs["bfttc", "applied"].q),
+                                  np.asarray(runs["bfttc", "commanded"].q))
+    assert not np.array_equal(np.asarray(runs["bfttc_ftdo", "applied"].q),
+                              np.asarray(runs["bfttc_ftdo", "commanded"].q))
 
 
 # --------------------------------------------------------------------------- studies
