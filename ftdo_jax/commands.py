@@ -75,7 +75,7 @@ def add_control_options(p: argparse.ArgumentParser) -> None:
     paper's continuous one."""
     g = p.add_argument_group("sampled-data control (docs/sampled.md)")
     g.add_argument("--control-period", type=float, metavar="S",
-                   help="the controller's tick [s], a whole multiple of --dt (default: none, "
+                   help="the controller's tick [s], a whole multiple of the plant step dt (default: none, "
                         "the continuous loop)")
     g.add_argument("--delay-ticks", type=int, metavar="K",
                    help="torque computed at a tick is applied K ticks later (default 0)")
