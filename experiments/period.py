@@ -28,8 +28,9 @@ controller state loses linear stability (ρ the loop's fastest linear rate,
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
+
+from ftdo_jax.validate import json_safe
 
 # ----------------------------------------------------------------- settings
 DT = 1e-4                       # s, plant step: the shortest period is one step
@@ -233,16 +234,6 @@ def period_study(gains=None, *, dt: float = DT, periods=PERIODS, n_periods: int 
     return report
 
 
-def _json_safe(x):
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
 def period_figure(report: dict, path: Path) -> str:
     """Log–log: (a) the band and its RMS, (b) the steady-state chattering, against the period."""
     import numpy as np
@@ -313,7 +304,7 @@ def write_period_outputs(out, gains=None, *, plots: bool = True, **kw) -> dict:
     report = period_study(gains, **kw)
     if plots:
         report["figure"] = period_figure(report, out / FIGURE_NAME)
-    (out / JSON_NAME).write_text(json.dumps(_json_safe(report), indent=2) + "\n")
+    (out / JSON_NAME).write_text(json.dumps(json_safe(report), indent=2, allow_nan=False) + "\n")
     return report
 
 

@@ -48,6 +48,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from ftdo_jax import validate
 from ftdo_jax.arm import forward_dynamics, jacobian, mass_matrix, matvec, solve_small
 from ftdo_jax.closed_loop import LoopOutputs, LoopState, make_vector_field
 from ftdo_jax.errors import ConfigError
@@ -133,11 +134,7 @@ class ControlConfig:
     def from_dict(cls, d: dict | None) -> "ControlConfig":
         """From a ``[control]`` TOML table; ConfigError on unknown keys."""
         d = dict(d or {})
-        fields = {f.name for f in dataclasses.fields(cls)}
-        for key, v in d.items():
-            if key not in fields:
-                raise ConfigError(f"control.{key}", v,
-                                  f"unknown key; allowed: {', '.join(sorted(fields))}")
+        validate.known_keys("control", d, (f.name for f in dataclasses.fields(cls)))
         return cls(**d)
 
     def to_dict(self) -> dict:

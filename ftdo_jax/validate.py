@@ -465,6 +465,14 @@ def unused(cfg: dict, keys: dict, command: str) -> None:
 # --------------------------------------------------------------------------- output
 
 
+def known_keys(prefix: str, table: dict, allowed) -> None:
+    """ConfigError naming the first key of ``table`` not in ``allowed`` (a TOML table)."""
+    allowed = set(allowed)
+    for k, v in table.items():
+        if k not in allowed:
+            raise ConfigError(f"{prefix}.{k}", v, f"unknown key; allowed: {', '.join(sorted(allowed))}")
+
+
 def json_safe(obj):
     """``obj`` with NaN and ±inf replaced by None (valid JSON), recursively."""
     if isinstance(obj, dict):

@@ -43,6 +43,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from ftdo_jax import validate
 from ftdo_jax._pytree import as_arrays
 from ftdo_jax.arm import TwoLinkArm
 from ftdo_jax.batch import closed_loop_batch
@@ -218,11 +219,7 @@ class ObjectiveConfig:
     @classmethod
     def from_dict(cls, d: dict | None) -> "ObjectiveConfig":
         d = dict(d or {})
-        fields = {f.name for f in dataclasses.fields(cls)}
-        for k, v in d.items():
-            if k not in fields:
-                raise ConfigError(f"objective.{k}", v,
-                                  f"unknown key; allowed: {', '.join(sorted(fields))}")
+        validate.known_keys("objective", d, (f.name for f in dataclasses.fields(cls)))
         return cls(**d)
 
 
