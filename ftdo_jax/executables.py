@@ -1,8 +1,8 @@
 """One compile of a jitted function for several devices of one kind.
 
 ``jax.jit`` compiles a function once per device it runs on: a study spread
-over the two host devices of a 2-core machine compiles its block program
-twice, although the machine code is the same. :func:`compile_on_devices`
+over N host devices (one per CPU core) compiles its block program N
+times, although the machine code is the same. :func:`compile_on_devices`
 compiles it for the first device and loads that executable, serialised, onto
 the others, so every device runs the same binary (its results are bit-identical
 across devices by construction) and the compile is paid once. Loading uses
