@@ -56,6 +56,8 @@ class Accumulator(NamedTuple):
       prev_in_ss: whether the previous sample's time was ≥ t_ss.
       ss_sq, ss_sq_count: Σ Σ_j e1² and the number of terms over the samples
         with t_k ≥ t_ss.
+      ss_ise: Σ Σ_j e1² over the samples with t_k ≥ t_ss and k < N (the
+        rectangle rule of a steady-state ISE; the tuner's objective).
       tau_sq: Σ_{k<N} Σ_j τ².
       lse: log Σ_{k≤N} Σ_j exp(|τ|/T) (−inf before any sample).
       soft_out: Σ_{k<N} σ(log(max_j |e1_j| / tol) / s).
@@ -75,6 +77,7 @@ class Accumulator(NamedTuple):
     prev_in_ss: Any = None
     ss_sq: Any = None
     ss_sq_count: Any = None
+    ss_ise: Any = None
     tau_sq: Any = None
     lse: Any = None
     soft_out: Any = None
@@ -158,11 +161,15 @@ def accumulate(acc: Accumulator, k, t, e1, tau, omega, omega_hat, *, tol, t_obs,
         new["ss_chatter"] = acc.ss_chatter + jnp.where(ss_step, dtau, 0.0)
         new["ss_count"] = acc.ss_count + ss_step.astype(jnp.int32)
         new["prev_in_ss"] = jnp.asarray(t >= t_ss)
-    if has("ss_sq"):
+    if has("ss_sq") or has("ss_ise"):
         a_ss = jnp.sum(e1**2)
         in_ss = t >= t_ss
+    if has("ss_sq"):
         new["ss_sq"] = acc.ss_sq + jnp.where(in_ss, a_ss, 0.0)
         new["ss_sq_count"] = acc.ss_sq_count + jnp.where(in_ss, e1.shape[-1], 0).astype(jnp.int32)
+    if has("ss_ise"):
+        new["ss_ise"] = acc.ss_ise + jnp.where(jnp.logical_and(in_ss, jnp.logical_not(last)),
+                                               a_ss, 0.0)
     if has("tau_sq"):
         new["tau_sq"] = jnp.where(last, acc.tau_sq, acc.tau_sq + jnp.sum(tau**2))
     if has("lse"):

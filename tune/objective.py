@@ -268,7 +268,7 @@ class RolloutTerms(NamedTuple):
 #: The online sums of :mod:`ftdo_jax.online` that the objective's terms need.
 TERM_SUMS = ("last_over", "sum_sq", "peak", "chatter", "prev_tau", "tau_sq", "lse", "soft_out")
 #: ... and those of the steady-state terms (``ObjectiveConfig.steady_state``).
-STEADY_SUMS = ("ss_chatter",)
+STEADY_SUMS = ("ss_chatter", "ss_ise")
 
 
 def terms_recorder(cfg: ObjectiveConfig, n_joints: int, dtype, *,
@@ -278,13 +278,12 @@ def terms_recorder(cfg: ObjectiveConfig, n_joints: int, dtype, *,
     :class:`RolloutTerms` (without ``diverged``, which the rollout adds).
 
     With ``steady_state`` (default ``cfg.steady_state``) it also keeps the
-    steady-state terms after ``cfg.t_ss``: the accumulator's chattering over
-    that window and, beside the accumulator, Σ_{t_ss ≤ t_k < t_N} ‖e1‖²."""
+    steady-state sums after ``cfg.t_ss``: the chattering over that window and
+    Σ_{t_ss ≤ t_k < t_N} ‖e1‖²."""
     dt, temp = float(cfg.dt), float(cfg.peak_temperature)
     steady = cfg.steady_state if steady_state is None else steady_state
-    t_ss = float(cfg.t_ss)
 
-    def finish_sums(acc, n_steps):
+    def finish(acc, n_steps):
         t_fin = jnp.asarray(n_steps, dtype) * dt
         t_conv = jnp.maximum(acc.last_over, 0).astype(dtype) * dt
         zero = jnp.zeros_like(acc.peak)
@@ -293,29 +292,12 @@ def terms_recorder(cfg: ObjectiveConfig, n_joints: int, dtype, *,
                              chattering_ss=zero)
         if steady:
             ss = acc.ss_chatter / (jnp.maximum(acc.ss_count, 1).astype(dtype) * dt)
-            terms = terms._replace(chattering_ss=ss)
+            terms = terms._replace(chattering_ss=ss, ise_ss=dt * acc.ss_ise)
         return terms
 
-    sums = sums_recorder(n_joints, dtype, TERM_SUMS + (STEADY_SUMS if steady else ()),
-                         finish_sums, tol=float(cfg.tol), temperature=temp,
-                         sharpness=float(cfg.conv_sharpness), t_ss=t_ss)
-    if not steady:
-        return sums
-
-    def init(y0):
-        return sums.init(y0), jnp.zeros((), dtype)
-
-    def update(state, s):
-        acc, ise_ss = state
-        e1 = s.y.q - s.out.q_ref
-        inside = jnp.logical_and(s.t >= t_ss, jnp.logical_not(s.last))
-        return sums.update(acc, s), ise_ss + jnp.where(inside, jnp.sum(e1 ** 2), 0.0)
-
-    def finish(state, n_steps):
-        acc, ise_ss = state
-        return finish_sums(acc, n_steps)._replace(ise_ss=dt * ise_ss)
-
-    return Recorder(init, update, finish)
+    return sums_recorder(n_joints, dtype, TERM_SUMS + (STEADY_SUMS if steady else ()), finish,
+                         tol=float(cfg.tol), temperature=temp,
+                         sharpness=float(cfg.conv_sharpness), t_ss=float(cfg.t_ss))
 
 
 def batch_terms(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=None, *,
