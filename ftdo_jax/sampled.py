@@ -200,14 +200,11 @@ class Loop(NamedTuple):
       vector_field: ``f(t, y: LoopState, args: LoopArgs) -> (dy, LoopOutputs)``.
       tick: ``tick(k, t, y, args) -> y`` before step k (None: continuous loop).
       init: ``init(args, q0, dq0) -> LoopState``.
-      steps_per_tick: plant steps per controller tick (1 for the continuous loop,
-        0 when each sample has its own).
     """
 
     vector_field: Any
     tick: Any
     init: Any
-    steps_per_tick: int
 
 
 def make_loop(controller, eps: float, *, dt: float, control: ControlConfig | None = None,
@@ -223,7 +220,7 @@ def make_loop(controller, eps: float, *, dt: float, control: ControlConfig | Non
     def init(args, q0, dq0):
         return LoopState(q0, dq0, controller.init(args.gains, q0, dq0))
 
-    return Loop(make_vector_field(controller, eps, model_is_plant=model_is_plant), None, init, 1)
+    return Loop(make_vector_field(controller, eps, model_is_plant=model_is_plant), None, init)
 
 
 def quantise(q, counts, gradient: str):
@@ -341,4 +338,4 @@ def make_sampled_loop(controller, eps: float, control: ControlConfig, dt: float,
         return LoopState(q0, dq0, SampledState(inner, jnp.zeros((K + 1,) + q0.shape, q0.dtype),
                                                qm, v0, zeros))
 
-    return Loop(vector_field, tick, init, static.steps if static is not None else 0)
+    return Loop(vector_field, tick, init)

@@ -52,7 +52,7 @@ from ftdo_jax.metrics import DEFAULT_T_SS, DEFAULT_TOL, Metrics
 from ftdo_jax.online import metrics_recorder
 from ftdo_jax.powers import DEFAULT_EPS
 from ftdo_jax.reference import as_reference, check_reference
-from ftdo_jax.sampled import ControlConfig, make_loop
+from ftdo_jax.sampled import ControlConfig
 from ftdo_jax.scenarios import (
     Scenario,
     ScenarioConfig,
@@ -664,13 +664,6 @@ class StudySpec:
             raise ConfigError("scenarios", type(self.scenarios).__name__,
                               "must be a ScenarioConfig")
         sc = self.scenarios.checked(nj)
-        if sc.has("sampling") or (control is not None and control.sampled):
-            # the sampled loop's settings against the controller (an observer for the
-            # applied torque), refused here rather than when the block compiles
-            make_loop(ctrl, eps_value, dt=loop.dt,
-                      control=control if control is not None and control.sampled
-                      else ControlConfig(period=loop.dt),
-                      max_delay=sc.sampling_delay[1] if sc.has("sampling") else None)
         if sc.has("initial_state"):
             lo, hi, name = np.asarray(sc.q0_low), np.asarray(sc.q0_high), "scenarios.q0_low/q0_high"
         else:
