@@ -267,16 +267,11 @@ def test_montecarlo_sampling_family_from_flags_and_toml(tmp_path):
     assert s["settings"]["scenarios"]["sampling_bits"] == [16, 16]
 
 
-@pytest.mark.parametrize("command", ["montecarlo", "sweep"])
-@pytest.mark.parametrize("flags, needles", [
-    (["--control-period", "0.0015"], ["control.period", "0.0015", "multiple"]),
-    (["--control-period", "0.002", "--delay-ticks", "-1"], ["control.delay_ticks", "-1"]),
-    (["--control-period", "0.002", "--velocity", "kalman"], ["--velocity", "kalman"]),
-])
-def test_bad_control_flags_are_one_line_and_exit_2(command, flags, needles, tmp_path, capsys):
-    out = tmp_path / "out"
+def _refused_in_one_line(argv, needles, out, capsys):
+    """``ftdo argv`` exits 2 with one ``ftdo: error:`` line holding every needle,
+    and writes nothing to ``out``."""
     try:
-        rc = main([command, "--t-final", "0.1", *flags, "--out", str(out)])
+        rc = main([*argv, "--out", str(out)])
     except SystemExit as exc:  # argparse
         rc = exc.code
     err = capsys.readouterr().err.strip()
@@ -284,6 +279,17 @@ def test_bad_control_flags_are_one_line_and_exit_2(command, flags, needles, tmp_
     for needle in needles:
         assert needle in err, (needle, err)
     assert not out.exists()
+
+
+@pytest.mark.parametrize("command", ["montecarlo", "sweep"])
+@pytest.mark.parametrize("flags, needles", [
+    (["--control-period", "0.0015"], ["control.period", "0.0015", "multiple"]),
+    (["--control-period", "0.002", "--delay-ticks", "-1"], ["control.delay_ticks", "-1"]),
+    (["--control-period", "0.002", "--velocity", "kalman"], ["--velocity", "kalman"]),
+])
+def test_bad_control_flags_are_one_line_and_exit_2(command, flags, needles, tmp_path, capsys):
+    _refused_in_one_line([command, "--t-final", "0.1", *flags], needles, tmp_path / "out",
+                         capsys)
 
 
 def test_sweep_period_grid_matches_simulate(tmp_path):
@@ -329,14 +335,7 @@ def test_sweep_period_grid_matches_simulate(tmp_path):
 ])
 def test_sweep_period_refuses_bad_values(argv, needles, tmp_path, capsys):
     out = tmp_path / "out"
-    try:
-        rc = main(["sweep", "--sweep", "period", "--t-final", "0.1", *argv, "--out", str(out)])
-    except SystemExit as exc:  # argparse
-        rc = exc.code
-    err = capsys.readouterr().err.strip()
-    assert rc == 2 and err.startswith("ftdo: error:") and "\n" not in err, err
-    for needle in needles:
-        assert needle in err, (needle, err)
-    assert not out.exists()
+    _refused_in_one_line(["sweep", "--sweep", "period", "--t-final", "0.1", *argv], needles, out,
+                         capsys)
     assert main(["sweep", "--periods", "0.001", "--out", str(out)]) == 2
     assert "--sweep period" in capsys.readouterr().err
