@@ -464,7 +464,7 @@ def register(sub, common) -> None:
                    help="skip the sampled controller's period study (sampled.json, "
                         "fig_period.png)")
     p.add_argument("--gains", metavar="FILE", help="B-FTTC/FTDO gains from a JSON (ftdo tune's "
-                   "gains.json) or TOML file instead of the paper's")
+                   "gains.json) or TOML file (default: the paper's)")
     p.set_defaults(func=run)
 
 
@@ -479,6 +479,9 @@ def run(args) -> int:
         from ftdo_jax.gains import validate_gains
 
         gains = validate_gains(load_gains_file(args.gains), 2)
+    from ftdo_jax import outdir
+
+    outdir.hold(args.out)  # one writer per folder, to the end of the run
     report = reproduce(args.out, t_final=args.t_final, dt=args.dt, eps=args.eps,
                        save_every=args.save_every, tol=args.tol, dtype=args.dtype,
                        plots=not args.no_plots, gains=gains, period=not args.no_period)

@@ -268,7 +268,7 @@ def register(sub, common) -> None:
         description="Simulate the 3-link planar example (or another --arm) from several "
                     "initial states and write its figures and a JSON summary.",
     )
-    add_loop_options(p, t_final=T_FINAL)
+    add_loop_options(p, t_final=T_FINAL, arm=ARM_SPEC)
     p.add_argument("--out", metavar="DIR", default=OUT, help=f"output folder (default {OUT})")
     p.add_argument("--n-starts", type=int, default=N_STARTS,
                    help=f"number of initial states (default {N_STARTS})")
@@ -302,8 +302,10 @@ def run(args) -> int:
         raise ConfigError("arm", args.arm, "ftdo planar-example draws a planar chain; allowed: "
                           "planar:N or a FILE.toml with kind = 'planar'")
     held_warnings.ready()
+    from ftdo_jax import outdir
+
+    outdir.hold(args.out)  # one writer per folder, to the end of the run
     res = run_example(s, n_starts=args.n_starts, dtype=dtype)
-    os.makedirs(args.out, exist_ok=True)
     summary = res["summary"]
     t5 = float(res["bounds"].T5) if res["bounds"] is not None else None
     files = [

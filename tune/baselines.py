@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 import math
+import pickle
 import time
 from typing import Any, Callable
 
@@ -66,10 +67,12 @@ def _budget(budget, budget_seconds) -> Budget:
 
 def _population_loop(name, ask, tell, x0, theta_dtype, unflatten, base, param, cfg, batch_fn,
                      budget: Budget, batch_size, round_size, *, heldout, model, reference,
-                     progress, select):
+                     progress, select, save=None, restore=None):
     """CMA-ES and random search as a :class:`Strategy`: ``ask(rnd) -> X (P, d)``,
     evaluate the population (one jitted, vmapped call), ``tell(X, vals)``; the
-    candidates are offered best first, the round's best is recorded."""
+    candidates are offered best first, the round's best is recorded. ``save``
+    and ``restore``: the optimiser's own state, for checkpoints
+    (:class:`Strategy`)."""
     wall0 = time.perf_counter()
     if budget.rollouts is not None and round_size * batch_size > budget.rollouts:
         return not_run(name, budget, 0.0, time.perf_counter() - wall0,
@@ -98,7 +101,8 @@ def _population_loop(name, ask, tell, x0, theta_dtype, unflatten, base, param, c
                                 [(0, [(unflatten(jnp.asarray(X[j])), rows[j]) for j in order])],
                                 [(0, rows[i], gains, info)])
 
-    return run_budget(name, Strategy(lambda: None, step, round_size * batch_size), budget, cfg,
+    strategy = Strategy(lambda: None, step, round_size * batch_size, save, restore)
+    return run_budget(name, strategy, budget, cfg,
                       compile_s=compile_s, heldout=heldout, select=select,
                       progress=progress, unit="round")[0]
 
@@ -121,17 +125,20 @@ def run_cma(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfig,
     opts = {"seed": int(seed) + 1, "verbose": -9}  # cma treats seed 0 as "random"
     if popsize is not None:
         opts["popsize"] = int(popsize)
-    es = cma.CMAEvolutionStrategy(np.asarray(x0, float), float(sigma0), opts)
+    box = {"es": cma.CMAEvolutionStrategy(np.asarray(x0, float), float(sigma0), opts)}
 
     def tell(X, vals):
         finite = vals[np.isfinite(vals)]
         worst = float(np.max(finite)) if finite.size else 1.0
-        es.tell(list(X), [float(v) if np.isfinite(v) else 10.0 * abs(worst) + 1e6 for v in vals])
+        box["es"].tell(list(X), [float(v) if np.isfinite(v) else 10.0 * abs(worst) + 1e6
+                                 for v in vals])
 
-    return _population_loop("cma", lambda rnd: es.ask(), tell, x0, x0.dtype, unflatten, base,
-                            param, cfg, batch_fn, _budget(budget, budget_seconds), batch_size,
-                            es.popsize, heldout=heldout, model=model, reference=reference,
-                            progress=progress, select=select)
+    return _population_loop("cma", lambda rnd: box["es"].ask(), tell, x0, x0.dtype, unflatten,
+                            base, param, cfg, batch_fn, _budget(budget, budget_seconds),
+                            batch_size, box["es"].popsize, heldout=heldout, model=model,
+                            reference=reference, progress=progress, select=select,
+                            save=lambda: pickle.dumps(box["es"]),
+                            restore=lambda b: box.update(es=pickle.loads(b)))
 
 
 def run_random(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfig,
@@ -159,6 +166,10 @@ def run_random(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfig,
             X[0] = x0n
         return X
 
+    def restore(state):
+        rng.bit_generator.state = state
+
     return _population_loop("random", ask, lambda X, v: None, x0, x0_dtype, unflatten, base,
                             param, cfg, batch_fn, bud, batch_size, round_size, heldout=heldout,
-                            model=model, reference=reference, progress=progress, select=select)
+                            model=model, reference=reference, progress=progress, select=select,
+                            save=lambda: rng.bit_generator.state, restore=restore)
