@@ -2,7 +2,7 @@
 
     ftdo montecarlo --controller bfttc_ftdo --controller bfttc --n 10000 \\
         --seed 0 --t-final 10 [--family sinusoid model_error initial_state] \\
-        [--model-error 20] [--chunk 1024] [--gains FILE] [--config FILE.toml] \\
+        [--model-error 20] [--chunk 1024] [--gains [NAME=]FILE] [--config FILE.toml] \\
         [--control-period S --delay-ticks K ...] [--out DIR] [--resume DIR]
 
 Every controller runs on the same scenarios (same seed). Writes to DIR:
@@ -61,9 +61,9 @@ def register(sub, common):
         "montecarlo", parents=[common], help="Monte Carlo robustness study over random scenarios",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    add_study_options(p)
+    add_study_options(p, t_final=DEFAULTS["t_final"], out=DEFAULTS["out"])
     p.add_argument("--n", type=int, help=f"number of samples (default {DEFAULTS['n']})")
-    p.add_argument("--seed", type=int, help="PRNG seed (default 0)")
+    p.add_argument("--seed", type=int, help=f"PRNG seed (default {DEFAULTS['seed']})")
     p.add_argument("--family", nargs="+", action="extend", metavar="F",
                    help="scenario families (default sinusoid model_error initial_state); "
                         "any of sinusoid multisine step pulse model_error payload "
@@ -72,7 +72,8 @@ def register(sub, common):
     p.add_argument("--model-error", type=float, metavar="P",
                    help="model error ±P %% (default 20; 0 <= P < 100)")
     p.add_argument("--chunk", type=int, help="samples per chunk, written to disk as it finishes "
-                   "(default 1024)")
+                   f"(default {DEFAULTS['chunk']}); rounded up to a whole number of blocks on "
+                   "every device (a line says so)")
     p.add_argument("--block", type=int, help="samples computed together per device (default "
                    "1024 on CPU, 8192 on accelerators); results are bit-identical for one block "
                    "size")
@@ -131,23 +132,27 @@ def start_distributed(args) -> None:
                                num_processes=args.num_processes, process_id=args.process_id)
 
 
-def add_study_options(p):
+def add_study_options(p, *, t_final: float, out: str):
     """Loop options shared with ``ftdo sweep`` (``--controller`` may repeat), with
-    the sampled controller's (:func:`ftdo_jax.commands.add_control_options`)."""
+    the sampled controller's (:func:`ftdo_jax.commands.add_control_options`);
+    ``t_final`` and ``out`` are the command's defaults."""
     from ftdo_jax.commands import add_control_options
 
     p.add_argument("--config", metavar="FILE.toml", help="settings from a TOML file "
-                   "([simulation], [gains], [montecarlo], [scenarios], ...)")
+                   "([simulation], [gains], [montecarlo], [scenarios], ...; default: none)")
     p.add_argument("--controller", action="append", metavar="NAME",
                    help="controller; repeat to compare several (default bfttc_ftdo)")
     p.add_argument("--arm", help="nominal arm: two_link (default) or FILE.toml")
-    p.add_argument("--gains", metavar="FILE", help="gains from a JSON (ftdo tune) or TOML file "
-                   "(for the B-FTTC controllers)")
-    p.add_argument("--t-final", type=float, help="horizon in seconds")
+    p.add_argument("--gains", action="append", metavar="[NAME=]FILE",
+                   help="gains from a JSON (ftdo tune) or TOML file: FILE for every controller, "
+                        "NAME=FILE for controller NAME only (wins over FILE); repeatable. A "
+                        "[gains.NAME] table in a TOML file or --config holds NAME's own gains "
+                        "(default: each controller's own defaults)")
+    p.add_argument("--t-final", type=float, help=f"horizon in seconds (default {t_final:g})")
     p.add_argument("--dt", type=float, help="RK4 step in seconds (default 1e-3)")
     p.add_argument("--eps", type=float, help="signed-power regularisation (default 1e-4)")
     p.add_argument("--tol", type=float, help="convergence tolerance on |e1| [rad] (default 1e-3)")
-    p.add_argument("--out", metavar="DIR", help="output directory")
+    p.add_argument("--out", metavar="DIR", help=f"output directory (default {out})")
     add_control_options(p)
 
 
@@ -164,6 +169,12 @@ def resolve_controllers(args, table: dict, t_final: float):
         raise ConfigError("controllers", names, "must be a list of controller names")
     for name in names:
         validate.string("controller", name)
+    from ftdo_jax.commands import gains_sources
+
+    for name, path in gains_sources(getattr(args, "gains", None))[1].items():
+        if name not in names:
+            raise ConfigError("gains", f"{name}={path}", f"names a controller this run does not "
+                              f"run; allowed: NAME one of {', '.join(dict.fromkeys(names))}")
     loops = {}
     for name in dict.fromkeys(names):
         ns = argparse.Namespace(**{**vars(args), "controller": name, "t_final": t_final})
@@ -188,6 +199,17 @@ def loop_bounds(loops):
     return None
 
 
+def loop_windows(loops):
+    """(t_obs, t_ss) of every study in ``loops``: :func:`ftdo_jax.bounds.metric_windows`
+    of the first that runs :class:`~ftdo_jax.gains.Gains` (T4, T5), so that every
+    controller is measured over the same windows."""
+    from ftdo_jax.bounds import metric_windows
+    from ftdo_jax.gains import Gains
+
+    gains = next((s.gains for s in loops.values() if isinstance(s.gains, Gains)), None)
+    return metric_windows(gains)
+
+
 def _given(args, k):
     """The value of option ``k`` as the user gave it (None: not given)."""
     if k == "dtype":
@@ -204,6 +226,7 @@ def _load_resume(args):
     cannot change the study); ``--no-plots`` is honoured.
     """
     from ftdo_jax import validate
+    from ftdo_jax.commands import gains_sources
     from ftdo_jax.errors import ConfigError
 
     path = Path(args.resume) / "run.json"
@@ -217,8 +240,7 @@ def _load_resume(args):
         given, stored = _given(args, k), saved.get(k)
         if given is None or k == "plots":
             continue
-        same = (os.path.realpath(given) == os.path.realpath(stored) if k in ("config", "gains")
-                and isinstance(stored, str) else given == stored)
+        same = (_same_files(given, stored) if k in ("config", "gains") else given == stored)
         if not same:
             raise ConfigError(k.replace("_", "-"), given, f"conflicts with --resume {args.resume}, "
                               f"whose study has {k} = {stored!r}; omit the option (a resumed "
@@ -232,13 +254,31 @@ def _load_resume(args):
     try:
         args.plots = validate.boolean("plots", saved.get("plots", True)) and plots
         args.dtype = validate.dtype_name("dtype", args.dtype)
-        for name in ("config", "gains"):
-            if getattr(args, name, None) is not None:
-                validate.input_file(name, getattr(args, name))
+        if args.config is not None:
+            validate.input_file("config", args.config)
+        plain, per_controller = gains_sources(args.gains)
+        for gains_path in ([plain] if plain else []) + list(per_controller.values()):
+            validate.input_file("gains", gains_path)
     except ConfigError as exc:
         raise _restored(exc, path) from None
     args.out = args.resume
     return args
+
+
+def _same_files(a, b) -> bool:
+    """Whether two ``--config`` or ``--gains`` values (a path, ``NAME=PATH``, a
+    list of them, or None) name the same files."""
+    def norm(v):
+        vals = [] if v is None else [v] if isinstance(v, str) else v
+        if not isinstance(vals, list) or not all(isinstance(x, str) for x in vals):
+            return v
+        out = []
+        for x in vals:
+            name, sep, path = x.partition("=")
+            keep = sep and not os.path.exists(x)
+            out.append((name, os.path.realpath(path)) if keep else ("", os.path.realpath(x)))
+        return sorted(out)
+    return norm(a) == norm(b)
 
 
 def _restored(exc, path):
@@ -272,9 +312,7 @@ def _check_previous_run(args, out: Path) -> None:
 
     def same(k):
         a, b = old.get(k), new.get(k)
-        if k in ("config", "gains") and isinstance(a, str) and isinstance(b, str):
-            return os.path.realpath(a) == os.path.realpath(b)
-        return a == b
+        return _same_files(a, b) if k in ("config", "gains") else a == b
 
     diff = [k for k in RESUMED if k != "plots" and not same(k)]
     if diff:
@@ -313,12 +351,11 @@ def _prepare(args):
     """Every setting of the study, checked (nothing is written)."""
     import numpy as np
 
-    from ftdo_jax import validate
+    from ftdo_jax import outdir, validate
     from ftdo_jax.commands import tables
     from ftdo_jax.config import load_toml
-    from ftdo_jax.metrics import DEFAULT_T_SS
     from ftdo_jax.scenarios import ScenarioConfig
-    from ftdo_jax.study import ChunkStore, LoopSpec, StudySpec
+    from ftdo_jax.study import ChunkStore, LoopSpec, StudySpec, warn_empty_loop_windows
 
     # ---- everything is checked before the first byte is written
     cfg = load_toml(args.config, tables(args) or CONFIG_TABLES) if args.config else {}
@@ -327,6 +364,8 @@ def _prepare(args):
                           "disturbance": (None, "the scenarios draw the forces")},
                     "ftdo montecarlo")
     table, n, seed, t_final, chunk, block, tol, out = _settings(args, cfg)
+    if not (getattr(args, "distributed", False) or getattr(args, "num_processes", None)):
+        outdir.probe(out)  # another writer's folder is refused before its contents are read
     scen = dict(cfg.get("scenarios", {}))
     if args.family:
         scen["families"] = list(args.family)
@@ -335,8 +374,7 @@ def _prepare(args):
     scenarios = ScenarioConfig.from_dict(scen)
     loops = resolve_controllers(args, table, float(t_final))
     bounds = loop_bounds(loops)
-    t_obs = bounds["T4"] if bounds else 0.0
-    t_ss = bounds["T5"] if bounds else DEFAULT_T_SS
+    t_obs, t_ss = loop_windows(loops)
     dtype = np.float64 if args.dtype == "float64" else np.float32
     specs = {}
     for name, s in loops.items():
@@ -347,6 +385,7 @@ def _prepare(args):
             model=s.arm, reference=s.reference,
         )
         specs[name] = spec.checked(dtype, n_runs=len(loops))
+        warn_empty_loop_windows(specs[name].loop)  # before the progress bars start
         # a folder holding another study is refused here, before anything is written
         ChunkStore.check(out / "chunks" / name, specs[name].fingerprint(dtype))
     _check_previous_run(args, out)
@@ -358,13 +397,14 @@ def run(args) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from ftdo_jax import validate
+    from ftdo_jax import outdir, validate
     from ftdo_jax.errors import ConfigError
     from ftdo_jax.held_warnings import ready
     from ftdo_jax.study import run_study, summarize
 
     start_distributed(args)  # before anything touches a device
-    if args.resume:
+    if args.resume and not (args.distributed or args.num_processes):
+        outdir.probe(args.resume)  # a running study is not resumed beside itself
         args = _load_resume(args)
     try:
         prep = _prepare(args)
@@ -374,11 +414,20 @@ def run(args) -> int:
         raise _restored(exc, Path(args.resume) / "run.json") from None
     specs, loops, bounds, scenarios, dtype, (n, seed, t_final, chunk, block, tol, out) = prep
 
-    ready()
     import jax
 
+    if args.chunk is not None or chunk != DEFAULTS["chunk"]:
+        # a chunk is a whole number of blocks on every device: say what --chunk became
+        from ftdo_jax.study import chunk_note, default_block, study_devices
+
+        note = chunk_note(chunk, n, len(study_devices()), block or default_block(),
+                          name="--chunk" if args.chunk is not None else "[montecarlo] chunk")
+        if note:
+            validate.warn(note)
+    ready()
+
     if jax.process_index() == 0:  # process 0 writes everything
-        out.mkdir(parents=True, exist_ok=True)
+        outdir.hold(out)  # one writer per folder, to the end of the run
         run_json = {k: getattr(args, k, None) for k in RESUMED}
         from ftdo_jax.study import atomic_write
 

@@ -9,7 +9,6 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from ftdo_jax.errors import warn
 from ftdo_jax.gains import Gains
 from ftdo_jax.tracing import is_concrete
 
@@ -81,13 +80,23 @@ def fixed_time_bounds(gains, theta=1.0) -> Bounds:
     return Bounds(bound_T1(gains), bound_T2(gains), t3, t4, t3 + t4)
 
 
-def warn_short_horizon(t_final: float, gains) -> None:
-    """Warn when the horizon is shorter than the observer's bound T4 (concrete
-    :class:`~ftdo_jax.gains.Gains` only): observer_rms, measured for t >= T4,
-    would cover no sample."""
+def metric_windows(gains) -> tuple[float, float]:
+    """(t_obs, t_ss): where the windowed metrics of :mod:`ftdo_jax.metrics`
+    start for ``gains``. ``observer_rms`` is measured for t ≥ t_obs = T4 and
+    the steady-state metrics (``chattering_ss``, ``rmse_ss``) for t ≥ t_ss =
+    T5 of the gains' own bounds (eq. 37, Theorem 3); gains without these
+    bounds (not :class:`~ftdo_jax.gains.Gains`, or traced) get (0,
+    :data:`~ftdo_jax.metrics.DEFAULT_T_SS`). ``ftdo simulate`` and the study
+    commands take their windows from here.
+
+    Example:
+      >>> from ftdo_jax import Gains
+      >>> [round(t, 3) for t in metric_windows(Gains())]
+      [0.859, 1.745]
+    """
+    from ftdo_jax.metrics import DEFAULT_T_SS
+
     if not isinstance(gains, Gains) or not is_concrete(gains):
-        return
-    t4 = float(bound_T4(gains))
-    if t_final < t4:
-        warn(f"t_final = {t_final:g} s is shorter than the observer's bound T4 = {t4:.4g} s: "
-             "observer_rms (measured for t >= T4) covers no sample")
+        return 0.0, DEFAULT_T_SS
+    b = fixed_time_bounds(gains)
+    return float(b.T4), float(b.T5)

@@ -8,21 +8,25 @@ import sys
 
 #: Lines held back (None: print at once).
 _held: list | None = None
+#: Lines printed since :func:`hold_warnings` (each is printed once).
+_shown: set = set()
 
 
 def hold_warnings() -> None:
     """Hold :class:`~ftdo_jax.errors.InputWarning` lines until :func:`ready` (the CLI's main)."""
-    global _held
-    _held = []
+    global _held, _shown
+    _held, _shown = [], set()
 
 
 def show_warning(message) -> None:
-    """Print ``message`` as one ``ftdo: warning:`` line, or hold it (once) while held."""
+    """Print ``message`` as one ``ftdo: warning:`` line, or hold it while held;
+    a line already printed or held is not repeated."""
     line = f"ftdo: warning: {' '.join(str(message).split())}"
     if _held is not None:
         if line not in _held:
             _held.append(line)
-    else:
+    elif line not in _shown:
+        _shown.add(line)
         print(line, file=sys.stderr)
 
 
@@ -32,6 +36,7 @@ def ready() -> None:
     held, _held = _held, None
     if held:
         for line in held:
+            _shown.add(line)
             print(line, file=sys.stderr)
 
 

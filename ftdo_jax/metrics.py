@@ -43,12 +43,15 @@ class Metrics(NamedTuple):
         the whole run [N m/s]; it includes the initial transient, so it
         depends on the horizon.
       observer_rms: √(mean over samples with t ≥ t_obs, and joints, of
-        (ω̂ − ω)²) [rad/s²].
+        (ω̂ − ω)²) [rad/s²]; NaN when no sample has t ≥ t_obs.
       chattering_ss: the same sum over the steady state only, the steps
-        whose start t_k ≥ t_ss, divided by their duration [N m/s]; 0 when
-        the run ends before t_ss.
+        whose start t_k ≥ t_ss, divided by their duration [N m/s]; NaN when
+        no step starts at t ≥ t_ss.
       rmse_ss: √(mean over the samples with t_k ≥ t_ss, and joints, of e1²),
-        the steady-state residual error [rad]; 0 when the run ends before t_ss.
+        the steady-state residual error [rad]; NaN when no sample has t_k ≥ t_ss.
+
+    A metric whose window holds no sample is NaN (None in JSON), never 0, and
+    :func:`warn_empty_windows` says so in one line.
     """
 
     convergence_time: float
@@ -75,6 +78,46 @@ class Metrics(NamedTuple):
             val = f"{v:.6g}" if isinstance(v, float) else str(np.round(np.asarray(v), 6).tolist())
             lines.append(f"{k:<17} {val:>12} {UNITS[k]}")
         return "\n".join(lines)
+
+
+#: The metrics measured over a window, and the window each is measured over.
+WINDOWED = {"observer_rms": "t_obs", "chattering_ss": "t_ss", "rmse_ss": "t_ss"}
+
+
+def empty_windows(t, t_obs, t_ss) -> tuple:
+    """The :data:`WINDOWED` metrics whose window holds no sample of the sample
+    times ``t`` (a concrete (N + 1,) array): ``observer_rms`` when no t_k ≥
+    t_obs, ``chattering_ss`` when no step starts at t_k ≥ t_ss (k < N),
+    ``rmse_ss`` when no t_k ≥ t_ss. These metrics read NaN."""
+    t = np.asarray(t)
+    out = []
+    if not np.any(t >= t_obs):
+        out.append("observer_rms")
+    if not np.any(t[:-1] >= t_ss):
+        out.append("chattering_ss")
+    if not np.any(t >= t_ss):
+        out.append("rmse_ss")
+    return tuple(out)
+
+
+def warn_empty_windows(t, t_obs, t_ss, *, depth: int = 1) -> tuple:
+    """Warn in one line (an :class:`~ftdo_jax.errors.InputWarning`) naming the
+    metrics that :func:`empty_windows` finds empty, which read NaN; returns them.
+
+    The library (:func:`trajectory_metrics`, :func:`ftdo_jax.study.run_study`)
+    and the ``ftdo`` commands issue this same line."""
+    from ftdo_jax.errors import warn
+
+    empty = empty_windows(t, t_obs, t_ss)
+    if empty:
+        t_end = float(np.asarray(t)[-1])
+        starts = {"t_obs": float(t_obs), "t_ss": float(t_ss)}
+        why = "; ".join(
+            f"{' and '.join(k for k in empty if WINDOWED[k] == w)} from t >= {w} = "
+            f"{starts[w]:.4g} s" for w in dict.fromkeys(WINDOWED[k] for k in empty))
+        warn(f"the run ends at t = {t_end:.4g} s, before a sample of the windows of {why}: "
+             "they read NaN (null in JSON); a longer horizon measures them", depth=depth + 1)
+    return empty
 
 
 def convergence_time(t, e1, tol=DEFAULT_TOL):
@@ -105,6 +148,10 @@ def trajectory_metrics(traj, tol=DEFAULT_TOL, t_obs=0.0, t_ss=DEFAULT_T_SS) -> M
       >>> m.to_dict()["peak_torque"] > 0
       True
     """
+    from ftdo_jax.tracing import is_concrete
+
+    if is_concrete(traj.t) and np.ndim(traj.t) == 1:
+        warn_empty_windows(traj.t, t_obs, t_ss)
     return _trajectory_metrics(traj, tol, t_obs, t_ss)
 
 
@@ -123,13 +170,20 @@ def _trajectory_metrics(traj, tol, t_obs, t_ss) -> Metrics:
     dtau = jnp.sum(jnp.abs(jnp.diff(traj.tau, axis=0)), axis=-1)  # (N,), step k -> k+1
     chat = jnp.sum(dtau) / (t[-1] - t[0])
     in_ss = t[:-1] >= t_ss
-    chat_ss = jnp.sum(jnp.where(in_ss, dtau, 0.0)) / (jnp.maximum(jnp.sum(in_ss), 1) * h)
+    chat_ss = _or_nan(jnp.sum(in_ss), jnp.sum(jnp.where(in_ss, dtau, 0.0))
+                      / (jnp.maximum(jnp.sum(in_ss), 1) * h))
     mask = (t >= t_obs)[:, None]
     err2 = jnp.where(mask, (traj.omega_hat - traj.omega) ** 2, 0.0)
-    count = jnp.maximum(jnp.sum(mask) * traj.omega.shape[-1], 1)
-    obs = jnp.sqrt(jnp.sum(err2) / count)
+    count = jnp.sum(mask) * traj.omega.shape[-1]
+    obs = _or_nan(count, jnp.sqrt(jnp.sum(err2) / jnp.maximum(count, 1)))
     steady = (t >= t_ss)[:, None]
-    rmse_ss = jnp.sqrt(jnp.sum(jnp.where(steady, e1**2, 0.0))
-                       / jnp.maximum(jnp.sum(steady) * e1.shape[-1], 1))
+    rmse_ss = _or_nan(jnp.sum(steady), jnp.sqrt(jnp.sum(jnp.where(steady, e1**2, 0.0))
+                                                / jnp.maximum(jnp.sum(steady) * e1.shape[-1], 1)))
     return Metrics(convergence_time(t, e1, tol), rmse, iae, ise, peak, chat, obs, chat_ss,
                    rmse_ss)
+
+
+def _or_nan(count, value):
+    """``value``, or NaN where its window's sample ``count`` is 0 (a window
+    that holds no sample has no mean)."""
+    return jnp.where(count > 0, value, jnp.nan)

@@ -14,9 +14,11 @@ rounding, ~1e-12 relative in float64):
     iae, ise         = h Σ_{k<N} Σ_j |e1|,   h Σ_{k<N} ‖e1‖²
     peak_torque      = max_{k≤N, j} |τ|
     chattering       = Σ_{1≤k≤N} Σ_j |τ_k − τ_{k−1}| / t_N
-    observer_rms     = √(Σ_{t_k ≥ t_obs} Σ_j (ω̂ − ω)² / max(count, 1))
-    chattering_ss    = Σ_{t_{k−1} ≥ t_ss} Σ_j |τ_k − τ_{k−1}| / (h · max(count_ss, 1))
-    rmse_ss          = √(Σ_{t_k ≥ t_ss} Σ_j e1² / max(count, 1))
+    observer_rms     = √(Σ_{t_k ≥ t_obs} Σ_j (ω̂ − ω)² / count)
+    chattering_ss    = Σ_{t_{k−1} ≥ t_ss} Σ_j |τ_k − τ_{k−1}| / (h · count_ss)
+    rmse_ss          = √(Σ_{t_k ≥ t_ss} Σ_j e1² / count)
+
+(each of the last three NaN when its count is 0: a window that holds no sample)
 
 Three further sums serve the tuner's objective (``tune/objective.py``): Σ_{k<N} ‖τ‖²,
 the log-sum-exp of |τ|/T over every sample (a smooth peak torque) and
@@ -194,11 +196,15 @@ def finalize(acc: Accumulator, *, n_samples: int, h: float, n_joints: int) -> Me
     tc = jnp.where(acc.last_over == N, jnp.inf, tc)
     rmse = jnp.sqrt(acc.sum_sq_all / (n_samples * n_joints))
     obs = jnp.sqrt(acc.obs_sum / jnp.maximum(acc.obs_count, 1))
+    # a window that holds no sample has no mean: NaN (metrics.empty_windows)
+    nan_if_empty = lambda count, v: jnp.where(count > 0, v, jnp.nan)  # noqa: E731
     return Metrics(
         convergence_time=tc, rmse=rmse, iae=h * acc.sum_abs, ise=h * acc.sum_sq,
-        peak_torque=acc.peak, chattering=acc.chatter / t_last, observer_rms=obs,
-        chattering_ss=acc.ss_chatter / (jnp.maximum(acc.ss_count, 1).astype(dtype) * h),
-        rmse_ss=jnp.sqrt(acc.ss_sq / jnp.maximum(acc.ss_sq_count, 1)),
+        peak_torque=acc.peak, chattering=acc.chatter / t_last,
+        observer_rms=nan_if_empty(acc.obs_count, obs),
+        chattering_ss=nan_if_empty(acc.ss_count, acc.ss_chatter
+                                   / (jnp.maximum(acc.ss_count, 1).astype(dtype) * h)),
+        rmse_ss=nan_if_empty(acc.ss_sq_count, jnp.sqrt(acc.ss_sq / jnp.maximum(acc.ss_sq_count, 1))),
     )
 
 

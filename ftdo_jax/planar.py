@@ -60,6 +60,17 @@ from ftdo_jax.tracing import concrete_array
 #: Per-link fields of a PlanarArm (arrays of length n).
 LINK_FIELDS = ("mass", "length", "com", "inertia")
 
+
+def _link_numbers(v):
+    """``v`` as a tuple of floats when it is a concrete (n,) list of numbers
+    (a tuple, a list or an array, not traced), else None."""
+    if not isinstance(v, (tuple, list, np.ndarray, jax.Array)) or isinstance(v, jax.core.Tracer):
+        return None
+    a = concrete_array(v)
+    if a is None or a.ndim != 1 or a.size == 0 or not np.all(np.isfinite(a)):
+        return None  # (None, None) reads as NaN: a tree of specs, not numbers
+    return tuple(float(x) for x in a)
+
 #: The wrist link added beyond the paper's two links by :func:`default_planar_arm`:
 #: mass [kg], length [m]; its centre of mass is at mid-length and its inertia
 #: follows Table 1's convention I = m (l/2)² (docs/paper-notes.md, "Where the paper is silent").
@@ -76,21 +87,38 @@ class PlanarArm:
     Attributes:
       mass: (n,) link masses [kg].
       length: (n,) link lengths, joint i to joint i+1 [m].
-      com: (n,) distance from joint i to the centre of mass of link i [m].
-      inertia: (n,) link inertias about their centres of mass [kg m²].
+      com: (n,) distance from joint i to the centre of mass of link i [m];
+        default length / 2 (mid-length).
+      inertia: (n,) link inertias about their centres of mass [kg m²];
+        default mass · com², Table 1's convention (:data:`WRIST_LINK`).
       g: gravity [m/s²], acting along −y.
+
+    The defaults of ``com`` and ``inertia`` are filled in when the arm is
+    built from per-link numbers (``PlanarArm(mass=..., length=...)``), as
+    :func:`planar_arm_from_table` fills them for an ``[arm]`` table.
 
     Example:
       >>> arm = PlanarArm.from_two_link(TwoLinkArm())
       >>> arm.n_joints
       2
+      >>> tuple(round(i, 8) for i in PlanarArm(mass=(2.0, 0.85), length=(0.35, 0.31)).inertia)
+      (0.06125, 0.02042125)
     """
 
     mass: tuple
     length: tuple
-    com: tuple
-    inertia: tuple
+    com: tuple | None = None
+    inertia: tuple | None = None
     g: float = 9.81
+
+    def __post_init__(self):
+        # only for per-link numbers: pytree operations rebuild the arm from other
+        # leaves (tracers, in_axes specs), which must pass through unchanged
+        if self.com is None and _link_numbers(self.length) is not None:
+            object.__setattr__(self, "com", tuple(x / 2 for x in _link_numbers(self.length)))
+        m, r = _link_numbers(self.mass), _link_numbers(self.com)
+        if self.inertia is None and m is not None and r is not None and len(m) == len(r):
+            object.__setattr__(self, "inertia", tuple(a * b**2 for a, b in zip(m, r, strict=True)))
 
     @property
     def n_joints(self) -> int:

@@ -48,7 +48,7 @@ from ftdo_jax.arm import TwoLinkArm, check_arm
 from ftdo_jax.batch import closed_loop_batch
 from ftdo_jax.controllers import get_controller
 from ftdo_jax.errors import ConfigError
-from ftdo_jax.metrics import DEFAULT_T_SS, DEFAULT_TOL, Metrics
+from ftdo_jax.metrics import DEFAULT_T_SS, DEFAULT_TOL, Metrics, warn_empty_windows
 from ftdo_jax.online import metrics_recorder
 from ftdo_jax.powers import DEFAULT_EPS
 from ftdo_jax.reference import as_reference, check_reference
@@ -505,6 +505,26 @@ def chunk_plan(n: int, chunk: int, n_devices: int, block: int = 1) -> tuple[int,
     return chunk, int(math.ceil(n / chunk)) if n else 0
 
 
+def chunk_note(requested: int, n: int, n_devices: int, block: int, *,
+               name: str = "chunk") -> str | None:
+    """One line saying what a requested chunk size became (:func:`chunk_plan`)
+    and why, or None when the study runs it as asked (or in one chunk of all
+    ``n`` samples)."""
+    chunk, n_chunks = chunk_plan(n, requested, n_devices, block)
+    if chunk == requested or requested >= n:
+        return None
+    return (f"{name} = {requested} became {chunk} samples per chunk ({n_chunks} chunk(s)): a "
+            f"chunk is a whole number of blocks of {block} samples on each of {n_devices} "
+            "device(s); a smaller block allows smaller chunks (the results are bit-identical "
+            "across chunk sizes, not across block sizes)")
+
+
+def batch_block(n: int, n_devices: int) -> int:
+    """The block of :func:`run_batch` for an explicit batch of ``n`` samples:
+    :func:`default_block`, or less, the next power of two of the samples per device."""
+    return min(default_block(), 1 << max(math.ceil(n / n_devices) - 1, 0).bit_length())
+
+
 def run_chunks(block_fn, args: tuple, n: int, chunk: int, devices: list, block: int, *,
                store: ChunkStore | None = None, progress=None) -> StudyResult:
     """Run samples 0 … n − 1 in chunks; skip (load) chunks already in ``store``.
@@ -711,6 +731,7 @@ def run_study(spec: StudySpec, *, out_dir=None, progress=None, devices=None, dty
         raise ConfigError("spec", type(spec).__name__, "must be a StudySpec")
     # ConfigError for bad input; the default gains, model and reference follow the arm's joints
     spec = spec.checked(dtype)
+    warn_empty_loop_windows(spec.loop)
     ctrl = get_controller(spec.loop.controller)
     dtype = jnp.result_type(float) if dtype is None else dtype
     gains = as_arrays(ctrl.gains_type() if spec.gains is None else spec.gains, dtype)
@@ -730,6 +751,13 @@ def run_study(spec: StudySpec, *, out_dir=None, progress=None, devices=None, dty
                       spec.n, spec.chunk, devices, block, store=store, progress=progress)
 
 
+def warn_empty_loop_windows(loop: LoopSpec, *, depth: int = 1) -> tuple:
+    """:func:`ftdo_jax.metrics.warn_empty_windows` for the samples t_k = k dt,
+    k = 0 … n_steps, of ``loop``: the metrics that read NaN, named in one line."""
+    t = np.arange(loop.n_steps + 1) * float(loop.dt)
+    return warn_empty_windows(t, loop.t_obs, loop.t_ss, depth=depth + 1)
+
+
 def default_block() -> int:
     """Samples per block: 1024 on CPU, 8192 on accelerators.
 
@@ -743,6 +771,7 @@ def run_batch(scenarios: Scenario, spec: LoopSpec, *, gains=None, model=None, re
               chunk: int = 1024, block: int | None = None, progress=None, devices=None
               ) -> StudyResult:
     """Run an explicit batch of scenarios (e.g. a grid of initial states)."""
+    warn_empty_loop_windows(spec)
     ctrl = get_controller(spec.controller)
     dtype = scenarios.q0.dtype
     gains = as_arrays(ctrl.gains_type() if gains is None else gains, dtype)
@@ -751,7 +780,7 @@ def run_batch(scenarios: Scenario, spec: LoopSpec, *, gains=None, model=None, re
     devices = study_devices(devices)
     n = int(scenarios.q0.shape[0])
     # an explicit batch (a grid) is not padded beyond the next power of two per device
-    block = block or min(default_block(), 1 << max(math.ceil(n / len(devices)) - 1, 0).bit_length())
+    block = block or batch_block(n, len(devices))
     fn = make_block_fn(take_source, spec)
     return run_chunks(fn, (scenarios, gains, model, reference, loop_values(spec, dtype)), n,
                       chunk, devices, block, progress=progress)
@@ -770,7 +799,8 @@ def summarize(samples: dict, *, t5: float | None = None) -> dict:
     infinite values (a convergence time of +inf: not converged by the end)
     are counted in ``n_inf`` and left out of the mean, while quantiles use
     the "inverted CDF" rule so that they are actual sample values (null in
-    JSON when +inf).
+    JSON when +inf). A NaN (a metric whose window holds no sample) enters no
+    statistic; a metric NaN in every sample has null statistics.
     """
     div = np.asarray(samples["diverged"], bool)
     n = int(div.size)
@@ -784,6 +814,7 @@ def summarize(samples: dict, *, t5: float | None = None) -> dict:
     stats = {}
     for name in METRIC_NAMES:
         v = np.asarray(samples[name], float)[~div]
+        v = v[~np.isnan(v)]  # NaN: a window that holds no sample (metrics.empty_windows)
         fin = np.isfinite(v)
         s = {"mean": _json_float(v[fin].mean()) if fin.any() else None,
              "n_inf": int((~fin).sum())}

@@ -402,7 +402,8 @@ CASES = [
     ("sweep-tfinal-nonmultiple", ["sweep", "--out", E, "--t-final", "0.0015"], ["t_final", "whole number"]),
     ("sweep-tol-neg", ["sweep", "--out", E, "--tol=-1"], ["tol", "-1.0"]),
     ("sweep-out-file", ["sweep", "--out", "{file}"], ["out", "afile.txt"]),
-    ("sweep-arm-planar", ["sweep", "--out", E, "--arm", "planar:3"], ["arm", "two-joint"]),
+    ("sweep-arm-planar-joints", ["sweep", "--out", E, "--arm", "planar:3", "--joints", "1", "4"], ["joints", "[1, 4]", "1 … 3"]),
+    ("sweep-arm-planar-same-joint", ["sweep", "--out", E, "--arm", "planar:3", "--joints", "2", "2"], ["joints", "two different"]),
     ("sweep-dt-unstable", ["sweep", "--out", E, "--dt", "0.01"], ["dt", "0.01"]),
     ("sweep-chunk-0", ["sweep", "--out", E, "--chunk", "0"], ["chunk", "0"]),
     ("sweep-q1-two-values", ["sweep", "--out", E, "--q1", "-1", "1"], ["--q1"]),
@@ -637,7 +638,8 @@ def test_suspicious_but_legal_values_warn_in_one_line_and_run(capsys):
     assert rc == 0, err
     lines = err.splitlines()
     assert any(line.startswith("ftdo: warning: tol = 0") for line in lines), err
-    assert any("shorter than the observer's bound T4" in line for line in lines), err
+    assert any("observer_rms from t >= t_obs" in line and "read NaN" in line
+               for line in lines), err
     assert all(line.startswith("ftdo: warning:") for line in lines), err
     report = json.loads(out, parse_constant=lambda c: pytest.fail(f"{c} in --json output"))
     assert report["metrics"]["convergence_time"] is None  # +inf is written as null

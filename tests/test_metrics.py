@@ -3,8 +3,10 @@ trajectory_metrics, and the readable forms (str, to_dict)."""
 
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from ftdo_jax import Gains, TwoLinkArm, simulate, trajectory_metrics
+from ftdo_jax.errors import InputWarning
 from ftdo_jax.metrics import Metrics
 from ftdo_jax.online import accumulate, finalize, init_accumulator
 from ftdo_jax.simulate import Trajectory
@@ -31,8 +33,9 @@ def test_chattering_ss_is_the_mean_rate_of_the_steps_after_t_ss():
     np.testing.assert_allclose(float(m.chattering_ss), want, rtol=1e-12)
     # the whole-run index is another number: it includes the samples before t_ss
     assert abs(float(m.chattering) - want) > 1e-3
-    # a run that ends before t_ss has no steady state: 0
-    assert float(trajectory_metrics(traj, t_ss=10.0).chattering_ss) == 0.0
+    # a run that ends before t_ss has no steady state: NaN, with a warning
+    with pytest.warns(InputWarning, match="chattering_ss"):
+        assert np.isnan(float(trajectory_metrics(traj, t_ss=10.0).chattering_ss))
 
 
 def test_chattering_ss_does_not_depend_on_the_horizon_of_a_periodic_torque():
@@ -66,6 +69,55 @@ def test_online_accumulator_equals_trajectory_metrics_with_a_steady_state_window
         for name in Metrics._fields:
             np.testing.assert_allclose(float(getattr(got, name)), float(getattr(want, name)),
                                        rtol=1e-12, err_msg=f"{name}, t_ss={t_ss}")
+
+
+def test_a_window_that_holds_no_sample_reads_nan_in_the_library_and_the_accumulator():
+    # observer RMS for t_final < t_obs, steady-state metrics for t_final < t_ss: NaN, not 0
+    from ftdo_jax.metrics import empty_windows
+
+    traj, t, e1, tau, om, omh = _synthetic(N=100)  # t_N = 1 s
+    n, N = e1.shape[1], t.size - 1
+    with pytest.warns(InputWarning) as rec:
+        want = trajectory_metrics(traj, t_obs=2.0, t_ss=3.0)
+    assert len(rec) == 1
+    line = str(rec[0].message)
+    assert all(k in line for k in ("observer_rms", "chattering_ss", "rmse_ss", "NaN"))
+    assert empty_windows(t, 2.0, 3.0) == ("observer_rms", "chattering_ss", "rmse_ss")
+    assert empty_windows(t, 0.5, 1.0) == ("chattering_ss",)  # no step starts at t >= 1
+    acc = init_accumulator(n, jnp.float64)
+    for k in range(N + 1):
+        acc = accumulate(acc, k, jnp.asarray(t[k]), jnp.asarray(e1[k]), jnp.asarray(tau[k]),
+                         jnp.asarray(om[k]), jnp.asarray(omh[k]), tol=1e-3, t_obs=2.0,
+                         last=k == N, t_ss=3.0)
+    got = finalize(acc, n_samples=N + 1, h=1e-2, n_joints=n)
+    for name in ("observer_rms", "chattering_ss", "rmse_ss"):
+        assert np.isnan(float(getattr(want, name))) and np.isnan(float(getattr(got, name))), name
+    for name in ("rmse", "iae", "peak_torque", "chattering"):
+        assert np.isfinite(float(getattr(want, name))), name
+    # a window that holds samples warns nothing
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", InputWarning)
+        trajectory_metrics(traj, t_obs=0.5, t_ss=0.5)
+
+
+def test_a_study_whose_horizon_ends_before_the_windows_reads_nan_and_warns():
+    from ftdo_jax import validate
+    from ftdo_jax.study import LoopSpec, StudySpec, run_study, summarize
+
+    spec = StudySpec(loop=LoopSpec(t_final=0.05, t_obs=0.5, t_ss=1.0), n=3, chunk=4, block=4)
+    with pytest.warns(InputWarning, match="observer_rms.*chattering_ss.*rmse_ss"):
+        r = run_study(spec)
+    for name in ("observer_rms", "chattering_ss", "rmse_ss"):
+        assert np.all(np.isnan(r.samples[name])), name
+    s = summarize(r.samples)
+    assert s["metrics"]["observer_rms"]["mean"] is None
+    assert s["metrics"]["observer_rms"]["q50"] is None
+    assert s["metrics"]["observer_rms"]["n_inf"] == 0
+    assert s["metrics"]["rmse"]["mean"] is not None
+    text = validate.dumps(s)
+    assert "NaN" not in text and '"q50": null' in text
 
 
 def test_metrics_print_as_numbers_and_convert_to_floats():
