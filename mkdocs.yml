@@ -20,12 +20,14 @@ nav:
       - Gain tuning: tuning.md
       - Performance: performance.md
       - Arms with n links: planar.md
+      - Your own arm (URDF, MJCF): spatial.md
       - Sampled-data control: sampled.md
       - Fixed-time bounds: bounds.md
   - Library:
       - Using the library: library.md
       - Your own controller, arm or recorder: extending.md
       - API reference: api.md
+      - Equation tests and mutation testing: mutation.md
   - Paper notes: paper-notes.md
 
 markdown_extensions:

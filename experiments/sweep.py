@@ -43,6 +43,7 @@ METRICS = {"convergence_time": "s", "rmse": "rad", "iae": "rad s", "ise": "rad²
            "peak_torque": "N m", "chattering": "N m/s", "chattering_ss": "N m/s",
            "observer_rms": "rad/s²"}
 MAX_PERIODS = 1000
+CHUNK = 1024  # samples per chunk
 
 
 def register(sub, common):
@@ -51,10 +52,10 @@ def register(sub, common):
     p = sub.add_parser("sweep", parents=[common],
                        help="a metric over a grid of q(0), or of controller periods and delays",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_study_options(p)
+    add_study_options(p, t_final=T_FINAL, out=OUT)
     p.add_argument("--sweep", choices=("q0", "period"), default="q0",
-                   help="what the grid spans: the initial angles q1(0) × q2(0) (default), or "
-                        "the sampled controller's period × delay")
+                   help="what the grid spans: q0, the initial angles q1(0) × q2(0), or "
+                        "period, the sampled controller's period × delay (default %(default)s)")
     p.add_argument("--metric", choices=tuple(METRICS), default="convergence_time",
                    help="the metric per cell (default convergence_time)")
     p.add_argument("--q1", type=float, nargs=3, metavar=("LOW", "HIGH", "N"),
@@ -68,10 +69,16 @@ def register(sub, common):
                    help="--sweep period: delays [ticks] (default 0 1 2)")
     p.add_argument("--q0", type=float, nargs=2, metavar="Q",
                    help="--sweep period: initial angles [rad] (default 0.2 0.2)")
+    p.add_argument("--joints", type=int, nargs=2, metavar=("I", "J"), default=[1, 2],
+                   help="--sweep q0 on an arm of more joints: the two joints (1-based) whose "
+                        "q(0) --q1 and --q2 span; the others start on the reference, "
+                        "q(0) = q_d(0) (default 1 2)")
     p.add_argument("--dq0", type=float, nargs=2, metavar="DQ", default=[0.0, 0.0],
                    help="initial rates [rad/s] (default 0 0)")
-    p.add_argument("--chunk", type=int, default=1024, help="samples per chunk (default 1024)")
-    p.add_argument("--block", type=int, help="samples vmapped together per device")
+    p.add_argument("--chunk", type=int, help=f"samples per chunk (default {CHUNK})")
+    p.add_argument("--block", type=int, help="samples vmapped together per device (default: "
+                   "the samples per device rounded up to a power of two, at most 1024 on CPU "
+                   "and 8192 on accelerators)")
     add_distributed_options(p)
     p.set_defaults(func=run)
 
@@ -102,18 +109,29 @@ def grid_axis(spec, name):
     return grid
 
 
-def grid_scenarios(q1, q2, dq0, nominal, dtype):
-    """A batch of scenarios: q(0) over the grid (row-major, q2 slowest), nominal plant."""
+def grid_scenarios(q1, q2, dq0, nominal, dtype, joints=(0, 1), base=None):
+    """A batch of scenarios: q(0) over the grid (row-major, q2 slowest), nominal plant.
+
+    On an arm of n > 2 joints the grid spans joints ``joints`` (0-based) and the
+    others start at ``base`` (n,); q̇(0) = ``dq0`` on the two joints, 0 elsewhere."""
     import numpy as np
 
     Q1, Q2 = np.meshgrid(q1, q2)
-    return paper_scenarios(np.stack([Q1.ravel(), Q2.ravel()], axis=1), dq0, nominal, dtype)
+    n = nominal.n_joints
+    if n == 2 and tuple(joints) == (0, 1):
+        return paper_scenarios(np.stack([Q1.ravel(), Q2.ravel()], axis=1), dq0, nominal, dtype)
+    q0 = np.tile(np.asarray(base if base is not None else np.zeros(n), float), (Q1.size, 1))
+    q0[:, joints[0]], q0[:, joints[1]] = Q1.ravel(), Q2.ravel()
+    v0 = np.zeros(n)
+    v0[list(joints)] = dq0
+    return paper_scenarios(q0, v0, nominal, dtype)
 
 
 def paper_scenarios(q0, dq0, nominal, dtype, sampling=None, max_delay=None):
     """A batch of scenarios from the (n, 2) initial angles ``q0``: the paper's
     force, the nominal plant, q̇(0) = ``dq0`` and (``sampling``, a batched
     :class:`~ftdo_jax.scenarios.SamplingDraw`) a sampled controller per scenario."""
+    import jax
     import jax.numpy as jnp
     import numpy as np
 
@@ -129,7 +147,7 @@ def paper_scenarios(q0, dq0, nominal, dtype, sampling=None, max_delay=None):
         step_on=rep(0.0), step_off=rep(0.0), terms=("sinusoid",),
     )
     plant = as_arrays(nominal, dtype)
-    plant = type(plant)(**{k: rep(v) for k, v in vars(plant).items()})
+    plant = jax.tree_util.tree_map(rep, plant)  # every leaf; static fields stay
     return Scenario(
         q0=jnp.asarray(q0, dtype), dq0=rep(dq0),
         plant=plant, disturbance=force, noise_key=jnp.zeros((n, 2), jnp.uint32),
@@ -241,15 +259,19 @@ def run(args) -> int:
     import dataclasses
 
     import numpy as np
-    from ftdo_jax.experiments.montecarlo import loop_bounds, resolve_controllers, start_distributed
+    from ftdo_jax.experiments.montecarlo import (
+        loop_bounds,
+        loop_windows,
+        resolve_controllers,
+        start_distributed,
+    )
     from tqdm import tqdm
 
     from ftdo_jax import held_warnings, validate
     from ftdo_jax.controllers import get_controller
     from ftdo_jax.errors import ConfigError
-    from ftdo_jax.metrics import DEFAULT_T_SS
     from ftdo_jax.sampled import make_loop
-    from ftdo_jax.study import LoopSpec, run_batch
+    from ftdo_jax.study import LoopSpec, run_batch, warn_empty_loop_windows
 
     start_distributed(args)  # before anything touches a device
     # ---- everything is checked before anything runs or is written
@@ -294,9 +316,12 @@ def run(args) -> int:
     loop_args = argparse.Namespace(**{**vars(args), "control_period": dt}) if period_mode else args
     loops = resolve_controllers(loop_args, {}, float(t_final))
     for s in loops.values():
-        if s.arm.n_joints != 2:
-            raise ConfigError("arm", f"{s.arm.n_joints} joints", "ftdo sweep runs the paper's "
-                              "two-joint case: allowed: a two-joint arm")
+        if s.arm.n_joints != 2 and period_mode:
+            raise ConfigError("arm", f"{s.arm.n_joints} joints", "ftdo sweep --sweep period "
+                              "runs the paper's two-joint case: allowed: a two-joint arm")
+        if len(set(args.joints)) != 2 or not all(1 <= j <= s.arm.n_joints for j in args.joints):
+            raise ConfigError("joints", args.joints, f"allowed: two different joints in 1 … "
+                              f"{s.arm.n_joints}")
         validate.check_resources(n_steps=s.n_steps, n_samples=cells, n_runs=len(loops),
                                  name=name_cells, value=cells_value)
     if args.chunk is not None:
@@ -305,6 +330,7 @@ def run(args) -> int:
         validate.check_block(validate.integer("block", args.block, lo=1), 2)
     bounds = loop_bounds(loops)
     t5 = bounds["T5"] if bounds else None
+    t_obs, t_ss = loop_windows(loops)
     tol = validate.tol(args.tol if args.tol is not None else 1e-3)
     dtype = np.float64 if args.dtype == "float64" else np.float32
     metric = args.metric
@@ -314,19 +340,29 @@ def run(args) -> int:
         if period_mode:  # the cells give the numbers; the loop, the estimate and the observer
             control = dataclasses.replace(control, period=s.dt, delay_ticks=0)
         spec = LoopSpec(controller=name, t_final=s.t_final, dt=s.dt, eps=s.eps, tol=float(tol),
-                        t_obs=bounds["T4"] if bounds else 0.0,
-                        t_ss=bounds["T5"] if bounds else DEFAULT_T_SS, model_is_plant=True,
-                        control=control)
+                        t_obs=t_obs, t_ss=t_ss, model_is_plant=True, control=control)
         if control is not None:  # refuses settings the controller cannot run, before compiling
             make_loop(get_controller(name), s.eps, dt=s.dt, control=control,
                       max_delay=max(delays) if period_mode else None)
         specs[name] = spec
-    held_warnings.ready()
+        warn_empty_loop_windows(spec)  # before the progress bars start
     import jax
+
+    if args.chunk is not None:  # a chunk is a whole number of blocks per device: say so
+        from ftdo_jax.study import batch_block, chunk_note, study_devices
+
+        n_dev = len(study_devices())
+        note = chunk_note(args.chunk, cells, n_dev, args.block or batch_block(cells, n_dev),
+                          name="--chunk")
+        if note:
+            validate.warn(note)
+    held_warnings.ready()
 
     writer = jax.process_index() == 0  # process 0 writes everything
     if writer:
-        out.mkdir(parents=True, exist_ok=True)
+        from ftdo_jax import outdir
+
+        outdir.hold(out)  # one writer per folder, to the end of the run
     report = {"sweep": args.sweep, "metric": metric}
     if period_mode:
         report.update(periods=periods, delays=delays, q0=q0)
@@ -342,10 +378,14 @@ def run(args) -> int:
         if period_mode:
             scen = period_scenarios(periods, delays, q0, args.dq0, s.arm, spec.control, dtype)
         else:
-            scen = grid_scenarios(q1, q2, args.dq0, s.arm, dtype)
+            from ftdo_jax.reference import as_reference
+
+            base = np.asarray(as_reference(s.reference, s.arm.n_joints)(0.0))
+            scen = grid_scenarios(q1, q2, args.dq0, s.arm, dtype,
+                                  joints=tuple(j - 1 for j in args.joints), base=base)
         with tqdm(total=cells, unit="sample", desc=name, file=sys.stderr) as bar:
             r = run_batch(scen, spec, gains=s.gains, model=s.arm, reference=s.reference,
-                          chunk=args.chunk, block=args.block, progress=bar.update)
+                          chunk=args.chunk or CHUNK, block=args.block, progress=bar.update)
         diverged = np.asarray(r.samples["diverged"], bool).reshape(shape)
         grid = cell_values(r.samples, metric).reshape(shape)
         grids[name] = grid

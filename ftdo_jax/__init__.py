@@ -48,6 +48,7 @@ from ftdo_jax.planar import PlanarArm
 from ftdo_jax.powers import DEFAULT_EPS, sig, sig_powers
 from ftdo_jax.reference import SinusoidReference, reference_derivatives
 from ftdo_jax.simulate import Trajectory, simulate
+from ftdo_jax.spatial import SpatialArm, load_arm
 from ftdo_jax.stability import max_stable_dt
 
 __version__ = "0.1.0"
@@ -56,10 +57,10 @@ __all__ = [
     "FINAL_STATE", "Recorder", "Rollout", "Sample", "as_arrays", "trajectory_recorder",
     "Bounds", "CONTROLLERS", "ConfigError", "ConstantForce", "Controller", "DEFAULT_EPS",
     "DivergedError", "Gains", "LoopArgs", "LoopOutputs", "LoopState", "Metrics",
-    "MultiSineForce", "NoForce", "PDGains", "PlanarArm", "SinusoidForce", "SinusoidReference", "Trajectory",
+    "MultiSineForce", "NoForce", "PDGains", "PlanarArm", "SinusoidForce", "SpatialArm", "SinusoidReference", "Trajectory",
     "TwoLinkArm", "convergence_time", "coriolis_matrix", "fixed_time_bounds", "forward_dynamics",
     "gains_from_dict", "gains_to_dict", "get_controller", "gravity_vector", "jacobian",
-    "kinetic_energy", "lumped_uncertainty", "make_vector_field", "mass_matrix", "max_stable_dt",
+    "kinetic_energy", "load_arm", "lumped_uncertainty", "make_vector_field", "mass_matrix", "max_stable_dt",
     "potential_energy", "reference_derivatives", "register_controller", "rk4_step", "rollout",
     "sig", "sig_powers", "simulate", "trajectory_metrics", "validate_gains",
 ]

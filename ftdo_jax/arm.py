@@ -82,7 +82,8 @@ def gravity_vector(arm, q):
 
 @functools.singledispatch
 def jacobian(arm, q):
-    """End-effector Jacobian J(q) of the planar tip position, shape (2, n)."""
+    """End-effector Jacobian J(q) of the position the force acts on, shape (2, n)
+    (the planar tip; a spatial arm's horizontal x, y)."""
     raise TypeError(f"arm: unsupported arm type {type(arm).__name__}")
 
 
@@ -183,9 +184,29 @@ def _(arm: TwoLinkArm, q):
     )
 
 
+@functools.singledispatch
+def bias(arm, q, dq):
+    """The bias C(q, q̇) q̇ + G(q), shape (n,): what eq. (8) needs of C and G.
+
+    The default forms it from :func:`coriolis_matrix` and :func:`gravity_vector`;
+    an arm type registers its own when it has a faster way (the spatial arm's
+    recursive Newton–Euler pass, :mod:`ftdo_jax.spatial`).
+    """
+    return matvec(coriolis_matrix(arm, q, dq), dq) + gravity_vector(arm, q)
+
+
+def has_own_bias(arm) -> bool:
+    """Whether ``arm``'s type registers its own :func:`bias` (else C q̇ + G is formed
+    from C and G, in the order the two-link and planar results were computed in)."""
+    return bias.dispatch(type(arm)) is not bias.dispatch(object)
+
+
 def forward_dynamics(arm, q, dq, tau, f_ext=None):
     """q̈ from eq. (8): M⁻¹ (τ − C q̇ − G − Jᵀ f)."""
-    rhs = tau - matvec(coriolis_matrix(arm, q, dq), dq) - gravity_vector(arm, q)
+    if has_own_bias(arm):
+        rhs = tau - bias(arm, q, dq)
+    else:
+        rhs = tau - matvec(coriolis_matrix(arm, q, dq), dq) - gravity_vector(arm, q)
     if f_ext is not None:
         rhs = rhs - matvec(jnp.swapaxes(jacobian(arm, q), 0, 1), f_ext)
     return solve_small(mass_matrix(arm, q), rhs)
@@ -193,6 +214,8 @@ def forward_dynamics(arm, q, dq, tau, f_ext=None):
 
 def inverse_dynamics(arm, q, dq, acc):
     """τ = M(q) q̈ + C(q, q̇) q̇ + G(q): the torque of eq. (8) (no force) for q̈ = ``acc``."""
+    if has_own_bias(arm):
+        return matvec(mass_matrix(arm, q), acc) + bias(arm, q, dq)
     return (matvec(mass_matrix(arm, q), acc) + matvec(coriolis_matrix(arm, q, dq), dq)
             + gravity_vector(arm, q))
 
@@ -250,8 +273,12 @@ def solve_small(m, b):
     return jnp.stack(x)
 
 
+@functools.singledispatch
 def validate_arm(arm) -> None:
-    """Raise ConfigError for non-physical parameters (concrete values only)."""
+    """Raise ConfigError for non-physical parameters (concrete values only).
+
+    The default checks that every field is finite and > 0 (g >= 0); arm types
+    whose fields are not all positive register their own check."""
     import numpy as np
 
     for f in dataclasses.fields(arm):
@@ -276,5 +303,5 @@ def check_arm(a, name: str = "arm"):
     if callable(checked):
         return checked(name)
     if not hasattr(a, "n_joints"):
-        raise ConfigError(name, type(a).__name__, "must be an arm (TwoLinkArm or PlanarArm)")
+        raise ConfigError(name, type(a).__name__, "must be an arm (TwoLinkArm, PlanarArm or SpatialArm)")
     return a

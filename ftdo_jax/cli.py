@@ -24,6 +24,7 @@ from ftdo_jax.commands import (  # noqa: F401  (public here too)
     common_parser,
     configure_runtime,
     load_toml_arm,
+    plain_help,
     resolve_loop,
     setup_dtype,
 )
@@ -71,8 +72,10 @@ def _register_simulate(sub, common):
     p.add_argument("--dq0", type=float, nargs="+", metavar="DQ", help="initial rates [rad/s] "
                    "(default 0)")
     p.add_argument("--save-every", type=int, help="keep every k-th sample (default 1)")
-    p.add_argument("--tol", type=float, default=1e-3, help="convergence tolerance on |e1| [rad]")
-    p.add_argument("--out", metavar="FILE.npz", help="write t, q, dq, q_ref, tau, omega, omega_hat")
+    p.add_argument("--tol", type=float, default=1e-3, help="convergence tolerance on |e1| [rad] "
+                   "(default %(default)g)")
+    p.add_argument("--out", metavar="FILE.npz", help="write t, q, dq, q_ref, tau, omega, omega_hat "
+                   "(default: no file)")
     p.add_argument("--plot", nargs="?", const="", metavar="FILE.png",
                    help="write a PNG of the run (default: beside --out, or simulate.png)")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
@@ -83,7 +86,7 @@ def _run_simulate(args) -> int:
     import numpy as np
 
     from ftdo_jax import validate
-    from ftdo_jax.bounds import fixed_time_bounds
+    from ftdo_jax.bounds import fixed_time_bounds, metric_windows
     from ftdo_jax.gains import Gains
     from ftdo_jax.held_warnings import ready
     from ftdo_jax.metrics import trajectory_metrics
@@ -120,8 +123,9 @@ def _run_simulate(args) -> int:
             disturbance=s.disturbance, save_every=save_every, control=s.control,
         )
     bounds = fixed_time_bounds(s.gains) if isinstance(s.gains, Gains) else None
-    t_obs = float(bounds.T4) if bounds is not None else 0.0
-    m = {k: float(v) for k, v in trajectory_metrics(traj, tol=tol, t_obs=t_obs)._asdict().items()}
+    t_obs, t_ss = metric_windows(s.gains)  # the windows of the study commands
+    m = {k: float(v) for k, v in
+         trajectory_metrics(traj, tol=tol, t_obs=t_obs, t_ss=t_ss)._asdict().items()}
     report = {"controller": s.controller, "t_final": s.t_final, "dt": s.dt, "eps": s.eps,
               "dtype": args.dtype, "tol": tol, "metrics": m, "diverged": bool(traj.diverged)}
     if s.control is not None:
@@ -162,10 +166,9 @@ def _print_report(r: dict) -> None:
             parts.append(f"|tau| <= {c['torque_limit']:g} N m")
         print(f"  sampled controller: {', '.join(parts)}")
     from ftdo_jax.metrics import UNITS as units
-    t5 = r.get("bounds", {}).get("T5")
     for k, v in r["metrics"].items():
-        if k == "chattering_ss" and t5 is not None and r["t_final"] <= t5:
-            print(f"  {k:<17} {'-':>12} (the run ends before T5 = {t5:.4g} s)")
+        if v != v:  # NaN: a window that holds no sample (the warning above names it)
+            print(f"  {k:<17} {'-':>12} (its window holds no sample)")
             continue
         print(f"  {k:<17} {v:12.6g} {units.get(k, '')}")
     if "bounds" in r:
@@ -188,10 +191,17 @@ def _print_report(r: dict) -> None:
 
 def _register_bounds(sub, common):
     p = sub.add_parser("bounds", help="the fixed-time bounds T1..T5 of a set of gains",
-                       description="Closed-form settling-time bounds, eqs. (18), (25), (29), (37).")
-    p.add_argument("--config", metavar="FILE.toml", help="read [gains] from a TOML file")
-    p.add_argument("--gains", metavar="FILE", help="gains from a JSON (ftdo tune) or TOML file")
-    p.add_argument("--theta", type=float, default=1.0, help="θ of eq. (37), in (0, 1] (default 1)")
+                       description="Closed-form settling-time bounds, eqs. (18), (25), (29), (37). "
+                                   "They depend on the gains only, not on the arm: the same for "
+                                   "the two-link, planar and spatial (URDF/MJCF) arms.")
+    p.add_argument("--arm", help="accepted as on the other commands (default: none); the "
+                   "bounds do not depend on the arm, so it only prints a note")
+    p.add_argument("--config", metavar="FILE.toml", help="read [gains] from a TOML file "
+                   "(default: the paper's gains)")
+    p.add_argument("--gains", metavar="FILE", help="gains from a JSON (ftdo tune) or TOML file "
+                   "(default: the paper's gains)")
+    p.add_argument("--theta", type=float, default=1.0, help="θ of eq. (37), in (0, 1] "
+                   "(default %(default)g)")
     p.add_argument("--json", action="store_true", help="print as JSON")
     p.set_defaults(func=_run_bounds)
 
@@ -212,6 +222,8 @@ def _run_bounds(args) -> int:
     if args.gains:
         gains = load_gains_file(args.gains)
     validate_gains(gains)
+    if getattr(args, "arm", None):
+        validate.warn(f"the bounds depend on the gains only, not on the arm ({args.arm})")
     b = {k: float(v) for k, v in fixed_time_bounds(gains, theta)._asdict().items()}
     if args.json:
         print(validate.dumps(b, indent=2))
@@ -247,6 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
             spec = None
         if spec is not None:
             importlib.import_module(name).register(sub, common)
+    plain_help(parser)  # docstrings serve as help pages: their markup as plain text
     parser.set_defaults(config_tables=config_tables())  # for the commands' config files
     return parser
 
@@ -268,7 +281,9 @@ def main(argv=None) -> int:
         else:
             print(f"ftdo: warning: {' '.join(str(message).split())}", file=sys.stderr)
 
-    with warnings.catch_warnings():
+    from ftdo_jax import interrupt, outdir
+
+    with warnings.catch_warnings(), interrupt.terminate_as_interrupt():
         warnings.simplefilter("default", InputWarning)
         warnings.showwarning = show
         held_warnings.hold_warnings()  # printed once the input is known to be valid
@@ -286,9 +301,12 @@ def main(argv=None) -> int:
             where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
             print(f"ftdo: error: {where}{exc.strerror or exc}", file=sys.stderr)
             return 2
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as exc:  # SIGINT (130), or SIGTERM (143)
             print("ftdo: interrupted", file=sys.stderr)
-            return 130
+            return 143 if isinstance(exc, interrupt.Terminated) else 130
+        finally:
+            outdir.release_all()  # the output folders' locks (ftdo_jax.outdir)
+            interrupt.reset()
 
 
 def _subparser(parser, command):
@@ -317,9 +335,14 @@ def check_args(args, subparser=None) -> None:
 
     v = vars(args)
     actions = {a.dest: a for a in subparser._actions} if subparser is not None else {}
-    for name in ("config", "gains"):
-        if v.get(name) is not None:
-            validate.input_file(name, v[name])
+    if v.get("config") is not None:
+        validate.input_file("config", v["config"])
+    if v.get("gains") is not None:
+        from ftdo_jax.commands import gains_sources
+
+        plain, per_controller = gains_sources(v["gains"])
+        for path in ([plain] if plain is not None else []) + list(per_controller.values()):
+            validate.input_file("gains", path)
     if v.get("arm") is not None and str(v["arm"]).endswith(".toml"):
         validate.input_file("arm", v["arm"])
     if "dtype" in v:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 
 from ftdo_jax.runtime import configure_xla
@@ -26,6 +27,46 @@ def setup_dtype(dtype: str) -> None:
     import jax
 
     jax.config.update("jax_enable_x64", dtype == "float64")
+
+
+#: reStructuredText markup of the docstrings that serve as help pages.
+_ROLE_TITLE = re.compile(r":[a-z]+:`([^`<]*?)\s*<[^`>]*>`")  # :role:`title <target>`
+_ROLE = re.compile(r":[a-z]+:`(~?)([^`]+)`")                 # :role:`target`, :role:`~a.b.C`
+_LITERAL = re.compile(r"``([^`]+)``")
+
+
+def plain_text(text: str | None) -> str | None:
+    """``text`` (a docstring used as a help page) with its reStructuredText as
+    plain text: double-backquoted literals lose their backquotes, ``:class:``
+    and the other roles give their target (``~a.b.C``: C), a role with a title
+    (``title <target>``) its title."""
+    if not text:
+        return text
+    text = _ROLE_TITLE.sub(r"\1", text)
+    text = _ROLE.sub(lambda m: m.group(2).rsplit(".", 1)[-1] if m.group(1) else m.group(2), text)
+    return _LITERAL.sub(r"\1", text)
+
+
+def plain_help(parser: argparse.ArgumentParser) -> None:
+    """:func:`plain_text` on a parser's description, epilog and option help,
+    and on those of its subcommands (the ``ftdo`` parser calls it once)."""
+    parser.description = plain_text(parser.description)
+    parser.epilog = plain_text(parser.epilog)
+    for action in parser._actions:
+        if isinstance(action.help, str):
+            action.help = plain_text(action.help)
+        if isinstance(action, argparse._SubParsersAction):
+            for choice in action._choices_actions:
+                choice.help = plain_text(choice.help)
+            for sub in dict.fromkeys(action.choices.values()):
+                plain_help(sub)
+
+
+def controller_help() -> str:
+    """``--controller``'s help: the default and every registered controller."""
+    from ftdo_jax.controllers import CONTROLLERS
+
+    return f"controller (default bfttc_ftdo); one of {', '.join(CONTROLLERS)}"
 
 
 class Parser(argparse.ArgumentParser):
@@ -46,14 +87,19 @@ def common_parser() -> argparse.ArgumentParser:
     return p
 
 
-def add_loop_options(p: argparse.ArgumentParser, *, t_final: float | None = 5.0) -> None:
-    """Options that describe one closed loop (controller, arm, gains, steps)."""
+def add_loop_options(p: argparse.ArgumentParser, *, t_final: float | None = 5.0,
+                     arm: str = "two_link") -> None:
+    """Options that describe one closed loop (controller, arm, gains, steps);
+    ``t_final`` and ``arm`` are the command's defaults (``arm`` is set with
+    ``p.set_defaults(arm=...)`` when it is not two_link)."""
     p.add_argument("--config", metavar="FILE.toml", help="read settings from a TOML file; "
-                   "command-line options override it")
-    p.add_argument("--controller", help="controller (default bfttc_ftdo): "
-                   "bfttc_ftdo, bfttc, ctpd, or another registered one")
-    p.add_argument("--arm", help="arm model: two_link (default), planar:N, or FILE.toml")
-    p.add_argument("--gains", metavar="FILE", help="gains from a JSON (ftdo tune) or TOML file")
+                   "command-line options override it (default: none)")
+    p.add_argument("--controller", help=controller_help())
+    p.add_argument("--arm", help=f"arm model (default {arm}): two_link, planar:N, ur5, panda "
+                   "(pip install 'ftdo-jax[robots]'), FILE.urdf, FILE.xml (MJCF) or FILE.toml")
+    p.add_argument("--gains", metavar="FILE", help="gains from a JSON (ftdo tune) or TOML file "
+                   "(default: the controller's own defaults; a gain the file does not set "
+                   "keeps its default, and a warning names it)")
     if t_final is not None:
         p.add_argument("--t-final", type=float, help=f"horizon in seconds (default {t_final})")
     p.add_argument("--dt", type=float, help="RK4 step in seconds (default 1e-3)")
@@ -127,9 +173,9 @@ def resolve_loop(args, *, t_final_default: float = 5.0) -> LoopSettings:
     RK4 steps within the step limit, and RK4 stability of the gains.
     """
     from ftdo_jax import validate
-    from ftdo_jax.bounds import warn_short_horizon
     from ftdo_jax.config import (
         arm_from_spec,
+        controller_gains,
         disturbance_from_table,
         load_gains_file,
         load_toml,
@@ -139,7 +185,7 @@ def resolve_loop(args, *, t_final_default: float = 5.0) -> LoopSettings:
     from ftdo_jax.errors import ConfigError
     from ftdo_jax.gains import gains_from_dict
     from ftdo_jax.powers import DEFAULT_EPS
-    from ftdo_jax.reference import check_reference
+    from ftdo_jax.reference import check_reference, default_reference
     from ftdo_jax.stability import check_stable_dt
 
     cfg = load_toml(args.config, tables(args)) if getattr(args, "config", None) else {}
@@ -150,7 +196,7 @@ def resolve_loop(args, *, t_final_default: float = 5.0) -> LoopSettings:
     controller = get_controller(validate.string("controller", pick("controller", "bfttc_ftdo")))
     arm_spec = getattr(args, "arm", None)
     if arm_spec is not None and not str(arm_spec).strip():
-        raise ConfigError("arm", arm_spec, "must name an arm: two_link, planar:N or FILE.toml")
+        raise ConfigError("arm", arm_spec, "must name an arm: two_link, planar:N, ur5, panda, FILE.urdf, FILE.xml or FILE.toml")
     if arm_spec and arm_spec.endswith(".toml"):
         arm_table = load_toml_arm(arm_spec, tables(args))
         arm = arm_from_spec(arm_table.pop("kind", "two_link"), arm_table)
@@ -160,19 +206,22 @@ def resolve_loop(args, *, t_final_default: float = 5.0) -> LoopSettings:
     base = controller.gains_type()
     if n != 2 and hasattr(base, "for_joints"):
         base = base.for_joints(n)  # the defaults follow the arm; given values must fit it
-    if getattr(args, "gains", None):
-        gains = load_gains_file(args.gains, base)
+    plain, per_controller = gains_sources(getattr(args, "gains", None))
+    gains_file = per_controller.get(controller.name, plain)
+    if gains_file:
+        gains = load_gains_file(gains_file, base, controller.name)
     elif "gains" in cfg:
         if not cfg["gains"]:
             validate.warn("[gains] is empty: running the controller's default gains")
-        gains = gains_from_dict(cfg["gains"], base)
+        gains = gains_from_dict(controller_gains(cfg["gains"], controller.name), base)
     else:
         gains = base
     gains = controller.gains_for(gains, n)
     if "reference" in cfg:
         reference = check_reference(reference_from_table(cfg["reference"]), n)
     else:
-        reference = None if n == 2 else check_reference(None, n)
+        own = default_reference(arm)  # an arm with a home pose has its own
+        reference = None if n == 2 and own is None else check_reference(own, n)
     t_final = pick("t_final", t_final_default)
     dt = pick("dt", 1e-3)
     eps = validate.eps(pick("eps", DEFAULT_EPS))
@@ -182,7 +231,6 @@ def resolve_loop(args, *, t_final_default: float = 5.0) -> LoopSettings:
     control = resolve_control(args, cfg.get("control"), float(dt))
     if control is None:  # a sampled loop's stability is what the run shows
         check_stable_dt(gains, float(dt), eps)
-    warn_short_horizon(float(t_final), gains)
     return LoopSettings(
         controller=controller.name, arm=arm, gains=gains, t_final=float(t_final),
         dt=float(dt), eps=float(eps), n_steps=n_steps,
@@ -190,6 +238,39 @@ def resolve_loop(args, *, t_final_default: float = 5.0) -> LoopSettings:
         disturbance=disturbance_from_table(cfg.get("disturbance")) if "disturbance" in cfg else None,
         sim=sim, control=control,
     )
+
+
+def gains_sources(value) -> tuple[str | None, dict]:
+    """``--gains`` as given: (FILE for every controller or None, {NAME: FILE}).
+
+    ``value`` is None, one string or a list of them (``--gains`` repeated);
+    each is ``FILE`` (every controller of the run) or ``NAME=FILE`` (controller
+    NAME only, which wins over a plain FILE). A NAME that is no registered
+    controller, a controller named twice and two plain files raise ConfigError.
+    """
+    from ftdo_jax.controllers import CONTROLLERS
+    from ftdo_jax.errors import ConfigError
+
+    values = [] if value is None else [value] if isinstance(value, str) else list(value)
+    plain, per = None, {}
+    for v in values:
+        name, sep, path = str(v).partition("=")
+        if sep and not os.path.exists(str(v)):
+            if name not in CONTROLLERS:
+                raise ConfigError("gains", v, f"names no controller ({name!r}); allowed: FILE "
+                                  f"or NAME=FILE with NAME one of {', '.join(CONTROLLERS)}")
+            if name in per:
+                raise ConfigError("gains", v, f"gives {name} a second gains file "
+                                  f"({per[name]}); allowed: one NAME=FILE per controller")
+            if not path:
+                raise ConfigError("gains", v, "names no file; allowed: NAME=FILE")
+            per[name] = path
+        elif plain is not None:
+            raise ConfigError("gains", v, f"is a second plain gains file (after {plain}); "
+                              "allowed: one FILE for every controller, and NAME=FILE per controller")
+        else:
+            plain = str(v)
+    return plain, per
 
 
 def load_toml_arm(path, tables_=None) -> dict:

@@ -40,6 +40,7 @@ from ftdo_jax.planar import planar_arm_from_table
 from ftdo_jax.reference import SinusoidReference
 from ftdo_jax.sampled import CONTROL_KEYS
 from ftdo_jax.scenarios import SCENARIO_KEYS
+from ftdo_jax.spatial import ROBOTS, is_spatial_spec, spatial_arm_from_table
 
 SIMULATION_KEYS = ("controller", "t_final", "dt", "eps", "q0", "dq0", "save_every", "dtype")
 
@@ -63,7 +64,11 @@ DISTURBANCES = {
 
 #: Arm builders by ``kind`` prefix (``--arm`` on the CLI), besides ``two_link``.
 #: Each takes (spec, table).
-ARM_KINDS: dict[str, Callable] = {"planar": planar_arm_from_table}
+#: ``urdf`` / ``mjcf`` (with ``file``) and the packaged arms' short names are spatial arms
+#: (:func:`ftdo_jax.spatial.load_arm`), as is a path ending in .urdf or .xml.
+ARM_KINDS: dict[str, Callable] = {"planar": planar_arm_from_table, "urdf": spatial_arm_from_table,
+                                  "mjcf": spatial_arm_from_table,
+                                  **{name: spatial_arm_from_table for name in ROBOTS}}
 
 
 def load_toml(path, tables: dict[str, tuple | None] | None = None) -> dict:
@@ -145,12 +150,14 @@ def arm_from_spec(spec: str = "two_link", table: dict | None = None):
         return check_arm(_dataclass_from_table(TwoLinkArm, table, "arm"))
     if not isinstance(spec, str):
         raise ConfigError("arm.kind", spec, f"must be a string; allowed: {', '.join(['two_link', *ARM_KINDS])}")
+    if is_spatial_spec(spec):
+        return check_arm(spatial_arm_from_table(spec, table))
     for prefix, builder in ARM_KINDS.items():
         if spec.startswith(prefix):
             _check_size(spec)
             return check_arm(builder(spec, table))
     kinds = ", ".join(["two_link", *ARM_KINDS])
-    raise ConfigError("arm", spec, f"unknown arm; allowed: {kinds}")
+    raise ConfigError("arm", spec, f"unknown arm; allowed: {kinds}, FILE.urdf, FILE.xml (MJCF)")
 
 
 def _check_size(spec: str) -> None:
@@ -177,12 +184,15 @@ def reference_from_table(table: dict | None):
     return _dataclass_from_table(SinusoidReference, dict(table or {}), "reference")
 
 
-def load_gains_file(path, base=None):
+def load_gains_file(path, base=None, controller: str | None = None):
     """Gains from a JSON file (``ftdo tune``'s gains.json) or a TOML ``[gains]`` table.
 
     The file must hold a table of gains (``{"gains": {...}}`` or the table
     itself) that sets at least one gain; a list, a string, a binary file, NaN
-    or an empty table are refused.
+    or an empty table are refused. A sub-table named after a controller
+    (``[gains.nstsmc]``) holds that controller's gains (:func:`controller_gains`).
+    A gain the file does not set takes the value of ``base`` (default
+    ``Gains()``, the paper's), and one warning line names those gains.
     """
     p = Path(str(path))
     if p.suffix.lower() == ".json":
@@ -202,4 +212,33 @@ def load_gains_file(path, base=None):
     if not d:
         raise ConfigError("gains", str(path), "sets no gains (an empty table); allowed: at "
                           "least one of the gains' fields (omit --gains for the defaults)")
-    return gains_from_dict(d, base if base is not None else Gains())
+    base = base if base is not None else Gains()
+    own = controller_gains(d, controller, "gains")
+    whose = f" for {controller}" if isinstance(d.get(controller), dict) else ""
+    if not own:
+        validate.warn(f"{path} sets no gains{whose}: running the defaults of "
+                      f"{type(base).__name__}")
+        return base
+    gains = gains_from_dict(own, base)
+    missing = [f.name for f in dataclasses.fields(base) if f.name not in own]
+    if missing:
+        validate.warn(f"{path} does not set {', '.join(missing)}{whose}: "
+                      f"{'this gain takes its' if len(missing) == 1 else 'these gains take their'}"
+                      f" default value from {type(base).__name__}")
+    return gains
+
+
+def controller_gains(table: dict, controller: str | None, prefix: str = "gains") -> dict:
+    """The gains of ``controller`` in a gains table: its own sub-table
+    (``[gains.<controller>]``) when the table has one, else the table's plain
+    keys. A sub-table that names no registered controller raises ConfigError."""
+    from ftdo_jax.controllers import CONTROLLERS
+
+    subs = {k: v for k, v in table.items() if isinstance(v, dict)}
+    for k in subs:
+        if k not in CONTROLLERS:
+            raise ConfigError(f"{prefix}.{k}", "a table", "names no controller; allowed: a "
+                              f"table per controller ({', '.join(CONTROLLERS)}) or gains")
+    if controller is not None and controller in subs:
+        return subs[controller]
+    return {k: v for k, v in table.items() if k not in subs}

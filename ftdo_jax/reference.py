@@ -8,6 +8,7 @@ functions are accepted and wrapped by ``as_reference``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -49,6 +50,14 @@ class SinusoidReference:
             f: per_joint(getattr(self, f), n_joints)
             for f in ("amplitude", "frequency", "phase", "offset")
         })
+
+
+@functools.singledispatch
+def default_reference(arm):
+    """The reference a command runs on ``arm`` when none is configured; None: the
+    paper's, put on the arm's joints (:meth:`SinusoidReference.for_joints`). Arm
+    types with a home pose register their own (:func:`ftdo_jax.spatial.spatial_reference`)."""
+    return None
 
 
 def as_reference(ref, n_joints: int | None = None):

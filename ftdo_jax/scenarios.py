@@ -60,6 +60,8 @@ from ftdo_jax.errors import ConfigError
 from ftdo_jax.planar import PlanarArm, n_perturbation_factors, perturb_planar_arm
 from ftdo_jax.runtime import unroll_threefry
 from ftdo_jax.sampled import ControlConfig, TickParams
+from ftdo_jax.spatial import SpatialArm, perturb_spatial_arm
+from ftdo_jax.spatial import n_perturbation_factors as spatial_perturbation_factors
 from ftdo_jax.stability import check_stable_dt
 from ftdo_jax.tracing import concrete_array, is_concrete
 
@@ -395,10 +397,11 @@ def perturb_arm(arm, factors, payload):
     """The plant: ``arm`` with masses, inertias, centres of mass scaled by ``factors``
     and a point ``payload`` [kg] at the tip."""
     raise ConfigError("arm", type(arm).__name__,
-                      "model_error/payload scenarios support TwoLinkArm and PlanarArm only")
+                      "model_error/payload scenarios support TwoLinkArm, PlanarArm and SpatialArm only")
 
 
 perturb_arm.register(PlanarArm)(perturb_planar_arm)
+perturb_arm.register(SpatialArm)(perturb_spatial_arm)
 
 
 def n_perturbed(arm) -> int:
@@ -407,8 +410,10 @@ def n_perturbed(arm) -> int:
         return 6
     if isinstance(arm, PlanarArm):
         return n_perturbation_factors(arm)
+    if isinstance(arm, SpatialArm):
+        return spatial_perturbation_factors(arm)
     raise ConfigError("arm", type(arm).__name__,
-                      "model_error/payload scenarios support TwoLinkArm and PlanarArm only")
+                      "model_error/payload scenarios support TwoLinkArm, PlanarArm and SpatialArm only")
 
 
 @perturb_arm.register

@@ -85,6 +85,7 @@ SLOW = (
     "test_batch.py::test_other_controllers_equal_simulate[nstsmc_rate]",
     "test_batch.py::test_planar_three_links_equal_simulate",
     "test_bench.py::test_implementations_agree_short_horizon",
+    "test_bench.py::test_numba_equals_the_library",
     "test_cli.py::test_float32",
     "test_cli.py::test_simulate_json_and_config",
     "test_cli.py::test_simulate_prints_metrics_and_writes_npz_and_plot",

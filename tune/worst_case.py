@@ -42,7 +42,6 @@ import json
 import math
 import sys
 import time
-from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -66,8 +65,9 @@ class Boxes(NamedTuple):
     hi: dict
 
 
-def scenario_boxes(cfg, n_joints: int = 2, dtype=jnp.float64) -> Boxes:
-    """The boxes of the scenario parameters ``cfg`` varies (families on)."""
+def scenario_boxes(cfg, n_joints: int = 2, dtype=jnp.float64, n_factors: int = 6) -> Boxes:
+    """The boxes of the scenario parameters ``cfg`` varies (families on); ``n_factors``:
+    the arm's model-error factors (:func:`ftdo_jax.scenarios.n_perturbed`)."""
     lo, hi = {}, {}
 
     def put(name, a, b):
@@ -82,7 +82,7 @@ def scenario_boxes(cfg, n_joints: int = 2, dtype=jnp.float64) -> Boxes:
         put("sin_phase", [0.0, 0.0], [2 * math.pi] * 2)
     if cfg.has("model_error") and not cfg.has("payload"):
         p = cfg.model_error_percent / 100.0
-        put("factors", [1 - p] * 6, [1 + p] * 6)
+        put("factors", [1 - p] * n_factors, [1 + p] * n_factors)
     return Boxes(lo, hi)
 
 
@@ -107,9 +107,30 @@ def scenario_params(scenarios, nominal) -> dict:
          "sin_amplitude": scenarios.disturbance.sin_amplitude,
          "sin_frequency": scenarios.disturbance.sin_frequency,
          "sin_phase": scenarios.disturbance.sin_phase}
-    d["factors"] = jnp.stack([getattr(scenarios.plant, f) / getattr(nominal, f)
-                              for f in _ARM_FIELDS], axis=-1)
+    d["factors"] = arm_factors(scenarios.plant, nominal)
     return d
+
+
+def arm_factors(plant, nominal):
+    """The model-error factors of a batch of plants (leading axis S) against ``nominal``,
+    in :func:`ftdo_jax.scenarios.perturb_arm`'s order: TwoLinkArm (m1, m2, I1, I2, r1, r2);
+    an n-joint arm (masses, inertias, centres of mass), an inertia tensor's factor by its
+    trace and a centre of mass's along its nominal direction (1 where that is zero)."""
+    from ftdo_jax.arm import TwoLinkArm
+
+    if isinstance(nominal, TwoLinkArm):
+        return jnp.stack([getattr(plant, f) / getattr(nominal, f) for f in _ARM_FIELDS], axis=-1)
+    out = []
+    for f in ("mass", "inertia", "com"):
+        p, q = getattr(plant, f), jnp.asarray(getattr(nominal, f))
+        if q.ndim > 1:  # (n, 3) or (n, 3, 3) per joint: project on the nominal value
+            axes = tuple(range(-q.ndim + 1, 0))
+            qq = jnp.sum(q * q, axis=axes)
+            out.append(jnp.where(qq > 0, jnp.sum(p * q, axis=axes) / jnp.where(qq > 0, qq, 1.0),
+                                 1.0))
+        else:
+            out.append(p / q)
+    return jnp.concatenate(out, axis=-1)
 
 
 def apply_params(scenario, z: dict, nominal):
@@ -200,9 +221,11 @@ def search(gains, scen_cfg, *, metric: str = "convergence_time", starts: int = 1
       A JSON-able dict: the worst scenarios found (sorted, worst first), the
       Monte Carlo worst and quantiles, T5, the ascent history.
     """
+    from ftdo_jax.tune import checkpoint
     from ftdo_jax.tune.objective import ObjectiveConfig
     from ftdo_jax.tune.optimise import GRADIENT_MODES, aot_compile
 
+    from ftdo_jax import interrupt
     from ftdo_jax._pytree import as_arrays
     from ftdo_jax.arm import TwoLinkArm
     from ftdo_jax.bounds import fixed_time_bounds
@@ -216,14 +239,14 @@ def search(gains, scen_cfg, *, metric: str = "convergence_time", starts: int = 1
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ConfigError(name, v, "must be an integer >= 1")
     nominal = as_arrays(TwoLinkArm() if nominal is None else nominal, dtype)
-    if not isinstance(nominal, TwoLinkArm):
-        raise ConfigError("arm", type(nominal).__name__, "worst-case search supports TwoLinkArm")
     gains = as_arrays(gains, dtype)
     cfg = ObjectiveConfig(t_final=t_final, dt=dt, eps=eps, tol=tol, controller=controller,
                           checkpoint_chunk=0, control=control)
     key = jax.random.PRNGKey(seed)
     start = draw_scenarios(jax.random.fold_in(key, 0), starts, scen_cfg, nominal, dtype=dtype)
-    boxes = scenario_boxes(scen_cfg, nominal.n_joints, dtype)
+    from ftdo_jax.scenarios import n_perturbed
+
+    boxes = scenario_boxes(scen_cfg, nominal.n_joints, dtype, n_factors=n_perturbed(nominal))
     z0 = {k: v for k, v in scenario_params(start, nominal).items() if k in boxes.lo}
     u = jax.vmap(lambda z: to_unit(z, boxes))(z0)
     t0 = time.perf_counter()
@@ -232,8 +255,28 @@ def search(gains, scen_cfg, *, metric: str = "convergence_time", starts: int = 1
                              boxes, metric=metric, cfg=cfg, mode=gradient_mode)
     best_val = np.full(starts, -np.inf)
     best_u = jax.tree_util.tree_map(np.asarray, u)
-    history = []
-    for k in range(steps):
+    history, start_values, k0 = [], None, 0
+    store = checkpoint.current()
+    slot = store.key("worst-case") if store is not None else None
+    saved = store.load(slot) if store is not None else None
+    if saved is not None:  # a resumed search: continue from the saved step
+        u, best_val, best_u, history, start_values, k0 = (saved[n] for n in (
+            "u", "best_val", "best_u", "history", "start_values", "step"))
+        t0 -= saved["search_s"]
+    saved_at, interrupted = time.monotonic(), False
+
+    def save(k):
+        store.save(slot, {"u": u, "best_val": best_val, "best_u": best_u, "history": history,
+                         "start_values": start_values, "step": k,
+                         "search_s": time.perf_counter() - t0})
+
+    for k in range(k0, steps):
+        if interrupt.requested():  # SIGINT/SIGTERM: stop between steps
+            interrupted = True
+            break
+        if store is not None and time.monotonic() - saved_at > checkpoint.EVERY_S:
+            save(k)
+            saved_at = time.monotonic()
         eta = step0 * (1.0 - 0.9 * k / max(steps - 1, 1))
         u_new, exact, smooth, gn = step_fn(u, start, jnp.asarray(eta, dtype), gains, nominal,
                                            boxes)
@@ -250,7 +293,16 @@ def search(gains, scen_cfg, *, metric: str = "convergence_time", starts: int = 1
         if progress is not None:
             progress(k, float(best_val.max()))
         u = u_new
+    else:
+        k = steps
+    if store is not None:
+        save(k)
     search_s = time.perf_counter() - t0
+    if interrupted:
+        return _partial(best_val, best_u, boxes, history, start_values, search_s, metric=metric,
+                        starts=starts, steps=steps, done=k, t_final=t_final, dt=dt, tol=tol,
+                        seed=seed, t5=float(fixed_time_bounds(gains).T5),
+                        gradient_mode=gradient_mode, control=control)
     n_mc = starts * steps
     mc = draw_scenarios(jax.random.fold_in(key, 1), n_mc, scen_cfg, nominal, dtype=dtype)
     t1 = time.perf_counter()
@@ -282,6 +334,23 @@ def search(gains, scen_cfg, *, metric: str = "convergence_time", starts: int = 1
                   for k in boxes.lo},
         "history": history, "search_s": search_s, "monte_carlo_s": mc_s,
     }
+
+
+def _partial(best_val, best_u, boxes, history, start_values, search_s, *, done, t5, **settings):
+    """The result of a search stopped after ``done`` steps: the worst found so
+    far, no Monte Carlo comparison, ``"interrupted": true``."""
+    order = np.argsort(-best_val)
+    worst_z = jax.vmap(lambda uu: from_unit(uu, boxes))(
+        jax.tree_util.tree_map(jnp.asarray, best_u))
+    found = [{"value": float(best_val[i]), "start": int(i),
+              "params": {k: np.asarray(v[i]).tolist() for k, v in worst_z.items()}}
+             for i in order] if done else []
+    return {**settings, "T5": t5, "interrupted": True, "steps_done": done,
+            "control": None if settings["control"] is None else settings["control"].to_dict(),
+            "worst_found": found[0]["value"] if found else None, "found": found,
+            "monte_carlo": None,
+            "start_values": None if start_values is None else [float(x) for x in start_values],
+            "history": history, "search_s": search_s}
 
 
 def plot_worst_case(res: dict, path) -> str:
@@ -330,6 +399,8 @@ def register(sub, common) -> None:
     p.add_argument("--config", metavar="FILE.toml", help="the distribution: a [scenarios] "
                    "table (e.g. ftdo tune's scenarios.toml), and a [control] table for the "
                    "sampled controller; default ScenarioConfig's, the continuous loop")
+    p.add_argument("--arm", help="the nominal arm: two_link (default), planar:N, ur5, panda, "
+                   "FILE.urdf, FILE.xml (MJCF) or FILE.toml")
     p.add_argument("--metric", default="convergence_time", choices=METRICS,
                    help="metric to maximise (default convergence_time)")
     p.add_argument("--starts", type=int, default=16, help="starts ascended together (default 16)")
@@ -337,26 +408,48 @@ def register(sub, common) -> None:
     p.add_argument("--step0", type=float, default=0.1,
                    help="first ascent step in unit-box coordinates (default 0.1)")
     p.add_argument("--t-final", type=float, default=3.0, help="horizon [s] (default 3)")
-    p.add_argument("--dt", type=float, default=1e-3, help="RK4 step [s] (default 1e-3)")
-    p.add_argument("--tol", type=float, default=1e-3, help="convergence tolerance [rad]")
-    p.add_argument("--seed", type=int, default=0, help="seed of the starts and the Monte Carlo")
+    p.add_argument("--dt", type=float, default=1e-3, help="RK4 step [s] (default %(default)g)")
+    p.add_argument("--tol", type=float, default=1e-3, help="convergence tolerance [rad] "
+                   "(default %(default)g)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the starts and the Monte Carlo "
+                   "(default %(default)s)")
     p.add_argument("--gradient-mode", default="forward", choices=("forward", "reverse"),
                    help="how the ascent's gradient is taken: forward (jax.jacfwd, default) "
                         "or reverse (jax.grad); the same gradient")
-    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument("--out", metavar="DIR", help="output directory (required unless --resume)")
+    p.add_argument("--resume", metavar="DIR", help="continue the interrupted search in DIR "
+                   "from its checkpoint (its settings are read from DIR/checkpoint)")
     from ftdo_jax.commands import add_control_options
 
     add_control_options(p)
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, parser_defaults={a.dest: a.default for a in p._actions})
 
 
 def run(args) -> int:
+    """``ftdo worst-case``. The output folder is locked for the run
+    (:mod:`ftdo_jax.outdir`); SIGINT/SIGTERM stop the ascent at its next step
+    and write the worst found so far (``"interrupted": true``, exit 130 or
+    143); ``--resume DIR`` continues (:mod:`ftdo_jax.tune.checkpoint`)."""
+    from ftdo_jax.tune import checkpoint
+
+    from ftdo_jax import interrupt, outdir
     from ftdo_jax.commands import resolve_control, tables
     from ftdo_jax.config import load_gains_file, load_toml
     from ftdo_jax.gains import Gains
     from ftdo_jax.scenarios import ScenarioConfig
 
-    gains = load_gains_file(args.gains, Gains()) if args.gains else Gains()
+    if args.out is None and not args.resume:
+        raise ConfigError("--out", None, "required: the output folder (or --resume DIR)")
+    args = checkpoint.resumed_args(args)
+    from ftdo_jax.commands import load_toml_arm
+    from ftdo_jax.config import arm_from_spec
+
+    spec = getattr(args, "arm", None)
+    arm_table = load_toml_arm(spec, tables(args)) if spec and spec.endswith(".toml") else None
+    nominal = (arm_from_spec(arm_table.pop("kind", "two_link"), arm_table) if arm_table is not None
+               else arm_from_spec(spec or "two_link"))
+    base = Gains() if nominal.n_joints == 2 else Gains().for_joints(nominal.n_joints)
+    gains = load_gains_file(args.gains, base) if args.gains else base
     data = load_toml(args.config, tables(args)) if args.config else {}
     scen = ScenarioConfig.from_dict(data.get("scenarios", {}))
     for name in ("step0", "t_final", "dt", "tol"):
@@ -364,16 +457,23 @@ def run(args) -> int:
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             raise ConfigError(name.replace("_", "-"), v, "must be a finite number > 0")
     control = resolve_control(args, data.get("control"), float(args.dt))
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = outdir.hold(args.out)  # one writer per folder, to the end of the run
+    if not args.resume:
+        checkpoint.save_args(out, args)
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
-    res = search(gains, scen, metric=args.metric, starts=args.starts, steps=args.steps,
-                 step0=args.step0, t_final=args.t_final, dt=args.dt, tol=args.tol,
-                 seed=args.seed, dtype=dtype, gradient_mode=args.gradient_mode,
-                 control=control, progress=lambda k, v: print(f"  step {k}: worst so far {v:.6g}",
-                                             file=sys.stderr))
+    with checkpoint.session(out, resume=bool(args.resume)), interrupt.deferred():
+        res = search(gains, scen, metric=args.metric, starts=args.starts, steps=args.steps,
+                     step0=args.step0, t_final=args.t_final, dt=args.dt, tol=args.tol,
+                     seed=args.seed, dtype=dtype, gradient_mode=args.gradient_mode,
+                     nominal=nominal, control=control, progress=lambda k, v: print(
+                         f"  step {k}: worst so far {v:.6g}", file=sys.stderr))
     res["gains_file"] = args.gains
     (out / "worst_case.json").write_text(json.dumps(res, indent=2, default=float) + "\n")
+    if res.get("interrupted"):
+        worst = res["worst_found"]
+        print(f"{args.metric}: worst found so far {'-' if worst is None else f'{worst:.6g}'} "
+              f"({res['steps_done']} of {args.steps} steps; no Monte Carlo comparison)")
+        return checkpoint.report_interrupted(out, "worst-case")
     plot_worst_case(res, out / "worst_case.png")
     mc = res["monte_carlo"]
     print(f"{args.metric}: worst found {res['worst_found']:.6g} "
