@@ -25,7 +25,11 @@ The B-FTTC + FTDO loop on the paper's case (RK4, dt = 1 ms, eps = 1e-4), timed a
 * the gradient of a tracking cost (mean ∫‖e1‖² dt) with respect to the gains,
   with and without ``jax.checkpoint``, as a multiple of the forward rollout;
 * NumPy, RK4 vectorised over the batch, and SciPy ``solve_ivp`` (RK45,
-  rtol 1e-6), one rollout at a time (:mod:`experiments.baselines_numpy`).
+  rtol 1e-6), one rollout at a time (:mod:`experiments.baselines_numpy`);
+* the same nominal loop written by hand: in C, struct of arrays, vectorised by
+  the compiler with vector math (``c_ref``, :mod:`experiments.c_ref`: compiled
+  with the system C compiler, skipped without one), and a Numba kernel over
+  the batch (``numba``, :mod:`experiments.numba_ref`: skipped without numba).
 
 Throughput is closed-loop RK4 steps per second: batch × steps / wall time,
 the median of several repeats after a warm-up call, with compile time apart.
@@ -62,6 +66,7 @@ REPEATS = {"quick": 3, "full": 7}
 #: study rows: (batch, horizon [s])
 STUDY = {"quick": (4096, 0.5), "full": (4096, 10.0)}
 PLANAR3 = STUDY  # the same batch and horizon as the two-link study it is compared with
+UR5 = STUDY  # likewise
 #: the ``study_sampled`` row's controller (``ftdo_jax.sampled.ControlConfig`` keywords)
 SAMPLED_CONTROL = {"period": 1e-3, "delay_ticks": 1, "encoder_counts": 2**16,
                    "velocity": "difference", "torque_limit": 50.0}
@@ -77,6 +82,8 @@ SIM_GRAD = {"quick": 2.0, "full": 10.0}
 NUMPY_HORIZON = {"quick": {1: 0.05, 64: 0.05, 1024: 0.02, 4096: 0.01},
                  "full": {1: 0.5, 64: 0.5, 1024: 0.2, 4096: 0.1}}
 SCIPY = {"quick": (1, 0.2), "full": (4, 1.0)}
+#: the hand-written references (``c_ref``, ``numba``): (batch, horizon [s])
+NATIVE = {"quick": (4096, 0.5), "full": (4096, 2.0)}
 SCIPY_RTOL, SCIPY_ATOL = 1e-6, 1e-9
 #: Rounds (at least) of the side-by-side timing of a gradient and its forward
 #: program, whose per-round ratios give ``cost_vs_forward``.
@@ -556,6 +563,46 @@ def bench_scipy(n_samples: int, t_final: float) -> dict:
                    note="one rollout at a time; steps = 1 ms steps of the same horizon")
 
 
+def native_rollouts(log=None) -> dict:
+    """The hand-written references that can run here, ``{impl: rollout}`` (``c_ref``:
+    :mod:`experiments.c_ref`, ``numba``: :mod:`experiments.numba_ref`); each
+    missing one is logged with the reason (no C compiler, the compilation
+    failed, numba not installed)."""
+    from ftdo_jax.experiments import c_ref, numba_ref
+
+    out = {}
+    for impl, mod in (("c_ref", c_ref), ("numba", numba_ref)):
+        why = mod.unavailable()
+        if why is None:
+            out[impl] = mod.rollout
+        elif log is not None:
+            log(f"  {impl}: skipped ({why})")
+    return out
+
+
+def bench_native(impl: str, rollout, batch: int, t_final: float, repeats: int) -> dict:
+    """A hand-written reference (:func:`native_rollouts`): a first call (Numba
+    compiles there), then the median of ``repeats`` calls."""
+    from ftdo_jax.experiments.baselines_numpy import PaperCase
+
+    case = PaperCase(eps=EPS)
+    q0 = initial_states(batch)
+    first, wall, walls, cpu = time_calls(lambda: rollout(case, q0, t_final=t_final, dt=DT),
+                                         repeats)
+    extra = {}
+    if impl == "c_ref":
+        from ftdo_jax.experiments import c_ref
+
+        k, _ = c_ref.kernel()
+        extra = {"compiler": k.compiler, "flags": list(k.flags), "compile_s": k.compile_s}
+    else:
+        import numba
+
+        extra = {"compile_s": max(first - wall, 0.0), "threads": numba.get_num_threads()}
+    return _record(impl, "float64", batch, int(round(t_final / DT)), wall, cpu, repeats=walls,
+                   **extra)
+
+
 # ----------------------------------------------------------------- agreement
 
 
@@ -563,7 +610,8 @@ def check_agreement(n_samples: int = 4, t_final: float = 0.5, tol: float = AGREE
     """Final (q, q̇, Γ) of every implementation against ``simulate`` (float64).
 
     Checked to ``tol`` (max abs difference): the batched rollout (float64), NumPy
-    RK4, and SciPy RK45 at rtol 1e-9. Reported only: SciPy at the benchmark's
+    RK4, SciPy RK45 at rtol 1e-9, and the hand-written C and Numba references
+    where they run (:func:`native_rollouts`). Reported only: SciPy at the benchmark's
     rtol 1e-6 (its own error is of that order) and the batched rollout in float32.
     """
     import jax
@@ -595,7 +643,10 @@ def check_agreement(n_samples: int = 4, t_final: float = 0.5, tol: float = AGREE
     f32 = batch_rollout(q0=jnp.asarray(q0, jnp.float32), t_final=t_final, dt=DT, eps=EPS)
     results["jax_batch_float32"] = flat((f32.q, f32.dq, f32.ctrl))
     set_dtype("float64")
-    checked = ("jax_batch_float64", "numpy", "scipy_rtol1e-9")
+    native = native_rollouts()
+    for impl, rollout in native.items():
+        results[impl] = flat(rollout(case, q0, t_final=t_final, dt=DT))
+    checked = ("jax_batch_float64", "numpy", "scipy_rtol1e-9", *native)
     dev = {k: float(np.max(np.abs(v - ref))) for k, v in results.items()}
     return {"reference": "simulate (float64)", "n_samples": n_samples, "t_final": t_final,
             "tol": tol, "max_abs_diff": dev, "checked": list(checked),
@@ -1128,6 +1179,12 @@ def format_table(report: dict) -> str:
             note += f"{', ' if note else ''}temp {r['temp_mib']:.1f} MiB"
         if r["impl"] == "scipy":
             note = f"RK45 rtol {r['rtol']:g}, {r['nfev']} f-evals"
+        if r["impl"] == "c_ref":
+            flags = [f for f in r["flags"] if not f.startswith(("-l", "-fno-builtin"))]
+            note = (f"{os.path.basename(r['compiler'])} {' '.join(flags)}"
+                    + (", libmvec" if "-lmvec" in r["flags"] else ""))
+        if r["impl"] == "numba":
+            note = f"{r['threads']} threads"
         if "cpu_ns_per_step_with_compile" in r:
             note += (f"{', ' if note else ''}{r['cpu_ns_per_step_with_compile']:.4g} CPU ns/step "
                      f"with compile ({r['wall_s_with_compile']:.1f} s wall)")
@@ -1217,6 +1274,30 @@ def _one_device_rows_in_child(mode: str) -> list[dict]:
     return rows
 
 
+def spatial_rows(mode: str, log=print, two_link: dict | None = None) -> list[dict]:
+    """The ``ur5`` row: the study engine on the UR5 of example-robot-data (6 joints,
+    :func:`ftdo_jax.load_arm`), with its ratio to the two-link ``study`` row at the same
+    batch and horizon (run here when ``two_link`` is not given); none without the
+    ``robots`` extra."""
+    from ftdo_jax.errors import ConfigError
+
+    try:
+        from ftdo_jax.spatial import load_arm
+
+        arm = load_arm("ur5")
+    except ConfigError as exc:
+        log(f"  ur5: skipped ({exc})")
+        return []
+    rows = [] if two_link is not None else [bench_study("study", *UR5[mode])]
+    two_link = two_link or rows[0]
+    rows.append(bench_study("ur5", *UR5[mode], arm=arm))
+    rows[-1]["vs_two_link"] = rows[-1]["cpu_ns_per_step"] / two_link["cpu_ns_per_step"]
+    log(f"  ur5 B={UR5[mode][0]} {UR5[mode][1]} s: CPU {rows[-1]['cpu_ns_per_step']:.4g} ns/step "
+        f"({rows[-1]['vs_two_link']:.3g} x the two-link study), "
+        f"{rows[-1]['cpu_ns_per_step_with_compile']:.4g} with compile")
+    return rows
+
+
 def run_bench(quick: bool = True, log=print) -> dict:
     """Every row of ``ftdo bench`` (``--quick``: shorter horizons, fewer repeats).
 
@@ -1240,6 +1321,7 @@ def run_bench(quick: bool = True, log=print) -> dict:
         res.append(bench_study(impl, b, t, **kw))
         log(f"  {impl} B={b} {t} s: CPU {res[-1]['cpu_ns_per_step']:.4g} ns/step, "
             f"{res[-1]['cpu_ns_per_step_with_compile']:.4g} with compile")
+    res.extend(spatial_rows(mode, log, two_link=next(r for r in res if r["impl"] == "study")))
     by_impl = {r["impl"]: r for r in res}
     by_impl["planar3"]["vs_two_link"] = (by_impl["planar3"]["cpu_ns_per_step"]
                                          / by_impl["study"]["cpu_ns_per_step"])
@@ -1250,6 +1332,9 @@ def run_bench(quick: bool = True, log=print) -> dict:
         log(f"  numpy B={b}: {res[-1]['steps_per_s']:.4g} steps/s")
     res.append(bench_scipy(*SCIPY[mode]))
     log(f"  scipy: {res[-1]['steps_per_s']:.4g} steps/s")
+    for impl, rollout in native_rollouts(log).items():
+        res.append(bench_native(impl, rollout, *NATIVE[mode], REPEATS[mode]))
+        log(f"  {impl} B={NATIVE[mode][0]}: CPU {res[-1]['cpu_ns_per_step']:.4g} ns/step")
     report["agreement"] = check_agreement(*AGREE[mode])
     report["ratios"] = ratios(res)
     report["machine"]["load_average_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
@@ -1265,11 +1350,13 @@ def register(sub, common) -> None:
         "bench", parents=[common], help="throughput of JAX against NumPy and SciPy",
         description="Time the B-FTTC + FTDO closed loop (paper case, RK4, dt = 1 ms) in JAX "
                     "(batched rollout in float64 and float32 and its gradient, the study engine, a tuner step, diffrax) against "
-                    "NumPy and SciPy baselines; print a table and check agreement. --dtype is "
+                    "NumPy and SciPy baselines and, where they run, hand-written C and Numba "
+                    "references (c_ref, numba); print a table and check agreement. --dtype is "
                     "ignored: both precisions are timed.",
     )
     p.add_argument("--quick", action="store_true", help="short horizons and few repeats (< 3 min)")
-    p.add_argument("--out", metavar="FILE.json", help="write the report as JSON")
+    p.add_argument("--out", metavar="FILE.json", help="write the report as JSON (default: no "
+                   "file)")
     p.add_argument("--diagnostics", action="store_true",
                    help="also time float64 exp/log/sin/tanh in XLA and NumPy, count the ops "
                         "in the compiled batched rollout, and compare XLA CPU flags")
@@ -1293,6 +1380,10 @@ def register(sub, common) -> None:
                    help="only compare XLA's CPU thread pool: one thread (ftdo's one-device "
                         "commands) against XLA's default, on the batched rollout and the "
                         "tuner's step, --rounds alternating fresh processes")
+    p.add_argument("--ur5", action="store_true",
+                   help="only the ur5 row (the study on the UR5 from its URDF, 6 joints; needs "
+                        "pip install 'ftdo-jax[robots]') and the two-link study row it is "
+                        "compared with")
     p.add_argument("--trig", action="store_true",
                    help="only compare the two-link arm's sin and cos in the study's block "
                         "program: XLA's, with sin(q1 + q2), cos(q1 + q2) evaluated directly "
@@ -1335,6 +1426,16 @@ def run(args) -> int:
         print(format_flag_costs(report["xla_flags"]))
         _write(report, args.out)
         return 0
+    if getattr(args, "ur5", False):
+        mode = "quick" if args.quick else "full"
+        rows = spatial_rows(mode, log=lambda s: print(s, file=sys.stderr, flush=True))
+        report = {"mode": mode, "machine": machine_info(), "results": rows}
+        for r in rows:
+            print(f"{r['impl']:<8} B={r['batch']} steps={r['steps']}: CPU "
+                  f"{r['cpu_ns_per_step']:.4g} ns per sample-step"
+                  + (f", {r['vs_two_link']:.3g} x the two-link study" if "vs_two_link" in r else ""))
+        _write(report, args.out)
+        return 0 if rows else 1
     for name, (measure, show) in SIDE_BY_SIDE.items():
         if getattr(args, name):
             report = {"machine": machine_info(), name: measure(repeats=args.rounds)}

@@ -206,3 +206,80 @@ def test_a_child_process_returns_its_tagged_json_or_fails_loudly():
         bench._child_json("print('no tag')", "TAG", dict(os.environ))
     with pytest.raises(RuntimeError, match="exit status 3"):
         bench._child_json("print('TAG {}'); raise SystemExit(3)", "TAG", dict(os.environ))
+
+
+# ------------------------------------------------- hand-written references (c_ref, numba)
+
+#: Agreement of the hand-written C and Numba references with the library on the
+#: same fixed-step loop. The arithmetic differs only by rounding (fast math may
+#: reorder it; |x|^(2-p) is taken as |x|²/|x|^p; α̇_v by hand): the final state
+#: differs by a few 1e-15.
+NATIVE_TOL = 1e-12
+
+
+@pytest.fixture(scope="module")
+def library_finals():
+    """Final (q, q̇, Γ) of batch_rollout (64 samples) and of simulate (the first 2
+    of them), 0.5 s, paper case."""
+    import jax.numpy as jnp
+
+    from ftdo_jax import simulate
+    from ftdo_jax.batch import batch_rollout
+
+    q0 = bench.initial_states(64)
+    r = batch_rollout(q0=jnp.asarray(q0), t_final=0.5, dt=bench.DT, eps=bench.EPS)
+    batch = tuple(np.asarray(x) for x in (r.q, r.dq, r.ctrl))
+    sims = [simulate(TwoLinkArm(), Gains(), q, t_final=0.5, dt=bench.DT, eps=bench.EPS)
+            for q in q0[:2]]
+    sim = tuple(np.stack([np.asarray(getattr(tr, f)[-1]) for tr in sims])
+                for f in ("q", "dq", "ctrl_state"))
+    return q0, batch, sim
+
+
+def _max_diff(a, b):
+    return max(float(np.max(np.abs(x - y))) for x, y in zip(a, b, strict=True))
+
+
+def _check_reference(mod, library_finals):
+    q0, batch, sim = library_finals
+    case = PaperCase(eps=bench.EPS)
+    y = mod.rollout(case, q0, t_final=0.5, dt=bench.DT)
+    assert _max_diff(y, batch) < NATIVE_TOL
+    assert _max_diff(tuple(x[:2] for x in y), sim) < NATIVE_TOL
+    # the divergence freeze: a sample beyond q_bound, or not finite, keeps its state
+    bad = np.array([[0.2, 0.2], [50.0, 0.0], [np.nan, 0.1]])
+    state = mod.run(case, bad, t_final=0.05, dt=bench.DT, q_bound=40.0)
+    np.testing.assert_array_equal(state[6], [0.0, 1.0, 1.0])
+    np.testing.assert_array_equal(state[0:2, 1], [50.0, 0.0])
+    alone = mod.rollout(case, bad[:1], t_final=0.05, dt=bench.DT)[0][0]
+    np.testing.assert_allclose(state[0:2, 0], alone, rtol=0, atol=1e-14)  # undisturbed
+
+
+def test_c_ref_equals_the_library(library_finals):
+    from ftdo_jax.experiments import c_ref
+
+    why = c_ref.unavailable()
+    if why:
+        pytest.skip(f"c_ref: {why}")
+    _check_reference(c_ref, library_finals)
+
+
+def test_numba_equals_the_library(library_finals):
+    pytest.importorskip("numba")
+    from ftdo_jax.experiments import numba_ref
+
+    _check_reference(numba_ref, library_finals)
+
+
+def test_c_ref_without_a_working_compiler_is_skipped_with_its_reason(monkeypatch):
+    from ftdo_jax.experiments import c_ref, numba_ref
+
+    kernel, why = c_ref.build(compiler="/bin/false")
+    assert kernel is None and why.startswith("false failed:")
+    monkeypatch.setattr(c_ref, "find_compiler", lambda: None)
+    assert c_ref.build() == (None, "no C compiler (cc, gcc, clang) on the PATH")
+    monkeypatch.setattr(c_ref, "unavailable", lambda: "no C compiler")
+    monkeypatch.setattr(numba_ref, "unavailable", lambda: "numba is not installed")
+    lines = []
+    assert bench.native_rollouts(lines.append) == {}
+    assert lines == ["  c_ref: skipped (no C compiler)", "  numba: skipped (numba is not installed)"]
