@@ -178,6 +178,34 @@ def test_gradient_matches_central_differences(train):
         assert abs(fd - ad) <= 1e-4 * abs(ad), (v, fd, ad)
 
 
+def test_default_chattering_term_gradient_matches_central_differences():
+    """The packaged objective's chattering term (λ_c > 0, with the sensor noise family
+    that ``[tune] train_noise`` adds to training): its gradient in the log-gains (forward
+    mode, as the tuner takes it) against central differences, float64."""
+    from ftdo_jax.tune.objective import DEFAULTS, breakdown
+    from ftdo_jax.tune.validate import noise_scenarios
+
+    assert DEFAULTS["lambda_chattering"] > 0
+    cfg = ObjectiveConfig(t_final=0.4, checkpoint_chunk=0)
+    noisy = draw_scenarios(jax.random.PRNGKey(12), 2, noise_scenarios(SCFG))
+    base = _base()
+
+    def chattering(th):
+        return breakdown(decode(th, base, PARAM), noisy, cfg).chattering
+
+    theta = encode(BASE, PARAM)
+    x, layout = flatten(theta)
+    g = np.asarray(flatten(jax.jacfwd(chattering)(theta))[0])
+    assert np.all(np.isfinite(g)) and np.any(g != 0)
+    f = jax.jit(lambda v: chattering(layout(v)))
+    rng = np.random.default_rng(3)
+    h = 1e-6
+    for v in (np.eye(x.size)[int(np.argmax(np.abs(g)))], rng.normal(size=x.size)):
+        v = v / np.linalg.norm(v)
+        fd = (float(f(x + h * v)) - float(f(x - h * v))) / (2 * h)
+        assert abs(fd - float(g @ v)) <= 1e-4 * abs(float(g @ v)), (fd, float(g @ v))
+
+
 # --------------------------------------------------------------------------- sampled controller
 
 from ftdo_jax.sampled import ControlConfig  # noqa: E402
@@ -547,7 +575,11 @@ def test_non_dominated():
 
     pts = [{"ise": a, "peak_torque": b} for a, b in
            [(1.0, 5.0), (2.0, 4.0), (2.0, 6.0), (3.0, 3.0), (1.0, 5.0), (4.0, 3.0), (0.5, 9.0)]]
-    assert non_dominated(pts) == [0, 1, 3, 6]
+    assert non_dominated(pts, keys=("ise", "peak_torque")) == [0, 1, 3, 6]
+    # the front's third axis: a point dominated in (ISE, peak) that chatters least stays
+    for p, c in zip(pts, (5.0, 5.0, 1.0, 5.0, 5.0, 9.0, 5.0), strict=True):
+        p["chattering"] = c
+    assert non_dominated(pts) == [0, 1, 2, 3, 6]
 
 
 TINY = """
@@ -575,14 +607,20 @@ def test_cli_pareto_front_is_mutually_non_dominated(tmp_path):
                  "--out", str(out)]) == 0
     pts = json.loads((out / "pareto.json").read_text())
     assert pts and (out / "pareto.png").is_file()
-    lams = [p["lambda_tau"] for p in pts]
-    assert lams == sorted(lams)
+    weights = [(p["lambda_chattering"], p["lambda_tau"]) for p in pts]
+    assert weights == sorted(weights)
+    result = json.loads((out / "pareto_result.json").read_text())
+    # K lambda_tau for each lambda_chattering of [tune] pareto_chattering (default.toml)
+    from ftdo_jax.tune.cli import DEFAULTS
+
+    assert len(result["lambda_tau"]) == 3 * len(DEFAULTS["tune"]["pareto_chattering"])
+    keys = ("ise", "peak_torque", "chattering")
     for p in pts:
-        assert set(p) >= {"lambda_tau", "gains", "ise", "peak_torque", "T5", "gains_file"}
+        assert set(p) >= {"lambda_tau", "lambda_chattering", "gains", "ise", "peak_torque",
+                          "chattering", "T5", "gains_file"}
         assert (out / p["gains_file"]).is_file()
         for q in pts:
-            dominates = (q["ise"] <= p["ise"] and q["peak_torque"] <= p["peak_torque"]
-                         and (q["ise"] < p["ise"] or q["peak_torque"] < p["peak_torque"]))
+            dominates = (all(q[k] <= p[k] for k in keys) and any(q[k] < p[k] for k in keys))
             assert not dominates
 
 
@@ -652,6 +690,68 @@ def test_cli_tune_and_worst_case_run_the_sampled_controller(tmp_path):
                  "--out", str(wc)]) == 0
     res = json.loads((wc / "worst_case.json").read_text())
     assert res["control"] == want.to_dict() and res["worst_found"] <= 40.0
+
+
+def _study_summary(**values):
+    """A held-out study summary (``validate``'s) with every metric of METRICS at 1.0
+    except ``values``."""
+    from ftdo_jax.tune.validate import METRICS
+
+    metrics = {m: {"q50": 1.0, "q95": 1.0} for m, _, _ in METRICS}
+    for m, v in values.items():
+        metrics[m] = {"q50": v, "q95": v}
+    return {"T5": 1.5, "fraction_converged_within_T5": 1.0, "n_diverged": 0,
+            "metrics": metrics}
+
+
+def test_heldout_table_lists_every_metric_and_marks_the_worse():
+    """The held-out table has a column for every metric the study measures, the
+    check table a row per metric; a tuned set that beats the paper on ISE and peak
+    but chatters more is marked worse and does not pass."""
+    from ftdo_jax.tune.validate import METRICS, criteria, result_table, verdict_lines
+
+    from ftdo_jax.study import METRIC_NAMES
+
+    assert sorted(m for m, _, _ in METRICS) == sorted(METRIC_NAMES)
+    paper = _study_summary()
+    better = _study_summary(ise=0.7, peak_torque=0.7)
+    ok = criteria(paper, better, t5_max=1.745)
+    assert ok["passed"] and ok["worse"] == []
+    chatters = _study_summary(ise=0.7, peak_torque=0.7, chattering_ss=11.5)
+    bad = criteria(paper, chatters, t5_max=1.745)
+    assert not bad["passed"] and bad["worse"] == ["chattering_ss"]
+    assert bad["checks"]["improves_by_fraction"] and not bad["checks"]["no_metric_worse"]
+    assert bad["metrics"]["chattering_ss"]["change"] == pytest.approx(10.5)
+    md = result_table({"paper": paper, "tuned (gradient)": chatters}, bad, n=8, seed=1,
+                      t_final=5.0)
+    header = md.splitlines()[2]
+    for _, _, label in METRICS:
+        assert label.replace("|", "\\|") in header, label
+    tuned_row = next(x for x in md.splitlines() if x.startswith("| tuned"))
+    assert tuned_row.count("**worse**") == 1 and "11.5 **worse**" in tuned_row
+    assert "Not passed**: worse than the paper's gains in chattering_ss" in md
+    lines = verdict_lines({"scenarios": ok, "noise": bad})
+    assert lines[-1] == "verdict: not passed: chattering_ss worse ([scenarios] + sensor noise)"
+    assert any("chattering after T5" in x and "WORSE" in x for x in lines)
+    # within the tolerance is no change; a metric with no value (a window that holds no
+    # sample) is left out, not judged
+    from ftdo_jax.tune.validate import WORSE_TOLERANCE
+
+    same = criteria(paper, _study_summary(ise=0.7, peak_torque=0.7,
+                                          chattering_ss=1 + WORSE_TOLERANCE / 2), t5_max=1.745)
+    assert same["passed"] and not same["metrics"]["chattering_ss"]["worse"]
+    empty = _study_summary()
+    empty["metrics"]["observer_rms"] = {"q50": None, "q95": None}
+    assert "observer_rms" not in criteria(empty, better, t5_max=1.745)["metrics"]
+
+
+def test_noise_study_adds_the_noise_family_once():
+    from ftdo_jax.tune.validate import noise_scenarios
+
+    base = ScenarioConfig()
+    noisy = noise_scenarios(base)
+    assert noisy.families == base.families + ("noise",)
+    assert noise_scenarios(noisy) is None
 
 
 def test_sampled_validation_judges_the_steady_state():

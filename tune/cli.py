@@ -127,15 +127,19 @@ def register(sub, common) -> None:
                         "is given)")
     p.add_argument("--pareto", type=int, metavar="K",
                    help="tune K weightings of tracking against torque (lambda_tau log-spaced) "
-                        "in one vmapped program; writes pareto.json and pareto.png")
+                        "in one vmapped program; writes pareto.json and pareto.png (default: "
+                        f"[tune] pareto = {d['pareto']}, none)")
     p.add_argument("--validate-n", type=int, metavar="N",
                    help=f"scenarios of the held-out study in result.md (default "
                         f"{d['validate_n']}; 0: none)")
-    p.add_argument("--seed", type=int, help="seed of the scenarios and the baselines")
+    p.add_argument("--seed", type=int, help="seed of the scenarios and the baselines "
+                   f"(default {d['seed']})")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument("--out", metavar="DIR", help="output directory (required unless --resume)")
+    p.add_argument("--resume", metavar="DIR", help="continue the interrupted run in DIR from "
+                   "its checkpoint (its settings are read from DIR/checkpoint)")
     add_control_options(p)
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, parser_defaults={a.dest: a.default for a in p._actions})
 
 
 def _settings(args) -> dict:
@@ -188,7 +192,7 @@ def check_settings(cfg: dict) -> None:
     from ftdo_jax.stability import check_stable_dt
 
     t, o = cfg["tune"], cfg["objective"]
-    for k in ("fresh_batches", "tune_exponents"):
+    for k in ("fresh_batches", "tune_exponents", "train_noise", "validate_noise"):
         if k in t:
             validate.boolean(f"tune.{k}", t[k])
     for k in ("alpha1_range", "beta1_range", "pareto_lambda_range"):
@@ -201,10 +205,11 @@ def check_settings(cfg: dict) -> None:
                   ("validate_n", 0)):
         if k in t:
             validate.integer(f"tune.{k}", t[k], lo=lo)
-    for k in ("learning_rate", "cma_sigma0", "random_spread", "clip_norm", "final_lr_fraction",
-              "budget_seconds"):
+    for k in ("learning_rate", "cma_sigma0", "random_spread", "clip_norm", "final_lr_fraction"):
         if t.get(k) is not None:
             validate.number(f"tune.{k}", t[k], lo=0, lo_open=True)
+    if t.get("budget_seconds") is not None:  # 0: off (default.toml)
+        validate.number("tune.budget_seconds", t["budget_seconds"], lo=0)
     if "schedule" in t:
         validate.string("tune.schedule", t["schedule"], ("cosine", "constant"))
     n_steps = validate.steps(o["t_final"], o["dt"], t_name="objective.t_final",
@@ -325,6 +330,16 @@ class Settings:
         return self.cfg["tune"]
 
     @property
+    def train_scenarios(self):
+        """The distribution the tuners train (and score their held-out set) on:
+        ``[scenarios]``, with the sensor noise family added when ``[tune]
+        train_noise`` is on."""
+        from ftdo_jax.tune.validate import noise_scenarios
+
+        noisy = noise_scenarios(self.scen_cfg) if self.t["train_noise"] else None
+        return self.scen_cfg if noisy is None else noisy
+
+    @property
     def dtype(self):
         import numpy as np
 
@@ -423,13 +438,15 @@ def build_problem(s: Settings) -> Problem:
     base = gains_from_dict(cfg["gains"]) if "gains" in cfg else Gains()
     base = validate_gains(base.for_joints(nominal.n_joints), nominal.n_joints)
     theta0 = encode(base, param)
-    s.out.mkdir(parents=True, exist_ok=True)
-    B, dtype, scen_cfg = s.train_size, s.dtype, s.scen_cfg
+    from ftdo_jax import outdir
+
+    outdir.hold(s.out)  # one writer per folder, to the end of the run
+    B, dtype, scen_cfg = s.train_size, s.dtype, s.train_scenarios
     key = jax.random.PRNGKey(s.seed)
     train_key, held_key = jax.random.fold_in(key, 0), jax.random.fold_in(key, 1)
     fixed_train = draw_scenarios(train_key, B, scen_cfg, nominal, dtype=dtype)
     heldout_set = draw_scenarios(held_key, s.heldout_size, scen_cfg, nominal, dtype=dtype)
-    (s.out / "scenarios.toml").write_text(scenarios_toml(scen_cfg, s.obj_cfg.control))
+    (s.out / "scenarios.toml").write_text(scenarios_toml(s.scen_cfg, s.obj_cfg.control))
 
     def batch_fn(i):
         if not s.fresh or i == 0:
@@ -443,9 +460,33 @@ def build_problem(s: Settings) -> Problem:
 
 def run(args) -> int:
     """``ftdo tune``: settings, then the problem, the tuners, the held-out study and
-    the output files."""
+    the output files.
+
+    The output folder is locked for the run (:mod:`ftdo_jax.outdir`). SIGINT
+    and SIGTERM stop the tuner at its next step: what it has is written,
+    marked interrupted, and the command exits 130 (143). The tuners' state
+    is checkpointed as they go; ``--resume DIR`` continues
+    (:mod:`ftdo_jax.tune.checkpoint`).
+    """
+    from ftdo_jax.tune import checkpoint
+
+    from ftdo_jax import interrupt
+
+    if args.out is None and not getattr(args, "resume", None):
+        raise ConfigError("--out", None, "required: the output folder (or --resume DIR)")
+    args = checkpoint.resumed_args(args)
     s = parse_settings(args)
     p = build_problem(s)
+    if not args.resume:
+        checkpoint.save_args(s.out, args)
+    with checkpoint.session(s.out, resume=bool(args.resume)), interrupt.deferred():
+        return _tune(s, p)
+
+
+def _tune(s: Settings, p: Problem) -> int:
+    """The tuners, the held-out study and the output files of :func:`run`."""
+    from ftdo_jax import interrupt
+
     t_total = time.perf_counter()
     if s.pareto:
         from ftdo_jax.tune.pareto import run_pareto_command
@@ -459,11 +500,17 @@ def run(args) -> int:
     if tuned is None:
         return 1
     curves, histories = tuned
+    stopped = interrupt.requested()  # SIGINT/SIGTERM: what the tuners have, no held-out study
     write_gains(s.out, results)
     plot_curves(curves, s.out / "tuning.png", results)
-    validation, md = validate_tuned(s, p, results)
+    validation, md = validate_tuned(dataclasses.replace(s, validate_n=0) if stopped else s, p,
+                                    results)
     md = [control_line(s.obj_cfg.control), ""] + md
     write_results(s, results, curves, histories, validation, md, t_total)
+    if stopped:
+        from ftdo_jax.tune.checkpoint import report_interrupted
+
+        return report_interrupted(s.out, "tune")
     print_summary(s, results, validation, t_total)
     return 0
 
@@ -530,6 +577,8 @@ def run_tuners(s: Settings, p: Problem, results: dict):
     written, the message printed)."""
     from ftdo_jax.tune.optimise import Budget, CurvePoint
 
+    from ftdo_jax import interrupt
+
     start = CurvePoint(0, results["paper"]["heldout"]["cost"], 0.0)
     grad = tune_gradient(s, p, start)
     if grad is None:
@@ -542,6 +591,8 @@ def run_tuners(s: Settings, p: Problem, results: dict):
     if base_budget is None:
         base_budget = Budget(max(rollouts, 1), None)  # the gradient tuner's rollouts
     for name in s.t["baselines"]:
+        if interrupt.requested():  # SIGINT/SIGTERM: the tuners not yet started do not run
+            break
         res = tune_baseline(name, s, p, base_budget)
         histories[name] = res.history
         results[name] = describe(name, res, s, p)
@@ -622,6 +673,8 @@ def tune_gradient(s: Settings, p: Problem, start):
         wall += res.wall_s
         comp += res.compile_s
         runs.append((res, base_mn, held_mn))
+        if res.interrupted:
+            break
     ran = [r for r in runs if r[0].ran]
     feasible = [r for r in ran if r[0].theta is not None]
     if feasible:
@@ -678,28 +731,41 @@ def validate_tuned(s: Settings, p: Problem, results: dict) -> tuple:
     n_val, val_seed, val_t = s.validate_n, s.validate_seed, s.validate_t_final
     if not n_val or "gains" not in results["gradient"]:
         return None, md
-    from ftdo_jax.tune.validate import criteria, result_table, validate
+    from ftdo_jax.tune.validate import STUDIES, criteria, noise_scenarios, result_table, validate
 
     from ftdo_jax.gains import gains_from_dict
 
     obj_cfg = s.obj_cfg
     tuned = gains_from_dict(results["gradient"]["gains"], p.base)
-    print(f"validating on {n_val} scenarios x {val_t:g} s, seed {val_seed} ...",
-          file=sys.stderr)
-    with compiling("the validation study"):
-        summ = validate({"paper": p.base, "tuned (gradient)": tuned}, s.scen_cfg, p.nominal,
-                        n=n_val, seed=val_seed, t_final=val_t, dt=obj_cfg.dt,
-                        eps=obj_cfg.eps, tol=obj_cfg.tol, dtype=s.dtype,
-                        control=obj_cfg.control)
     paper_t5 = float(results["paper"]["heldout"]["T5"])
-    crit = criteria(summ["paper"], summ["tuned (gradient)"], t5_max=paper_t5,
-                    sampled=obj_cfg.control is not None and obj_cfg.control.sampled)
-    validation = {"n": n_val, "seed": val_seed, "t_final": val_t, "summaries": summ,
-                  "criteria": crit}
-    md = [result_table(summ, crit, n=n_val, seed=val_seed, t_final=val_t,
-                       control=obj_cfg.control), "",
-          "Tuning (held-out set of the tuner, "
-          f"{s.heldout_size} scenarios x {obj_cfg.t_final:g} s):", ""] + md
+    sampled = obj_cfg.control is not None and obj_cfg.control.sampled
+    dists = {"scenarios": s.scen_cfg}
+    noisy = noise_scenarios(s.scen_cfg) if s.t["validate_noise"] else None
+    if noisy is not None:
+        dists["noise"] = noisy
+    validation = {"n": n_val, "seed": val_seed, "t_final": val_t}
+    tables, crits = [], []
+    for key, scen in dists.items():
+        print(f"validating on {n_val} scenarios x {val_t:g} s, seed {val_seed}, "
+              f"{STUDIES[key]} ...", file=sys.stderr)
+        with compiling("the validation study"):
+            summ = validate({"paper": p.base, "tuned (gradient)": tuned}, scen, p.nominal,
+                            n=n_val, seed=val_seed, t_final=val_t, dt=obj_cfg.dt,
+                            eps=obj_cfg.eps, tol=obj_cfg.tol, dtype=s.dtype,
+                            control=obj_cfg.control)
+        crit = criteria(summ["paper"], summ["tuned (gradient)"], t5_max=paper_t5,
+                        sampled=sampled)
+        crits.append(crit)
+        study = {"families": list(scen.families), "summaries": summ, "criteria": crit}
+        if key == "scenarios":
+            validation.update(study)
+        else:
+            validation[key] = study
+        tables += [result_table(summ, crit, n=n_val, seed=val_seed, t_final=val_t,
+                                control=obj_cfg.control, study=STUDIES[key]), ""]
+    validation["passed"] = all(c["passed"] for c in crits)
+    md = tables + ["Tuning (held-out set of the tuner, "
+                   f"{s.heldout_size} scenarios x {obj_cfg.t_final:g} s):", ""] + md
     return validation, md
 
 
@@ -740,15 +806,13 @@ def print_summary(s: Settings, results: dict, validation, t_total) -> None:
     if s.obj_cfg.control is not None:
         print(control_line(s.obj_cfg.control))
     if validation is not None:
-        c = validation["criteria"]
-        vs = (f"RMSE after T5 median {100 * c['rmse_ss_median_change']:+.1f} %, chattering "
-              f"after T5 median {100 * c['chattering_ss_median_change']:+.1f} %"
-              if c.get("sampled") else
-              f"ISE median {100 * c['ise_median_change']:+.1f} %, peak |tau| q95 "
-              f"{100 * c['peak_q95_change']:+.1f} %")
-        print(f"held-out study ({n_val} x {val_t:g} s, seed {val_seed}): {vs} against the "
-              "paper's gains: " + ("passed" if c["passed"] else "not passed: " + ", ".join(
-                  k for k, v in c["checks"].items() if not v)))
+        from ftdo_jax.tune.validate import verdict_lines
+
+        studies = {"scenarios": validation["criteria"]}
+        if validation.get("noise"):
+            studies["noise"] = validation["noise"]["criteria"]
+        print(f"held-out study ({n_val} x {val_t:g} s, seed {val_seed}):")
+        print("\n".join(verdict_lines(studies)))
     print(f"wrote {out}/gains.json, result.json, result.md, history.json, tuning.png, "
           f"scenarios.toml ({time.perf_counter() - t_total:.0f} s)")
     fresh_seed = val_seed + 1

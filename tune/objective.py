@@ -344,13 +344,15 @@ def rollout_terms(gains, scenario, cfg: ObjectiveConfig, model=None, reference=N
     return jax.tree_util.tree_map(lambda x: x[0], batch_terms(gains, one, cfg, model, reference))
 
 
-def per_scenario_cost(terms: RolloutTerms, cfg: ObjectiveConfig, lambda_tau=None):
+def per_scenario_cost(terms: RolloutTerms, cfg: ObjectiveConfig, lambda_tau=None,
+                      lambda_chattering=None):
     """∫‖e1‖² + λ_τ ∫‖τ‖² + λ_c · chattering + λ_p · τ̂_peak + λ_ss ∫_{t≥t_ss} ‖e1‖²
-    + λ_cs · chattering_ss, per scenario (``lambda_tau`` overrides cfg's, and may
-    be traced: the Pareto tuner); +inf for a diverged rollout, so that it counts
-    in ``Breakdown.n_bad``."""
+    + λ_cs · chattering_ss, per scenario (``lambda_tau`` and ``lambda_chattering``
+    override cfg's, and may be traced: the Pareto tuner); +inf for a diverged
+    rollout, so that it counts in ``Breakdown.n_bad``."""
     lam = cfg.lambda_tau if lambda_tau is None else lambda_tau
-    cost = terms.ise + lam * terms.tau2 + cfg.lambda_chattering * terms.chattering
+    lam_c = cfg.lambda_chattering if lambda_chattering is None else lambda_chattering
+    cost = terms.ise + lam * terms.tau2 + lam_c * terms.chattering
     if cfg.lambda_peak:
         cost = cost + cfg.lambda_peak * terms.soft_peak
     if cfg.lambda_ise_ss:
@@ -423,11 +425,11 @@ def constraint_values(gains, cfg: ObjectiveConfig):
 
 
 def breakdown(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=None,
-              lambda_tau=None) -> Breakdown:
-    """The objective on a batch of scenarios, with its parts (``lambda_tau``, if
-    given, overrides ``cfg.lambda_tau`` and may be traced)."""
+              lambda_tau=None, lambda_chattering=None) -> Breakdown:
+    """The objective on a batch of scenarios, with its parts (``lambda_tau`` and
+    ``lambda_chattering``, if given, override cfg's and may be traced)."""
     terms = batch_terms(gains, scenarios, cfg, model, reference)
-    per = per_scenario_cost(terms, cfg, lambda_tau)
+    per = per_scenario_cost(terms, cfg, lambda_tau, lambda_chattering)
     t5, rate = constraint_values(gains, cfg)
     k = cfg.penalty_sharpness
     pen = cfg.penalty_weight * (

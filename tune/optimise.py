@@ -26,9 +26,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from ftdo_jax.tune import checkpoint
 from ftdo_jax.tune.objective import Breakdown, ObjectiveConfig, breakdown, is_feasible
 from ftdo_jax.tune.params import Parametrisation, decode
 
+from ftdo_jax import interrupt
 from ftdo_jax._pytree import as_arrays
 from ftdo_jax.errors import ConfigError
 from ftdo_jax.gains import gains_to_dict
@@ -288,6 +290,9 @@ class TunerResult(NamedTuple):
       ran: False when not one step / generation / round fitted in the budget.
       seconds: tuning time used, compilation and held-out scoring excluded [s].
       note: why the tuner did not run ("" when it ran).
+      interrupted: True when a stop request (SIGINT, SIGTERM:
+        :mod:`ftdo_jax.interrupt`) ended the run early; the result is the
+        incumbent so far.
     """
 
     name: str
@@ -301,6 +306,7 @@ class TunerResult(NamedTuple):
     ran: bool = True
     seconds: float = 0.0
     note: str = ""
+    interrupted: bool = False
 
 
 class Budget(NamedTuple):
@@ -337,6 +343,10 @@ class Clock:
 
     def wall(self) -> float:
         return time.perf_counter() - self.start
+
+    def set(self, seconds: float) -> None:
+        """Continue from ``seconds`` already used (a resumed run)."""
+        self.start, self._paused = time.perf_counter() - seconds, 0.0
 
     class _Pause:
         def __init__(self, clock):
@@ -424,11 +434,16 @@ class Strategy(NamedTuple):
         The loop keeps ``state'`` only if the step ends within the budget.
       rollouts: training rollouts of one step (the budget admits a step only
         if they fit).
+      save, restore: ``() -> extra`` and ``extra -> None``, for a strategy
+        that keeps state outside ``state`` (CMA-ES's ``es``, a NumPy
+        generator): what a checkpoint saves and a resumed run restores.
     """
 
     init: Callable[[], Any]
     step: Callable[[Any, int, float], tuple]
     rollouts: int
+    save: Callable[[], Any] | None = None
+    restore: Callable[[Any], None] | None = None
 
 
 def run_budget(name: str, strategy: Strategy, budget: Budget, cfg: ObjectiveConfig, *,
@@ -448,6 +463,12 @@ def run_budget(name: str, strategy: Strategy, budget: Budget, cfg: ObjectiveConf
     within the budget (:meth:`Budget.allows`); a step that ends past the
     seconds budget is discarded. The clock starts here, after compilation
     (``compile_s``, reported).
+
+    A stop request (:func:`ftdo_jax.interrupt.requested`: SIGINT or SIGTERM
+    inside :func:`ftdo_jax.interrupt.deferred`) is honoured between steps:
+    the results so far are returned, marked ``interrupted``. Inside a
+    :func:`ftdo_jax.tune.checkpoint.session` the loop's state is saved every
+    few seconds and when it stops, and a resumed session continues from it.
 
     Args:
       name: the tuner's name (results, held-out cache keys).
@@ -469,6 +490,23 @@ def run_budget(name: str, strategy: Strategy, budget: Budget, cfg: ObjectiveConf
     run = object()  # this run's part of the held-out cache keys
     clock = Clock()
     rollouts, step, last = 0, 0, 0.0
+    store = checkpoint.current()
+    key = store.key(name) if store is not None else None
+    saved = store.load(key) if store is not None else None
+    if saved is not None:  # a resumed run: continue from the saved state
+        state, bests, curves, history = (saved[k] for k in ("state", "bests", "curves",
+                                                              "history"))
+        rollouts, step, last = saved["rollouts"], saved["step"], saved["last"]
+        clock.set(saved["seconds"])
+        if strategy.restore is not None:
+            strategy.restore(saved["extra"])
+    saved_at = time.monotonic()
+
+    def save():
+        store.save(key, {"state": state, "bests": bests,
+                         "curves": curves, "history": history, "rollouts": rollouts,
+                         "step": step, "last": last, "seconds": clock(),
+                         "extra": strategy.save() if strategy.save is not None else None})
 
     def score():
         now = clock()  # the tuning time of this point; scoring is not tuning time
@@ -478,8 +516,12 @@ def run_budget(name: str, strategy: Strategy, budget: Budget, cfg: ObjectiveConf
                     cost = float(heldout(best.theta, (name, run, i, best.version)).cost)
                     curves[i].append(CurvePoint(rollouts, cost, now))
 
+    interrupted = False
     while budget.allows(rollouts, strategy.rollouts, clock(), last) and (
             step_cap is None or step < step_cap):
+        if interrupt.requested():
+            interrupted = True
+            break
         t_step = clock()
         frac = t_step / budget.seconds if budget.seconds is not None else step / max(total - 1, 1)
         new_state, ev = strategy.step(state, step, frac)
@@ -509,14 +551,22 @@ def run_budget(name: str, strategy: Strategy, budget: Budget, cfg: ObjectiveConf
         step += 1
         if heldout is not None and step % eval_every == 0:
             score()
+        if store is not None and time.monotonic() - saved_at > checkpoint.EVERY_S:
+            save()
+            saved_at = time.monotonic()
+    if store is not None:
+        save()  # where it stopped (before the final point, which a resumed run adds again)
     if heldout is not None:
         score()
     wall = clock.wall() + compile_s
     if step == 0 or rollouts == 0:
-        return [not_run(name, budget, compile_s, wall,
-                        f"not run: one {unit} does not fit in the budget") for _ in bests]
+        why = (f"interrupted before its first {unit}" if interrupted else
+               f"not run: one {unit} does not fit in the budget")
+        return [not_run(name, budget, compile_s, wall, why)._replace(interrupted=interrupted)
+                for _ in bests]
     return [TunerResult(name, best.theta, best.train, rollouts, wall, curve, history, compile_s,
-                        True, clock()) for best, curve in zip(bests, curves, strict=True)]
+                        True, clock(), interrupted=interrupted)
+            for best, curve in zip(bests, curves, strict=True)]
 
 
 def _batch_size(scenarios, batch_size: int | None) -> int:
@@ -607,15 +657,16 @@ def _batched_optimiser(clip_norm: float) -> optax.GradientTransformation:
 
 
 @functools.partial(jax.jit, static_argnames=("param", "cfg", "clip_norm", "mode"))
-def batched_update_step(thetas, opt_states, lrs, lambda_taus, scenarios, base, model, reference,
+def batched_update_step(thetas, opt_states, lrs, lambdas, scenarios, base, model, reference,
                         *, param: Parametrisation, cfg: ObjectiveConfig, clip_norm: float,
                         mode: str = "forward"):
     """One Adam step of R independent members in one vmapped program.
 
     Member r has parameters ``thetas[r]`` (every leaf with a leading axis R),
-    its own Adam state, learning rate ``lrs[r]`` and weight ``lambda_taus[r]``
-    of ∫‖τ‖² dt (the Pareto tuner sweeps it; otherwise all equal cfg's). Each
-    member's gradient is clipped by its own global norm.
+    its own Adam state, learning rate ``lrs[r]`` and weights ``lambdas[r]`` =
+    (λ_τ of ∫‖τ‖² dt, λ_c of the chattering) (the Pareto tuner sweeps them;
+    otherwise all equal cfg's). Each member's gradient is clipped by its own
+    global norm.
 
     Returns:
       ``(thetas', opt_states', Breakdown (R,) at thetas, grads, grad norms (R,))``.
@@ -624,7 +675,8 @@ def batched_update_step(thetas, opt_states, lrs, lambda_taus, scenarios, base, m
 
     def one(theta, state, lr, lam):
         def loss(th):
-            b = breakdown(decode(th, base, param), scenarios, cfg, model, reference, lam)
+            b = breakdown(decode(th, base, param), scenarios, cfg, model, reference, lam[0],
+                          lam[1])
             return b.objective, b
 
         (_, b), grads = value_and_grad(loss, mode)(theta)
@@ -632,7 +684,7 @@ def batched_update_step(thetas, opt_states, lrs, lambda_taus, scenarios, base, m
         updates = jax.tree_util.tree_map(lambda u: -lr * u, updates)
         return optax.apply_updates(theta, updates), state, b, grads, _global_norm(grads)
 
-    return jax.vmap(one)(thetas, opt_states, lrs, lambda_taus)
+    return jax.vmap(one)(thetas, opt_states, lrs, lambdas)
 
 
 def stack(trees: list):
@@ -654,7 +706,7 @@ def lr_spread(lr: float, members: int, spread: float = 4.0) -> np.ndarray:
 
 def run_gradient_batch(theta0: dict, base, param: Parametrisation, cfg: ObjectiveConfig,
                        opt_cfg: OptimiserConfig, batch_fn: Callable[[int], Any],
-                       budget: Budget, *, lrs=None, lambda_taus=None,
+                       budget: Budget, *, lrs=None, lambda_taus=None, lambda_chatterings=None,
                        heldout: HeldOut | None = None, eval_every: int = 10, model=None,
                        reference=None, progress=None, batch_size: int | None = None,
                        select: str = "best", name: str = "gradient",
@@ -668,6 +720,8 @@ def run_gradient_batch(theta0: dict, base, param: Parametrisation, cfg: Objectiv
       lambda_taus: (R,) per-member λ_τ (default: ``cfg.lambda_tau`` for all).
         With distinct λ_τ the members solve different problems:
         :func:`run_gradient_batch` then returns one result per member.
+      lambda_chatterings: (R,) per-member λ_c (default: ``cfg.lambda_chattering``
+        for all); with ``lambda_taus`` only.
       budget: rollouts (R·B per step) and/or seconds; ``step_cap`` (default
         ``opt_cfg.steps`` when the budget has no rollout limit and no seconds)
         caps the steps.
@@ -686,6 +740,11 @@ def run_gradient_batch(theta0: dict, base, param: Parametrisation, cfg: Objectiv
     lams = np.asarray([cfg.lambda_tau] * R if lambda_taus is None else lambda_taus, float)
     if len(lams) != R:
         raise ConfigError("lambda_taus", list(lams), f"must have {R} values, one per member")
+    lam_c = np.asarray([cfg.lambda_chattering] * R if lambda_chatterings is None
+                       else lambda_chatterings, float)
+    if len(lam_c) != R or (lambda_chatterings is not None and not per_member):
+        raise ConfigError("lambda_chatterings", list(lam_c),
+                          f"must have {R} values, one per member, with lambda_taus")
     theta0 = jax.tree_util.tree_map(jnp.asarray, theta0)
     dtype = jax.tree_util.tree_leaves(theta0)[0].dtype
     thetas = stack([theta0] * R)
@@ -695,7 +754,7 @@ def run_gradient_batch(theta0: dict, base, param: Parametrisation, cfg: Objectiv
     bsz = _batch_size(scen0, batch_size)
     static = dict(param=param, cfg=cfg, clip_norm=float(opt_cfg.clip_norm),
                   mode=opt_cfg.gradient_mode)
-    lams_a = jnp.asarray(lams, dtype)
+    lams_a = jnp.asarray(np.stack([lams, lam_c], axis=1), dtype)
     step_fn, compile_s = aot_compile(batched_update_step, thetas, states, jnp.asarray(lrs, dtype),
                                      lams_a, scen0, base_arr, model, reference, **static)
 
@@ -711,6 +770,7 @@ def run_gradient_batch(theta0: dict, base, param: Parametrisation, cfg: Objectiv
             offers.append((r if per_member else 0, [(th, br)]))
             records.append((r, br, gains_to_dict(decode(th, base, param)),
                             {"lr": float(lr_t[r]), "lambda_tau": float(lams[r]),
+                             "lambda_chattering": float(lam_c[r]),
                              "grad_norm": float(gnorm[r])}))
             bad = first_non_finite(member(grads, r))
             if bad is not None and error is None:

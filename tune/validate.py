@@ -10,7 +10,17 @@ against the paper's:
 - T5(g) ≤ T5 of the paper's gains (1.745 s, eq. 29 + eq. 37);
 - every run converges (|e1| ≤ tol) within the gains' own T5, none diverges;
 - ISE (median) or peak |τ| (95 % quantile) at least ``improvement`` lower
-  than with the paper's gains, and the other no higher.
+  than with the paper's gains, and the other no higher;
+- no metric of :data:`METRICS` (convergence time, ISE, IAE, RMSE, the
+  steady-state RMSE, peak |τ|, chattering, the steady-state chattering, the
+  observer's error) higher than with the paper's gains (by more than
+  :data:`WORSE_TOLERANCE`): the table shows each, and marks each one that
+  got worse.
+
+``ftdo tune`` runs the study on its ``[scenarios]`` and, unless they already
+draw it or ``[tune] validate_noise`` is off, a second time with the sensor
+noise family on (:func:`noise_scenarios`): chattering is what sensor noise
+does to the torque, and it decides whether gains can run on hardware.
 
 Under a sampled controller (``control``, the ``[control]`` table) every study
 runs it, as the tuner's objective did, and the table adds the steady-state
@@ -65,20 +75,75 @@ def validate(gains: dict, scenarios, nominal, *, n: int, seed: int, t_final: flo
 #: The sampled controller's check: steady-state RMS error and chattering this much lower.
 SAMPLED_IMPROVEMENT = 0.3
 
+#: Every metric of the held-out table, each judged against the paper's gains
+#: (lower is better for all): ``(metric, quantile, label)``; a metric of
+#: :class:`ftdo_jax.metrics.Metrics`, the quantile of its study statistic.
+METRICS = (
+    ("convergence_time", "q95", "convergence time q95 [s]"),
+    ("ise", "q50", "ISE median [rad² s]"),
+    ("iae", "q50", "IAE median [rad s]"),
+    ("rmse", "q50", "RMSE median [rad]"),
+    ("rmse_ss", "q50", "RMSE after T5 median [rad]"),
+    ("peak_torque", "q95", "peak |τ| q95 [N m]"),
+    ("chattering", "q50", "chattering median [N m/s]"),
+    ("chattering_ss", "q50", "chattering after T5 median [N m/s]"),
+    ("observer_rms", "q50", "observer error after T4 median [rad/s²]"),
+)
 
-def _q(summary: dict, metric: str, q: str):
-    v = summary["metrics"][metric][q]
-    return float("inf") if v is None else float(v)
+
+def _below(change, bound) -> bool:
+    """``change`` ≤ ``bound``; False where there is no change to judge (None)."""
+    return change is not None and change <= bound
+
+
+def _value(summary: dict, metric: str, q: str):
+    """The statistic, or None where the study has no value (a window that holds no
+    sample: NaN in every run) or does not list the metric."""
+    m = summary.get("metrics", {}).get(metric)
+    if m is None or m.get(q) is None:
+        return None
+    return float(m[q])
+
+
+#: A metric is worse when the tuned value exceeds the paper's gains' by more than
+#: this fraction: a change in the third digit (a steady state that follows the
+#: reference and the force, not the gains) is no change.
+WORSE_TOLERANCE = 0.01
+
+
+def metric_changes(paper: dict, tuned: dict) -> dict:
+    """Every metric of :data:`METRICS` that both summaries hold:
+    ``{metric: {quantile, paper, tuned, change, worse}}``, ``change`` the
+    relative change tuned/paper − 1 and ``worse`` whether the tuned value is
+    higher by more than :data:`WORSE_TOLERANCE` (a metric without a value in
+    either study is left out)."""
+    out = {}
+    for metric, q, label in METRICS:
+        p, t = _value(paper, metric, q), _value(tuned, metric, q)
+        if p is None or t is None:
+            continue
+        change = (0.0 if t == p else float("inf")) if p == 0.0 else t / p - 1.0
+        out[metric] = {"quantile": q, "label": label, "paper": p, "tuned": t,
+                       "change": change, "worse": change > WORSE_TOLERANCE}
+    return out
 
 
 def criteria(paper: dict, tuned: dict, *, t5_max: float, improvement: float | None = None,
              sampled: bool = False) -> dict:
     """Whether ``tuned`` passes against ``paper`` (two :func:`validate` summaries);
-    ``sampled``: the sampled controller's check (module docstring)."""
+    ``sampled``: the sampled controller's check (module docstring).
+
+    Besides the checks of the module docstring, every metric of :data:`METRICS`
+    is compared (``metrics``, :func:`metric_changes`): the gains pass only if
+    none of them is worse than with the paper's gains (``worse`` names those
+    that are)."""
     improvement = (SAMPLED_IMPROVEMENT if sampled else 0.2) if improvement is None else improvement
+
     def change(metric, q):
-        t, p = _q(tuned, metric, q), _q(paper, metric, q)
-        if p == 0.0:  # e.g. a window that holds no sample: no change if both are 0
+        t, p = _value(tuned, metric, q), _value(paper, metric, q)
+        if t is None or p is None:  # a window that holds no sample: nothing to compare
+            return None
+        if p == 0.0:
             return 0.0 if t == 0.0 else float("inf")
         return t / p - 1.0
 
@@ -87,62 +152,114 @@ def criteria(paper: dict, tuned: dict, *, t5_max: float, improvement: float | No
     if sampled:
         d_rss, d_css = change("rmse_ss", "q50"), change("chattering_ss", "q50")
         out.update(rmse_ss_median_change=d_rss, chattering_ss_median_change=d_css)
-        improves = d_rss <= -improvement and d_css <= -improvement
+        improves = _below(d_rss, -improvement) and _below(d_css, -improvement)
     else:
-        improves = (d_ise <= -improvement and d_pk <= 0.0) or (d_pk <= -improvement
-                                                                 and d_ise <= 0.0)
+        improves = (_below(d_ise, -improvement) and _below(d_pk, 0.0)) or (
+            _below(d_pk, -improvement) and _below(d_ise, 0.0))
+    metrics = metric_changes(paper, tuned)
+    worse = [m for m, v in metrics.items() if v["worse"]]
     checks = {
         "T5_within_bound": tuned["T5"] <= t5_max + 1e-12,
         "all_converged_within_T5": tuned["fraction_converged_within_T5"] == 1.0,
         "none_diverged": tuned["n_diverged"] == 0,
         "improves_by_fraction": improves,
+        "no_metric_worse": not worse,
     }
     return {**out, "improvement": improvement, "sampled": sampled, "t5_max": t5_max,
-            "checks": checks, "passed": all(checks.values())}
+            "metrics": metrics, "worse": worse, "checks": checks,
+            "passed": all(checks.values())}
+
+
+def noise_scenarios(scenarios):
+    """The held-out study's second distribution: ``scenarios`` with the sensor
+    noise family on (None when it already is), so that the effect of noise on
+    the tuned gains is always reported."""
+    import dataclasses
+
+    if scenarios.has("noise"):
+        return None
+    return dataclasses.replace(scenarios, families=scenarios.families + ("noise",))
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "—"
+    a = abs(v)
+    return f"{v:.4g}" if a == 0 or 1e-3 <= a < 1e5 else f"{v:.3e}"
 
 
 def result_table(summaries: dict, crit: dict | None, *, n: int, seed: int, t_final: float,
-                 control=None) -> str:
-    """``result.md``'s validation table (Markdown); under a sampled ``control`` with
-    the steady-state chattering's median and 95 % quantile."""
+                 control=None, study: str = "[scenarios]") -> str:
+    """One held-out study's section of ``result.md`` (Markdown): every gain set's
+    convergence, divergence and every metric of :data:`METRICS`, then the
+    checks, each metric that got worse than with the paper's gains marked
+    **worse**."""
     ss = control is not None
+    labels = [label for _, _, label in METRICS]
+    keys = [(m, q) for m, q, _ in METRICS]
     lines = [f"Held-out study: {n} scenarios x {t_final:g} s, seed {seed} "
-             "(never used in training), the tuning distribution"
+             f"(never used in training), drawn from {study}"
              + (", the sampled controller." if ss else "."), "",
-             "| gains | T5 bound [s] | converged within T5 | diverged | ISE median [rad² s] "
-             "| peak \\|τ\\| q95 [N m] | conv. time max [s] | RMSE median [rad] |"
-             + (" RMSE after T5 median / q95 [rad] | chattering after T5 median / q95 "
-                "[N m/s] |" if ss else ""),
-             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"
-             + (" ---: | ---: |" if ss else "")]
+             "| gains | T5 bound [s] | converged within T5 | diverged | "
+             + " | ".join(x.replace("|", "\\|") for x in labels) + " |",
+             "| --- | ---: | ---: | ---: |" + " ---: |" * len(labels)]
+    worse = set(crit["worse"]) if crit is not None else set()
     for label, s in summaries.items():
-        cmax = s.get("convergence_time_max")
-        lines.append(
-            f"| {label} | {s['T5']:.3f} | {100 * s['fraction_converged_within_T5']:.1f} % | "
-            f"{s['n_diverged']} | {_q(s, 'ise', 'q50'):.5f} | {_q(s, 'peak_torque', 'q95'):.1f} | "
-            f"{'—' if cmax is None else f'{cmax:.3f}'} | {_q(s, 'rmse', 'q50'):.5f} |"
-            + (f" {_q(s, 'rmse_ss', 'q50'):.3g} / {_q(s, 'rmse_ss', 'q95'):.3g} |"
-               f" {_q(s, 'chattering_ss', 'q50'):.4g} / {_q(s, 'chattering_ss', 'q95'):.4g} |"
-               if ss else ""))
+        tuned = label != "paper"
+        cells = []
+        for m, q in keys:
+            v = _value(s, m, q)
+            cell = _fmt(v)
+            if tuned and m in worse:
+                cell += " **worse**"
+            cells.append(cell)
+        lines.append(f"| {label} | {s['T5']:.3f} | {100 * s['fraction_converged_within_T5']:.1f} % "
+                     f"| {s['n_diverged']} | " + " | ".join(cells) + " |")
     if crit is not None:
         c = crit["checks"]
         if crit.get("sampled"):
             better = (f"≥ {100 * crit['improvement']:.0f} % lower RMSE after T5 and chattering "
                       "after T5 (medians)")
-            vs = (f"RMSE after T5 median {100 * crit['rmse_ss_median_change']:+.1f} %, "
-                  f"chattering after T5 median {100 * crit['chattering_ss_median_change']:+.1f} %"
-                  f", ISE median {100 * crit['ise_median_change']:+.1f} %")
         else:
             better = (f"≥ {100 * crit['improvement']:.0f} % lower ISE median or peak q95, the "
                       "other no higher")
-            vs = (f"ISE median {100 * crit['ise_median_change']:+.1f} %, peak |τ| q95 "
-                  f"{100 * crit['peak_q95_change']:+.1f} %")
-        lines += ["", f"Against the paper's gains: {vs}.", "",
-                  "| check | result |", "| --- | --- |",
-                  f"| T5 ≤ {crit['t5_max']:.3f} s | {'yes' if c['T5_within_bound'] else 'NO'} |",
-                  f"| every run converges within T5 | "
-                  f"{'yes' if c['all_converged_within_T5'] else 'NO'} |",
-                  f"| no run diverges | {'yes' if c['none_diverged'] else 'NO'} |",
-                  f"| {better} | {'yes' if c['improves_by_fraction'] else 'NO'} |",
-                  "", f"**{'Passed' if crit['passed'] else 'Not passed'}.**"]
+        yes = lambda ok: "yes" if ok else "NO"  # noqa: E731
+        lines += ["", "| check | result |", "| --- | --- |",
+                  f"| T5 ≤ {crit['t5_max']:.3f} s | {yes(c['T5_within_bound'])} |",
+                  f"| every run converges within T5 | {yes(c['all_converged_within_T5'])} |",
+                  f"| no run diverges | {yes(c['none_diverged'])} |",
+                  f"| {better} | {yes(c['improves_by_fraction'])} |"]
+        for v in crit["metrics"].values():
+            lines.append(f"| {v['label'].replace('|', chr(92) + '|')}: {_fmt(v['tuned'])} "
+                         f"against {_fmt(v['paper'])} ({100 * v['change']:+.1f} %) | "
+                         + ("**worse**" if v["worse"] else "no worse") + " |")
+        lines += ["", f"**{'Passed' if crit['passed'] else 'Not passed'}**"
+                  + ("." if crit["passed"] or not crit["worse"] else
+                     ": worse than the paper's gains in " + ", ".join(crit["worse"]) + ".")]
     return "\n".join(lines)
+
+
+#: The held-out studies of ``ftdo tune``, by key of ``result.json``'s validation.
+STUDIES = {"scenarios": "[scenarios]", "noise": "[scenarios] + sensor noise"}
+
+
+def verdict_lines(studies: dict) -> list[str]:
+    """The terminal's view of the held-out studies (``{key: criteria}``, keys of
+    :data:`STUDIES`): each metric's change against the paper's gains per study,
+    **worse** marked, and the verdict naming what failed."""
+    names = list(studies)
+    head = f"{'change against the paper':<42}" + "".join(f"{STUDIES[k]:>28}" for k in names)
+    lines = [head]
+    for metric, _, label in METRICS:
+        cells = []
+        for k in names:
+            v = studies[k]["metrics"].get(metric)
+            cells.append("—" if v is None else
+                         f"{100 * v['change']:+.1f} %" + (" WORSE" if v["worse"] else ""))
+        if any(c != "—" for c in cells):
+            lines.append(f"{label:<42}" + "".join(f"{c:>28}" for c in cells))
+    failed = [f"{c} ({STUDIES[k]})" for k in names for c, ok in studies[k]["checks"].items()
+              if not ok and c != "no_metric_worse"]
+    failed += [f"{m} worse ({STUDIES[k]})" for k in names for m in studies[k]["worse"]]
+    lines.append("verdict: " + ("passed" if not failed else "not passed: " + ", ".join(failed)))
+    return lines
