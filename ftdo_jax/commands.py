@@ -119,24 +119,27 @@ def add_control_options(p: argparse.ArgumentParser) -> None:
     """The sampled controller's options (a ``[control]`` table in ``--config`` sets
     them too; options override it). Without ``--control-period`` the loop is the
     paper's continuous one."""
+    from ftdo_jax.sampled import ControlConfig
+
+    d = ControlConfig()  # the defaults, stated from the one place that defines them
     g = p.add_argument_group("sampled-data control (docs/sampled.md)")
     g.add_argument("--control-period", type=float, metavar="S",
                    help="the controller's tick [s], a whole multiple of the plant step dt (default: none, "
                         "the continuous loop)")
     g.add_argument("--delay-ticks", type=int, metavar="K",
-                   help="torque computed at a tick is applied K ticks later (default 0)")
+                   help=f"torque computed at a tick is applied K ticks later (default {d.delay_ticks})")
     g.add_argument("--encoder-counts", type=int, metavar="N",
                    help="the law sees q rounded to 2π/N (default: exact angles)")
     g.add_argument("--velocity", choices=("true", "difference", "filtered"),
                    help="the law's q̇: the true one, the backward difference of the measured "
-                        "angles, or that difference low-passed (default true)")
+                        f"angles, or that difference low-passed (default {d.velocity})")
     g.add_argument("--velocity-cutoff-hz", type=float, metavar="HZ",
-                   help="cut-off of --velocity filtered (default 100)")
+                   help=f"cut-off of --velocity filtered (default {d.velocity_cutoff_hz:g})")
     g.add_argument("--torque-limit", type=float, metavar="NM",
                    help="|τ| limit on the applied torque [N m] (default: none)")
     g.add_argument("--observer-torque", choices=("applied", "commanded"),
-                   help="the torque the FTDO integrates: the applied one (anti-windup, "
-                        "default) or the law's own")
+                   help="the torque the FTDO integrates: the applied one (anti-windup) or the "
+                        f"law's own (default {d.observer_torque})")
 
 
 def resolve_control(args, table: dict | None, dt: float):
