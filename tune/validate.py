@@ -245,19 +245,20 @@ STUDIES = {"scenarios": "[scenarios]", "noise": "[scenarios] + sensor noise"}
 
 def verdict_lines(studies: dict) -> list[str]:
     """The terminal's view of the held-out studies (``{key: criteria}``, keys of
-    :data:`STUDIES`): each metric's change against the paper's gains per study,
-    **worse** marked, and the verdict naming what failed."""
+    :data:`STUDIES`): each metric of the tuned and the paper's gains and its
+    change, per study, WORSE marked, and the verdict naming what failed."""
     names = list(studies)
-    head = f"{'change against the paper':<42}" + "".join(f"{STUDIES[k]:>28}" for k in names)
+    head = f"{'tuned / paper (change)':<42}" + "".join(f"{STUDIES[k]:>44}" for k in names)
     lines = [head]
     for metric, _, label in METRICS:
         cells = []
         for k in names:
             v = studies[k]["metrics"].get(metric)
             cells.append("—" if v is None else
-                         f"{100 * v['change']:+.1f} %" + (" WORSE" if v["worse"] else ""))
+                         f"{_fmt(v['tuned'])} / {_fmt(v['paper'])} ({100 * v['change']:+.1f} %)"
+                         + (" WORSE" if v["worse"] else ""))
         if any(c != "—" for c in cells):
-            lines.append(f"{label:<42}" + "".join(f"{c:>28}" for c in cells))
+            lines.append(f"{label:<42}" + "".join(f"{c:>44}" for c in cells))
     failed = [f"{c} ({STUDIES[k]})" for k in names for c, ok in studies[k]["checks"].items()
               if not ok and c != "no_metric_worse"]
     failed += [f"{m} worse ({STUDIES[k]})" for k in names for m in studies[k]["worse"]]
