@@ -595,6 +595,11 @@ def test_ftdo_eqs_30_31(seed, eps):
     # |E| up to 3: tanh(E) and E differ (κ4 tanh(E), not κ4 E)
     E = signed(rng, 2, 0.3, 3.0)
     close(observer.observer_estimate(jnp.asarray(E), gains, eps), np_omega_hat(gn, E))
+    # inside the regularisation band the observer's powers take its eps (0.05 here)
+    Es = signed(rng, 2, 0.001, 0.04)
+    want = (gn["kappa1"] * Es + gn["kappa2"] * np_sig_eps(Es, gn["alpha1"], 0.05)
+            + gn["kappa3"] * np_sig_eps(Es, gn["beta1"], 0.05) + gn["kappa4"] * np.tanh(Es))
+    close(observer.observer_estimate(jnp.asarray(Es), gains, 0.05), want)
     q, tau = signed(rng, 2, 0.05, 3.0), signed(rng, 2, 0.5, 5.0)
     nom = np.linalg.solve(np_M(P, q), tau - np_C(P, q, v) @ v - np_G(P, q))
     close(observer.nominal_acceleration(arm, jnp.asarray(q), jnp.asarray(v), jnp.asarray(tau)),
@@ -969,3 +974,13 @@ def test_nstsmc_validation_bounds_of_the_exponents():
     for kw in [dict(k1=(100.0, 0.0)), dict(tau0="x"), dict(compensation="x"), dict(a=1.0)]:
         with pytest.raises(ConfigError):
             nstsmc_rate.validate_nstsmc_rate_gains(dataclasses.replace(r, **kw))
+
+
+def test_refusals_name_the_value_and_what_is_allowed():
+    """The equation modules' own refusals name the field, the value and the range."""
+    with pytest.raises(ConfigError) as exc:
+        sig(jnp.asarray([0.5]), 0.5, -1.0)
+    assert exc.value.value == -1.0 and ">= 0" in str(exc.value.allowed)
+    with pytest.raises(ConfigError) as exc:
+        bounds.fixed_time_bounds(Gains(), theta=1.5)
+    assert exc.value.value == 1.5 and "(0, 1]" in str(exc.value.allowed)
