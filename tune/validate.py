@@ -139,24 +139,20 @@ def criteria(paper: dict, tuned: dict, *, t5_max: float, improvement: float | No
     that are)."""
     improvement = (SAMPLED_IMPROVEMENT if sampled else 0.2) if improvement is None else improvement
 
-    def change(metric, q):
-        t, p = _value(tuned, metric, q), _value(paper, metric, q)
-        if t is None or p is None:  # a window that holds no sample: nothing to compare
-            return None
-        if p == 0.0:
-            return 0.0 if t == 0.0 else float("inf")
-        return t / p - 1.0
+    metrics = metric_changes(paper, tuned)
 
-    d_ise, d_pk = change("ise", "q50"), change("peak_torque", "q95")
+    def change(metric):  # METRICS' quantile; None: no value to compare (an empty window)
+        return metrics[metric]["change"] if metric in metrics else None
+
+    d_ise, d_pk = change("ise"), change("peak_torque")
     out = {"ise_median_change": d_ise, "peak_q95_change": d_pk}
     if sampled:
-        d_rss, d_css = change("rmse_ss", "q50"), change("chattering_ss", "q50")
+        d_rss, d_css = change("rmse_ss"), change("chattering_ss")
         out.update(rmse_ss_median_change=d_rss, chattering_ss_median_change=d_css)
         improves = _below(d_rss, -improvement) and _below(d_css, -improvement)
     else:
         improves = (_below(d_ise, -improvement) and _below(d_pk, 0.0)) or (
             _below(d_pk, -improvement) and _below(d_ise, 0.0))
-    metrics = metric_changes(paper, tuned)
     worse = [m for m, v in metrics.items() if v["worse"]]
     checks = {
         "T5_within_bound": tuned["T5"] <= t5_max + 1e-12,
