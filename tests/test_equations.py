@@ -18,6 +18,7 @@ module as its test command.
 """
 
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -764,6 +765,148 @@ def test_online_accumulators(seed, case):
     # a partial accumulator keeps only what was asked for (and what that needs)
     part = online.init_accumulator(2, jnp.float64, fields=("ss_chatter",))
     assert part.prev_tau is not None and part.ss_count is not None and part.sum_sq is None
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_metric_edges_ties_and_one_sample_windows(seed):
+    """The metrics at their edges, in the library and online: an error exactly at
+    tol is not over it ("exceeds"), windows that start exactly on a sample include
+    it, a window of one sample has a value (not NaN), only the first sample over
+    tol gives its time, the time axis need not start at 0."""
+    rng = np.random.default_rng(seed)
+    h, t, _, e1, tau, omega, omega_hat = rand_signals(rng, N=12)
+    t = t + rng.uniform(0.5, 2.0)  # t_0 > 0
+    N = len(t) - 1
+    zero = np.zeros_like(e1)  # q_ref = 0: e1 = q exactly, so a tie stays a tie
+    tie, first = e1.copy(), e1.copy()
+    tol_tie = 0.5 * float(np.max(np.abs(e1)))
+    tie[0], tie[N - 3], tie[N - 2:] = 2 * tol_tie, [tol_tie, 0.0], 0.1 * tol_tie
+    tol_first = float(np.max(np.abs(e1[1:]))) * 1.0001
+    first[0] = 2 * tol_first
+    # (errors, tol, t_obs, t_ss): one-sample observer window, one-step chattering
+    # window; windows that start exactly on a sample
+    for e, tol, t_obs, t_ss in [(tie, tol_tie, t[N], t[N - 1]),
+                                (first, tol_first, t[3], t[5])]:
+        want = np_metrics(h, t, e, tau, omega, omega_hat, tol, t_obs, t_ss)
+        assert np.isfinite(want["observer_rms"]) and np.isfinite(want["chattering_ss"])
+        close(metrics.convergence_time(jnp.asarray(t), jnp.asarray(e), tol),
+              want["convergence_time"])
+        traj = Trajectory(t=jnp.asarray(t), q=jnp.asarray(e), dq=jnp.asarray(zero),
+                          q_ref=jnp.asarray(zero), tau=jnp.asarray(tau),
+                          omega=jnp.asarray(omega), omega_hat=jnp.asarray(omega_hat),
+                          ctrl_state=(), diverged=jnp.asarray(False),
+                          t_diverged=jnp.asarray(jnp.inf))
+        got = metrics.trajectory_metrics(traj, tol=tol, t_obs=t_obs, t_ss=t_ss)._asdict()
+        for k, v in want.items():
+            close(got[k], v, rtol=1e-11)
+        # online, on times counted from 0 (as the rollout counts them)
+        s = t - t[0]
+        want = np_metrics(h, s, e, tau, omega, omega_hat, tol, s[N] if t_obs == t[N] else s[3],
+                          s[N - 1] if t_ss == t[N - 1] else s[5])
+        acc = online.init_accumulator(2, jnp.float64)
+        for k in range(N + 1):
+            acc = online.accumulate(acc, k, s[k], jnp.asarray(e[k]), jnp.asarray(tau[k]),
+                                    jnp.asarray(omega[k]), jnp.asarray(omega_hat[k]), tol=tol,
+                                    t_obs=t_obs - t[0], last=k == N, t_ss=t_ss - t[0])
+        got = online.finalize(acc, n_samples=N + 1, h=h, n_joints=2)._asdict()
+        for k, v in want.items():
+            close(got[k], v, rtol=1e-11)
+
+
+def test_trajectory_metrics_defaults_and_jit():
+    """t_obs defaults to 0 (every sample), and the function runs under jit (no
+    concrete check of a traced t)."""
+    rng = np.random.default_rng(5)
+    h, t, q_ref, e1, tau, omega, omega_hat = rand_signals(rng)
+    traj = Trajectory(t=jnp.asarray(t), q=jnp.asarray(q_ref + e1), dq=jnp.zeros_like(q_ref),
+                      q_ref=jnp.asarray(q_ref), tau=jnp.asarray(tau), omega=jnp.asarray(omega),
+                      omega_hat=jnp.asarray(omega_hat), ctrl_state=(),
+                      diverged=jnp.asarray(False), t_diverged=jnp.asarray(jnp.inf))
+    want = np_metrics(h, t, e1, tau, omega, omega_hat, metrics.DEFAULT_TOL, 0.0, 0.2)
+    close(metrics.trajectory_metrics(traj, t_ss=0.2).observer_rms, want["observer_rms"])
+    got = jax.jit(lambda tr: metrics.trajectory_metrics(tr, tol=1e-3, t_obs=0.1, t_ss=0.2))(traj)
+    close(got.ise, np_metrics(h, t, e1, tau, omega, omega_hat, 1e-3, 0.1, 0.2)["ise"])
+
+
+def test_accumulate_each_sum_alone_and_its_dtypes():
+    """Each sum kept alone equals the same sum kept with all others; ``last``
+    defaults to False; no sum changes dtype (a scan carry)."""
+    rng = np.random.default_rng(7)
+    h, t, q_ref, e1, tau, omega, omega_hat = rand_signals(rng, N=8)
+    N = len(t) - 1
+    kw = dict(tol=float(np.median(np.abs(e1))), t_obs=t[2], t_ss=t[3], temperature=3.0,
+              sharpness=0.5)
+
+    def run(fields, last=True):
+        acc = online.init_accumulator(2, jnp.float64, fields=fields)
+        for k in range(N + 1):
+            new = online.accumulate(acc, k, t[k], jnp.asarray(e1[k]), jnp.asarray(tau[k]),
+                                    jnp.asarray(omega[k]), jnp.asarray(omega_hat[k]),
+                                    **({"last": k == N} if last or k == N else {}), **kw)
+            for a, b in zip(acc, new, strict=True):
+                assert (a is None) == (b is None) and (a is None or a.dtype == b.dtype)
+            acc = new
+        return acc
+
+    full = run(online.Accumulator._fields)
+    helpers = {"prev_tau", "obs_count", "ss_count", "prev_in_ss", "ss_sq_count"}  # kept with
+    for f in set(online.Accumulator._fields) - helpers:  # the sum that needs them
+        close(getattr(run((f,)), f), getattr(full, f))
+    for a, b in zip(run(online.Accumulator._fields, last=False), full, strict=True):
+        close(a, b)
+
+
+class _Y(NamedTuple):
+    q: jax.Array
+    dq: jax.Array
+
+
+class _Out(NamedTuple):
+    q_ref: jax.Array
+    tau: jax.Array
+    omega: jax.Array
+    omega_hat: jax.Array
+
+
+def _toy_field(t, y, args):
+    """A damped oscillator tracking sin t, with a torque, ω and ω̂ to record."""
+    q_ref = jnp.stack([jnp.sin(t), jnp.cos(t)])
+    tau = -4.0 * (y.q - q_ref) - y.dq
+    omega = jnp.stack([jnp.sin(3 * t), t])
+    return _Y(y.dq, tau), _Out(q_ref, tau, omega, omega + 0.1 * y.q)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_recorders_equal_the_metrics_of_the_trajectory(dtype):
+    """The study's online recorder (and the tuner's sums recorder with its
+    defaults) over a rollout equal the metrics of the same rollout's saved
+    trajectory, in the rollout's dtype."""
+    from ftdo_jax.integrate import rollout, trajectory_recorder
+
+    dt, n = 0.01, 60
+    y0 = _Y(jnp.asarray([0.3, -0.2], dtype), jnp.zeros(2, dtype))
+    run = lambda rec: rollout(_toy_field, y0, None, dt=dt, n_steps=n, recorder=rec,  # noqa: E731
+                              include_final=True)
+    ys, outs = run(trajectory_recorder()).saved
+    t = np.arange(n + 1) * dt
+    e1 = np.asarray(ys.q - outs.q_ref, float)
+    tol, t_obs, t_ss = float(np.max(np.abs(e1[n // 2]))), 0.105, 0.205
+    want = np_metrics(dt, t, e1, np.asarray(outs.tau, float), np.asarray(outs.omega, float),
+                      np.asarray(outs.omega_hat, float), tol, t_obs, t_ss)
+    rtol = 1e-11 if dtype == jnp.float64 else 1e-4
+    got = run(online.metrics_recorder(2, dtype, h=dt, tol=tol, t_obs=t_obs, t_ss=t_ss)).record
+    for k, v in want.items():
+        assert getattr(got, k).dtype == dtype, k
+        close(getattr(got, k), v, rtol=rtol)
+    want0 = np_metrics(dt, t, e1, np.asarray(outs.tau, float), np.asarray(outs.omega, float),
+                       np.asarray(outs.omega_hat, float), 0.0, 0.0, t_ss)
+    sums = run(online.sums_recorder(2, dtype, ("last_over", "obs_sum", "sum_sq"),
+                                    lambda acc, n_steps: acc)).record
+    assert sums.peak is None and sums.sum_sq.dtype == dtype
+    close(sums.last_over, n if np.isinf(want0["convergence_time"]) else
+          round(want0["convergence_time"] / dt))
+    close(np.sqrt(sums.obs_sum / (2 * (n + 1))), want0["observer_rms"], rtol=rtol)
+    close(dt * sums.sum_sq, want0["ise"], rtol=rtol)
 
 
 def test_init_accumulator_refuses_unknown_sums():
