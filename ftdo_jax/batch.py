@@ -66,7 +66,8 @@ BATCH_LAYOUTS = ("soa", "vmap")
 def closed_loop_batch(controller, eps: float, setup, inputs, shared_inputs, *,
                       recorder: Recorder = FINAL_STATE, dt: float, n_steps, layout: str = "soa",
                       model_is_plant: bool = False, q_bound=100.0, include_final: bool = False,
-                      checkpoint=False, control=None, max_delay: int | None = None) -> Rollout:
+                      checkpoint=False, control=None, max_delay: int | None = None,
+                      compact: bool = False) -> Rollout:
     """The one rollout of the closed loop over a batch (batch-leading results).
 
     Args:
@@ -84,7 +85,7 @@ def closed_loop_batch(controller, eps: float, setup, inputs, shared_inputs, *,
       model_is_plant: the controller's model is the plant (see
         :func:`~ftdo_jax.closed_loop.make_vector_field`).
       q_bound: |q| beyond this [rad] counts as divergence (may be traced).
-      include_final, checkpoint: as for :func:`~ftdo_jax.integrate.rollout`.
+      include_final, checkpoint, compact: as for :func:`~ftdo_jax.integrate.rollout`.
       control: a :class:`~ftdo_jax.sampled.ControlConfig` (None: the continuous loop).
       max_delay: the sampled controller's numbers come per sample from
         ``LoopArgs.control`` (:func:`ftdo_jax.sampled.make_sampled_loop`).
@@ -102,7 +103,8 @@ def closed_loop_batch(controller, eps: float, setup, inputs, shared_inputs, *,
         return jnp.all(jnp.abs(y.q) <= q_bound)
 
     kw = dict(dt=dt, n_steps=n_steps, recorder=recorder, bounded=bounded,
-              include_final=include_final, checkpoint=checkpoint, tick=loop.tick)
+              include_final=include_final, checkpoint=checkpoint, tick=loop.tick,
+              compact=compact)
     if layout == "vmap":
         def one(x):
             args, q0, dq0 = setup(x, shared_inputs)

@@ -84,6 +84,35 @@ def all_finite(tree):
     return ok
 
 
+def _depending_on(source, tree):
+    """``tree``, value for value, made to depend on every float leaf of ``source``.
+
+    Each float leaf x of ``tree`` becomes ``where(True, x, s)`` with s a sum of
+    ``source``'s float leaves: the same value (XLA folds the select), but under
+    ``jax.jvp``, ``jax.vmap`` or ``jax.grad`` with respect to ``source`` the
+    loop's initial carry already has the tangents, batch axes and unknowns that
+    its body gives it. ``lax.scan`` and its nested scans (the RK4 stages, the
+    checkpointed chunks) then reach their fixpoint on the first trace of the
+    body instead of tracing it again per level of nesting, which for a large
+    body (a spatial arm's dynamics) is most of the time to build a gradient.
+    """
+    floats = [x for x in jax.tree_util.tree_leaves(source)
+              if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.inexact)]
+    if not floats:
+        return tree
+    s = floats[0].sum()
+    for x in floats[1:]:
+        s = s + x.sum().astype(s.dtype)
+
+    def seed(x):
+        x = jnp.asarray(x)
+        if not jnp.issubdtype(x.dtype, jnp.inexact):
+            return x
+        return jnp.where(True, x, s.astype(x.dtype))
+
+    return jax.tree_util.tree_map(seed, tree)
+
+
 # --------------------------------------------------------------------------- recorders
 
 
@@ -290,7 +319,7 @@ def rollout(f, y0, args, *, dt: float, n_steps, recorder: Recorder = FINAL_STATE
         return jnp.asarray(False), jnp.asarray(jnp.inf, dtype)
 
     div0, t_div0 = call(start, y0, spread=True)
-    carry = (y0, div0, t_div0, call(recorder.init, y0, spread=True))
+    carry = _depending_on(args, (y0, div0, t_div0, call(recorder.init, y0, spread=True)))
     saved = None
     if not static_n:
         carry = lax.fori_loop(0, n_iter, lambda k, c: body(c, k)[0], carry)

@@ -28,6 +28,7 @@ import pytest
 from ftdo_jax import bounds, metrics, observer, online
 from ftdo_jax.arm import (
     TwoLinkArm,
+    bias,
     coriolis_matrix,
     forward_dynamics,
     gravity_vector,
@@ -322,6 +323,66 @@ def test_eq_8_forward_and_inverse_dynamics(seed):
     close(lumped_uncertainty(arm, jnp.asarray(q), jnp.asarray(f)), -Mi @ np_J(P, q).T @ f)
 
 
+class _OwnBiasArm(TwoLinkArm):
+    """A two-link arm whose type registers its own bias (as the spatial arm does):
+    C q̇ + G plus a term of its own, so that a path that forms the bias from C and
+    G instead of calling :func:`ftdo_jax.arm.bias` gives other numbers."""
+
+
+@bias.register
+def _(arm: _OwnBiasArm, q, dq):
+    P = {k: float(getattr(arm, k)) for k in ("m1", "m2", "l1", "l2", "I1", "I2", "r1", "r2",
+                                              "g")}
+    q, dq = np.asarray(q), np.asarray(dq)
+    return jnp.asarray(np_C(P, q, dq) @ dq + np_G(P, q) + np.array([0.3, -0.7]) * q)
+
+
+@pytest.mark.parametrize("seed", SEEDS[:2])
+def test_eq_8_with_an_arm_of_its_own_bias(seed):
+    """An arm type that registers :func:`ftdo_jax.arm.bias` has eq. (8) formed with
+    it, q̈ = M⁻¹(τ − bias − Jᵀ f) and τ = M q̈ + bias; the others do not."""
+    from ftdo_jax.arm import has_own_bias
+
+    rng = np.random.default_rng(seed)
+    P = np_arm_params(rng)
+    arm = _OwnBiasArm(**P)
+    assert has_own_bias(arm) and not has_own_bias(TwoLinkArm(**P))
+    q, dq, tau, f, acc = (signed(rng, 2, 0.1, 3.0) for _ in range(5))
+    b = np_C(P, q, dq) @ dq + np_G(P, q) + np.array([0.3, -0.7]) * q
+    Mi = np.linalg.inv(np_M(P, q))
+    close(forward_dynamics(arm, *map(jnp.asarray, (q, dq, tau))), Mi @ (tau - b))
+    close(forward_dynamics(arm, *map(jnp.asarray, (q, dq, tau, f))),
+          Mi @ (tau - b - np_J(P, q).T @ f))
+    close(inverse_dynamics(arm, *map(jnp.asarray, (q, dq, acc))), np_M(P, q) @ acc + b)
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_planar_arm_optional_com_and_inertia(n):
+    """docs/planar.md: com defaults to mid-length and inertia to m·com² (a point
+    mass at the centre of mass); given values are kept; tuples, lists and arrays
+    alike; one link too."""
+    rng = np.random.default_rng(n)
+    m, L = rng.uniform(0.5, 2.0, n), rng.uniform(0.2, 0.5, n)
+    for kind in (tuple, list, jnp.asarray):
+        arm = PlanarArm(mass=kind(m.tolist()), length=kind(L.tolist()))
+        close(arm.com, L / 2)
+        close(arm.inertia, m * (L / 2) ** 2)
+    c = rng.uniform(0.05, 0.2, n)
+    arm = PlanarArm(mass=tuple(m), length=tuple(L), com=tuple(c))
+    close(arm.com, c)
+    close(arm.inertia, m * c**2)
+    arm = PlanarArm(mass=tuple(m), length=tuple(L), com=tuple(c), inertia=tuple(2 * c))
+    close(arm.inertia, 2 * c)
+
+
+def test_planar_float32_keeps_float32():
+    """A float32 chain gives float32 M and joint positions (a float32 rollout)."""
+    arm = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), default_planar_arm(3))
+    q = jnp.asarray([0.1, -0.3, 0.5], jnp.float32)
+    assert mass_matrix(arm, q).dtype == jnp.float32
+    assert joint_positions(arm, q).dtype == jnp.float32
+
+
 @pytest.mark.parametrize("n", [1, 2, 3, 5, 8, 9])
 def test_matvec_and_solve_small(n):
     rng = np.random.default_rng(n)
@@ -510,6 +571,22 @@ def test_bfttc_eqs_13_15_19(seed, eps):
     a_v, da_v = bfttc.kinematic_law_and_rate(tj, qj, dqj, gains, ref, eps)
     close(a_v, np_kinematic(gn, mn, e1, vd))
     close(da_v, np_kinematic_rate(gn, mn, e1, de1, ad), rtol=1e-10)
+
+
+@pytest.mark.parametrize("seed", SEEDS[:2])
+def test_bfttc_eq_15_inside_the_regularisation_band(seed):
+    """eq. (15) with an entry of e1 inside |x| < eps = 0.05: the law's powers take the
+    eps it is given (the C¹ form of docs/paper-notes.md, erratum 3)."""
+    rng = np.random.default_rng(seed)
+    gains = rand_gains(rng)
+    gn, mn = g_np(gains), gains.m / gains.n
+    ref, jets = rand_reference(rng)
+    t = rng.uniform(0.0, 10.0)
+    qd, vd, _, _ = jets(t)
+    e1 = np.array([0.02, -0.6]) * rng.uniform(0.5, 1.0)
+    want = (vd - gn["alpha"] * np_sig_eps(e1, 2 - mn, 0.05)
+            - gn["beta"] * np_sig_eps(e1, mn, 0.05) - gn["k0"] * e1)
+    close(bfttc.kinematic_law(jnp.asarray(t), jnp.asarray(qd + e1), gains, ref, 0.05), want)
 
 
 @pytest.mark.parametrize("eps", [0.0, 0.05])
@@ -848,12 +925,34 @@ def test_accumulate_each_sum_alone_and_its_dtypes():
             acc = new
         return acc
 
+    assert online.init_accumulator(2, jnp.float64, fields=("sum_sq",)).prev_tau is None
     full = run(online.Accumulator._fields)
     helpers = {"prev_tau", "obs_count", "ss_count", "prev_in_ss", "ss_sq_count"}  # kept with
     for f in set(online.Accumulator._fields) - helpers:  # the sum that needs them
         close(getattr(run((f,)), f), getattr(full, f))
     for a, b in zip(run(online.Accumulator._fields, last=False), full, strict=True):
         close(a, b)
+
+
+def test_accumulator_float32_and_one_joint_windows():
+    """A float32 accumulator stays float32 (a scan carry), the floor of the smooth
+    convergence time included (an error of exactly 0); on one joint, windows of one
+    sample give that sample's value."""
+    f32 = jnp.float32
+    acc = online.init_accumulator(1, f32, fields=online.Accumulator._fields)
+    kw = dict(tol=1e-3, t_obs=0.2, t_ss=0.2, temperature=2.0, sharpness=0.5)
+    samples = [(0.0, 0.3, 1.0, 0.5), (0.1, 0.0, -2.0, 0.25), (0.2, 0.02, 3.0, -1.5)]
+    for k, (t, e, tau, dw) in enumerate(samples):
+        new = online.accumulate(acc, k, jnp.asarray(t, f32), jnp.asarray([e], f32),
+                                jnp.asarray([tau], f32), jnp.zeros(1, f32),
+                                jnp.asarray([dw], f32), last=k == 2, **kw)
+        for a, b in zip(acc, new, strict=True):
+            assert a is None or (a.dtype == b.dtype and (a.dtype != jnp.float64)), a
+        acc = new
+    m = online.finalize(acc, n_samples=3, h=0.1, n_joints=1)
+    close(m.observer_rms, 1.5, rtol=1e-6)  # one sample in the window: |ω̂ − ω| there
+    close(m.rmse_ss, 0.02, rtol=1e-6)
+    assert m.ise.dtype == f32
 
 
 class _Y(NamedTuple):
@@ -1008,6 +1107,42 @@ def test_nstsmc_terms(seed):
                              gains), G["gamma"] * ((D * s)[:, None] * Z - G["sigma"] * W))
 
 
+@pytest.mark.parametrize("seed", SEEDS[:2])
+def test_nstsmc_terms_inside_the_regularisation_band(seed):
+    """The terms of eq. (47) with entries inside |x| < eps = 0.05: each signed power
+    takes the eps it is given."""
+    rng = np.random.default_rng(seed)
+    gains = rand_nstsmc(rng)
+    G = ns_np(gains)
+    eps = 0.05
+    e, de = np.array([0.02, -0.5]), np.array([-0.01, 0.8])
+    ej, dej = jnp.asarray(e), jnp.asarray(de)
+    sg = lambda x, p: np_sig_eps(x, p, eps)  # noqa: E731
+    ab, gh = G["a"] / G["b"], G["g"] / G["h"]
+    s = e + G["k2"] * sg(e, gh) + G["k3"] * sg(de, ab)
+    close(nstsmc.sliding_surface(ej, dej, gains, eps), s)
+    p = sg(de, 2 - ab)
+    close(nstsmc.equivalent_acceleration(ej, dej, gains, eps),
+          -(G["b"] / G["a"]) / G["k3"] * p
+          - (G["b"] * G["g"]) / (G["a"] * G["h"]) / G["k3"] * G["k2"] * sg(np.abs(e), gh - 1) * p)
+    sj = np.array([0.03, -0.4])
+    close(nstsmc.reaching_acceleration(jnp.asarray(sj), gains, eps),
+          -G["k4"] * sj - G["k5"] * sg(sj, G["rho"]))
+    close(nstsmc.surface_gain(dej, gains, eps), G["k3"] * ab * sg(np.abs(de), ab - 1))
+
+
+@pytest.mark.parametrize("cls", [nstsmc.NSTSMC, nstsmc_rate.NSTSMC_RATE])
+def test_nstsmc_states_take_the_dtype_of_the_state(cls):
+    """The controllers' initial states have the dtype of q0 (a float32 rollout keeps
+    float32 carries)."""
+    gains = rand_nstsmc(np.random.default_rng(0), nstsmc.NSTSMCGains if cls is nstsmc.NSTSMC
+                        else nstsmc_rate.NSTSMCRateGains)
+    q0 = jnp.asarray([0.1, -0.2], jnp.float32)
+    state = cls.init(gains, q0, jnp.zeros_like(q0))
+    for leaf in jax.tree_util.tree_leaves(state):
+        assert leaf.dtype == jnp.float32
+
+
 @pytest.mark.parametrize("seed", SEEDS)
 def test_nstsmc_law(seed):
     """τ = M (q̈_d + v_eq + v_r − ŴᵀZ) + C q̇ + G, Ŵ̇ = Γ (D s Z − σ Ŵ)."""
@@ -1121,6 +1256,11 @@ def test_nstsmc_validation_bounds_of_the_exponents():
 
 def test_refusals_name_the_value_and_what_is_allowed():
     """The equation modules' own refusals name the field, the value and the range."""
+    for n in (0, -2, True, 2.0):
+        with pytest.raises(ConfigError) as exc:
+            default_planar_arm(n)
+        assert (exc.value.field, exc.value.value) == ("arm", f"planar:{n}")
+        assert "integer >= 1" in str(exc.value.allowed)
     with pytest.raises(ConfigError) as exc:
         sig(jnp.asarray([0.5]), 0.5, -1.0)
     assert exc.value.value == -1.0 and ">= 0" in str(exc.value.allowed)

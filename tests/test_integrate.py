@@ -98,3 +98,24 @@ def test_checkpointed_steps_same_values_and_gradient_less_memory(compact):
     fd = (float(cost(9.81 + h, True)) - float(cost(9.81 - h, True))) / (2 * h)
     np.testing.assert_allclose(grads[True], fd, rtol=1e-6)
     assert temp[True] < 0.5 * temp[False], temp
+
+
+def test_initial_carry_depends_on_the_args_value_for_value():
+    """The rollout's initial carry is made to depend on the args (so that a scan under
+    jvp, vmap or grad reaches its fixpoint on the first trace of its body): every
+    value is kept bit for bit, -0.0, inf and NaN included, and the tangent it gets
+    is zero."""
+    from ftdo_jax.integrate import _depending_on
+
+    tree = {"x": jnp.asarray([-0.0, jnp.inf, jnp.nan, 1.5]), "k": jnp.asarray(3, jnp.int32),
+            "flag": jnp.asarray(True), "f32": jnp.asarray([2.0], jnp.float32)}
+    args = {"g": jnp.asarray([jnp.inf, -2.0]), "n": 4}
+    out = _depending_on(args, tree)
+    for key in tree:
+        assert out[key].dtype == tree[key].dtype
+        np.testing.assert_array_equal(np.atleast_1d(np.asarray(out[key])).view(np.uint8),
+                                      np.atleast_1d(np.asarray(tree[key])).view(np.uint8))
+    _, tangent = jax.jvp(lambda a: _depending_on({"g": a}, tree)["x"], (args["g"],),
+                         (jnp.ones(2),))
+    np.testing.assert_array_equal(tangent, np.zeros(4))
+    assert _depending_on({"n": 4}, tree) is tree  # no float to depend on

@@ -528,10 +528,27 @@ def test_cli_bad_input_is_one_line_exit_2(tmp_path, capsys):
     bad = tmp_path / "bad.toml"
     bad.write_text("[objective]\nlambda_t = 1.0\n")
     for extra, field in ((["--baseline", "nelder"], "baseline"), (["--steps", "0"], "steps"),
-                         (["--config", str(bad)], "objective.lambda_t")):
+                         (["--config", str(bad)], "objective.lambda_t"),
+                         (["--arm", "hexapod"], "arm")):
         assert main(["tune", "--out", str(tmp_path / "o"), *extra]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and err.startswith(f"ftdo: error: {field} = ")
+
+
+@pytest.mark.slow
+def test_cli_arm_option_replaces_the_config_arm(tmp_path):
+    """`ftdo tune --arm planar:3` tunes the three-joint chain whatever [arm] says."""
+    import json
+
+    from ftdo_jax.cli import main
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY + "[arm]\nm1 = 2.0\n")
+    out = tmp_path / "a"
+    assert main(["tune", "--config", str(cfg), "--arm", "planar:3", "--steps", "1",
+                 "--baseline", "none", "--no-progress", "--out", str(out)]) == 0
+    gains = json.loads((out / "gains.json").read_text())["gains"]
+    assert len(gains["kappa4"]) == 3
 
 
 # --------------------------------------------------------------------------- budgets

@@ -132,6 +132,9 @@ def register(sub, common) -> None:
     p.add_argument("--validate-n", type=int, metavar="N",
                    help=f"scenarios of the held-out study in result.md (default "
                         f"{d['validate_n']}; 0: none)")
+    p.add_argument("--arm", help="the nominal arm, replacing the config's [arm]: two_link "
+                   "(default), planar:N, ur5, panda (pip install 'ftdo-jax[robots]'), "
+                   "FILE.urdf, FILE.xml (MJCF) or FILE.toml (its [arm] table)")
     p.add_argument("--seed", type=int, help="seed of the scenarios and the baselines "
                    f"(default {d['seed']})")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -150,6 +153,12 @@ def _settings(args) -> dict:
         v = getattr(args, flag, None)
         if v is not None:
             cfg.setdefault("control", {})[key] = v
+    arm = getattr(args, "arm", None)
+    if arm is not None:  # the option replaces [arm]
+        from ftdo_jax.commands import load_toml_arm
+
+        cfg["arm"] = (load_toml_arm(arm, tables(args)) if isinstance(arm, str)
+                      and arm.endswith(".toml") else {"kind": arm})
     t = cfg["tune"]
     if args.seed is not None:
         t["seed"] = args.seed

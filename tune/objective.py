@@ -265,6 +265,11 @@ class RolloutTerms(NamedTuple):
     chattering_ss: Any = 0.0
 
 
+#: Arms of at least this many joints take the compact RK4 step in the objective's
+#: rollout (:func:`ftdo_jax.integrate.rk4_step`): one copy of the vector field in
+#: the program instead of two, the same values. A gradient through a 6-joint
+#: spatial arm's dynamics is compile-bound (docs/spatial.md, "Tuning").
+COMPACT_JOINTS = 4
 #: The online sums of :mod:`ftdo_jax.online` that the objective's terms need.
 TERM_SUMS = ("last_over", "sum_sq", "peak", "chatter", "prev_tau", "tau_sq", "lse", "soft_out")
 #: ... and those of the steady-state terms (``ObjectiveConfig.steady_state``).
@@ -333,7 +338,7 @@ def batch_terms(gains, scenarios, cfg: ObjectiveConfig, model=None, reference=No
                           dt=float(cfg.dt),
                           n_steps=cfg.n_steps, layout=layout, q_bound=float(cfg.q_bound),
                           include_final=True, checkpoint=cfg.chunk or True, control=control,
-                          max_delay=proto.max_delay)
+                          max_delay=proto.max_delay, compact=n >= COMPACT_JOINTS)
     return r.record._replace(diverged=r.diverged)
 
 
