@@ -421,3 +421,21 @@ def test_worst_case_recovers_the_model_error_factors(two_link):
     f = jnp.asarray([[0.9, 1.1, 1.2, 0.8, 1.05, 0.95], [1.0, 1.0, 1.0, 1.0, 1.0, 1.0]])
     plants = jax.vmap(lambda x: perturb_spatial_arm(arm, x, 0.0))(f)
     np.testing.assert_allclose(arm_factors(plants, arm), f, rtol=1e-12)
+
+
+def test_ur5_tuning_config_is_accepted(ur5):
+    """experiments/configs/ur5_tune.toml (docs/spatial.md, "Tuning") passes every
+    check of a tuning run, and its starts lie within 0.1 rad of the UR5's home pose."""
+    from pathlib import Path
+
+    from ftdo_jax.tune.cli import check_settings, load_config
+
+    if ur5 is None:
+        pytest.skip("the UR5 model needs example-robot-data (pip install '.[robots]')")
+    path = Path(__file__).resolve().parent.parent / "experiments" / "configs" / "ur5_tune.toml"
+    cfg = load_config(str(path))
+    check_settings(cfg)
+    home = np.asarray(ur5.home)
+    s = cfg["scenarios"]
+    np.testing.assert_allclose(np.asarray(s["q0_low"]), home - 0.1, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(s["q0_high"]), home + 0.1, atol=1e-12)
