@@ -553,15 +553,19 @@ def np_omega_hat(gn, E):
             + gn["kappa3"] * np_sig(E, gn["beta1"]) + gn["kappa4"] * np.tanh(E))
 
 
+def kinematic_case(seed):
+    """Random gains (and their NumPy values, m/n), a reference, a time and its jets."""
+    rng = np.random.default_rng(seed)
+    gains = rand_gains(rng)
+    ref, jets = rand_reference(rng)
+    t = rng.uniform(0.0, 10.0)
+    return rng, gains, g_np(gains), gains.m / gains.n, ref, t, jets(t)
+
+
 @pytest.mark.parametrize("eps", [0.0, 1e-4])
 @pytest.mark.parametrize("seed", SEEDS)
 def test_bfttc_eqs_13_15_19(seed, eps):
-    rng = np.random.default_rng(seed)
-    gains = rand_gains(rng)
-    gn, mn = g_np(gains), gains.m / gains.n
-    ref, jets = rand_reference(rng)
-    t = rng.uniform(0.0, 10.0)
-    qd, vd, ad, _ = jets(t)
+    rng, gains, gn, mn, ref, t, (qd, vd, ad, _) = kinematic_case(seed)
     e1 = signed(rng, 2, 0.01, 1.5)
     de1 = signed(rng, 2, 0.01, 3.0)
     q, dq = qd + e1, vd + de1
@@ -577,12 +581,7 @@ def test_bfttc_eqs_13_15_19(seed, eps):
 def test_bfttc_eq_15_inside_the_regularisation_band(seed):
     """eq. (15) with an entry of e1 inside |x| < eps = 0.05: the law's powers take the
     eps it is given (the C¹ form of docs/paper-notes.md, erratum 3)."""
-    rng = np.random.default_rng(seed)
-    gains = rand_gains(rng)
-    gn, mn = g_np(gains), gains.m / gains.n
-    ref, jets = rand_reference(rng)
-    t = rng.uniform(0.0, 10.0)
-    qd, vd, _, _ = jets(t)
+    rng, gains, gn, mn, ref, t, (qd, vd, _, _) = kinematic_case(seed)
     e1 = np.array([0.02, -0.6]) * rng.uniform(0.5, 1.0)
     want = (vd - gn["alpha"] * np_sig_eps(e1, 2 - mn, 0.05)
             - gn["beta"] * np_sig_eps(e1, mn, 0.05) - gn["k0"] * e1)
