@@ -92,9 +92,10 @@ def _depending_on(source, tree):
     ``jax.jvp``, ``jax.vmap`` or ``jax.grad`` with respect to ``source`` the
     loop's initial carry already has the tangents, batch axes and unknowns that
     its body gives it. ``lax.scan`` and its nested scans (the RK4 stages, the
-    checkpointed chunks) then reach their fixpoint on the first trace of the
-    body instead of tracing it again per level of nesting, which for a large
-    body (a spatial arm's dynamics) is most of the time to build a gradient.
+    checkpointed chunks) then reach their fixpoint on the first pass over the
+    body instead of transforming it again per level of nesting: for a large
+    body (a spatial arm's dynamics) a shorter trace and a somewhat shorter
+    compile (docs/spatial.md, "Tuning").
     """
     floats = [x for x in jax.tree_util.tree_leaves(source)
               if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.inexact)]
