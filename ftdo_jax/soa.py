@@ -51,6 +51,7 @@ import numpy as np
 from jax import lax
 from jax.extend import core as jcore
 
+from ftdo_jax.logarithm import log_p as _ftdo_log_p
 from ftdo_jax.trig import sincos
 
 
@@ -196,6 +197,7 @@ _ELEMENTWISE = frozenset((
     # newer than the oldest supported JAX, or outside lax (add_any: jax.extend's add_jaxvals_p;
     # random_fold_in acts key by key: a batch of keys and of messages, one key each)
     *_optional("square", "add_jaxvals", "random_fold_in"),
+    _ftdo_log_p,  # ftdo_jax.logarithm's log, entry by entry
 ))
 
 #: sin and cos: the index of each in the pair that :func:`ftdo_jax.trig.sincos` returns.
