@@ -858,6 +858,79 @@ def format_trig_costs(costs: dict) -> str:
         f"{costs[fam]['sincos']['cpu_ns_per_step']:.0f}" for fam in ("default", "nominal"))
 
 
+def log_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dict:
+    """The signed powers' logarithm side by side, in one process, float64: the
+    study's block program (``ftdo montecarlo``'s, on one device) on the default
+    families and without model error (sinusoid and initial state), with XLA's
+    ``log`` in :func:`ftdo_jax.powers.sig_powers` (``xla``) and with ``ftdo``'s,
+    the polynomial of :mod:`ftdo_jax.logarithm` (``polynomial``), each compiled
+    with the CPU presets ``FAST_COMPILE`` and XLA's default (``ftdo``'s choice
+    for this program, :func:`ftdo_jax.runtime.forward_compiler_options`). CPU ns
+    per sample-step, the median of ``repeats`` runs that alternate between the
+    programs, and the largest difference of the outputs from XLA's log under
+    ``FAST_COMPILE``."""
+    import jax
+    import jax.numpy as jnp
+
+    import ftdo_jax.powers as powers_mod
+    import ftdo_jax.study as study_mod
+    from ftdo_jax import Gains, TwoLinkArm
+    from ftdo_jax._pytree import as_arrays
+    from ftdo_jax.logarithm import log as poly_log
+    from ftdo_jax.reference import as_reference
+    from ftdo_jax.scenarios import ScenarioConfig
+    from ftdo_jax.study import DrawSource, LoopSpec, loop_values, make_block_fn
+
+    set_dtype("float64")
+    jax.config.update("jax_enable_compilation_cache", False)
+    f64 = jnp.float64
+    arm, gains = as_arrays(TwoLinkArm(), f64), as_arrays(Gains(), f64)
+    ref = as_arrays(as_reference(None), f64)
+    args = (jnp.arange(batch, dtype=jnp.uint32), (jax.random.PRNGKey(SEED), arm), gains, arm, ref,
+            loop_values(LoopSpec(t_final=t_final, dt=DT, eps=EPS), f64))
+    presets = {"fast_compile": "CPU_OPT_PRESET_FAST_COMPILE", "default": "CPU_OPT_PRESET_DEFAULT"}
+    runs = {}
+    for fam, cfg in (("default", ScenarioConfig()),
+                     ("nominal", ScenarioConfig(families=("sinusoid", "initial_state")))):
+        spec = LoopSpec(t_final=t_final, dt=DT, eps=EPS, model_is_plant=fam == "nominal")
+        for name, log in (("xla", jnp.log), ("polynomial", poly_log)):
+            for pname, preset in presets.items():
+                opts = {"xla_cpu_opt_preset": preset}
+                with mock.patch.object(powers_mod, "log", log), \
+                        mock.patch.object(study_mod, "forward_compiler_options", lambda o=opts: o):
+                    fn = make_block_fn(DrawSource(cfg), spec, cached=False).lower(*args).compile()
+                jax.block_until_ready(fn(*args))
+                runs[fam, f"{name}/{pname}"] = fn
+    cpus = alternating_cpu_ns(runs, args, batch * round(t_final / DT), repeats)
+    out = {fam: {} for fam, _ in runs}
+    for (fam, name), ns in cpus.items():
+        out[fam][name] = {"cpu_ns_per_step": statistics.median(ns), "rounds_cpu_ns": ns}
+    for fam in out:
+        base = jax.tree_util.tree_leaves(runs[fam, "xla/fast_compile"](*args))
+        for name in list(out[fam]):
+            other = jax.tree_util.tree_leaves(runs[fam, name](*args))
+            diffs = [np.abs(np.asarray(x, float) - np.asarray(y, float))
+                     for x, y in zip(base, other, strict=True)
+                     if np.issubdtype(np.asarray(x).dtype, np.floating)]
+            out[fam][name]["max_abs_difference"] = max(
+                (float(np.max(d[np.isfinite(d)], initial=0.0)) for d in diffs), default=0.0)
+    return {"batch": batch, "t_final": t_final, "repeats": repeats, **out}
+
+
+def format_log_costs(costs: dict) -> str:
+    """One line per scenario set and log of :func:`log_costs`."""
+    lines = []
+    for fam in ("default", "nominal"):
+        for log in ("xla", "polynomial"):
+            r = {p: costs[fam][f"{log}/{p}"] for p in ("fast_compile", "default")}
+            lines.append(
+                f"study {fam:<8} B={costs['batch']}, {costs['t_final']} s, {log:<10} log: CPU "
+                f"ns/step {r['fast_compile']['cpu_ns_per_step']:.0f} with FAST_COMPILE, "
+                f"{r['default']['cpu_ns_per_step']:.0f} with the default preset (outputs "
+                f"within {max(v['max_abs_difference'] for v in r.values()):.2g})")
+    return "\n".join(lines)
+
+
 def _child_json(code: str, tag: str, env: dict, *argv: str):
     """Run ``code`` in a fresh Python process with ``env``; return the JSON it
     prints on its last line that starts with ``tag`` (its stderr passes through)."""
@@ -1389,8 +1462,14 @@ def register(sub, common) -> None:
                         "program: XLA's, with sin(q1 + q2), cos(q1 + q2) evaluated directly "
                         "and by angle addition, and ftdo's polynomial sincos: CPU per "
                         "sample-step, --rounds repeats alternated in one process")
+    p.add_argument("--log", action="store_true",
+                   help="only compare the signed powers' logarithm in the study's block "
+                        "program: XLA's log against ftdo's polynomial (ftdo_jax.logarithm), "
+                        "each under the CPU presets FAST_COMPILE and XLA's default: CPU per "
+                        "sample-step, --rounds repeats alternated in one process")
     p.add_argument("--rounds", type=int, default=3,
-                   help="rounds of --xla-flags and repeats of --rk4-layouts, --compile and --trig "
+                   help="rounds of --xla-flags and repeats of --rk4-layouts, --compile, --trig "
+                        "and --log "
                         "(default 3; medians are reported)")
     p.set_defaults(func=run)
 
@@ -1402,11 +1481,12 @@ def _write(report: dict, out: str | None) -> None:
         print(f"wrote {out}")
 
 
-#: The side-by-side comparisons ``ftdo bench --rk4-layouts``, ``--trig`` and
-#: ``--compile`` run alone: report key -> (measure(repeats=...), format).
+#: The side-by-side comparisons ``ftdo bench --rk4-layouts``, ``--trig``, ``--log``,
+#: ``--threads`` and ``--compile`` run alone: report key -> (measure(repeats=...), format).
 SIDE_BY_SIDE = {
     "rk4_layouts": (rk4_layout_costs, format_layout_costs),
     "trig": (trig_costs, format_trig_costs),
+    "log": (log_costs, format_log_costs),
     "threads": (thread_costs, format_thread_costs),
     "compile": (compile_costs, format_compile_costs),
 }

@@ -11,7 +11,13 @@ loop it costs nothing at run time and makes the reverse-mode gradient
 cheaper to compile and to run (``ftdo bench --xla-flags``; the figures are in
 ``docs/performance.md``). ``ftdo`` therefore sets it unless ``XLA_FLAGS``
 already names a preset; ``--xla_cpu_opt_preset=DEFAULT`` in ``XLA_FLAGS``
-keeps XLA's own.
+keeps XLA's own. The batched forward programs, the study's block and
+``batch_rollout``, are compiled with XLA's default preset instead, per
+program (:func:`forward_compiler_options`): under ``FAST_COMPILE`` LLVM leaves
+the vectorised logarithm of the signed powers (:mod:`ftdo_jax.logarithm`)
+slower than the C library's ``log``, and under the default preset it is
+faster (``ftdo bench --log`` compares the four; docs/performance.md). Any
+other preset named in ``XLA_FLAGS`` applies to every program.
 
 XLA's CPU client sizes its thread pools when the backend starts: one thread
 per CPU core, or the value of the ``NPROC`` environment variable. With one
@@ -113,6 +119,28 @@ def configure_xla(*, host_devices: int | None = None, preset: bool = True,
     if flags:
         environ["XLA_FLAGS"] = flags
     return flags
+
+
+#: The preset of the batched forward programs (module docstring).
+FORWARD_PRESET = "CPU_OPT_PRESET_DEFAULT"
+
+
+def forward_compiler_options() -> dict:
+    """The ``compiler_options`` of the batched forward programs
+    (``jax.jit(f, compiler_options=forward_compiler_options())``: the study's
+    block and :func:`ftdo_jax.batch.batch_rollout`): XLA's default preset,
+    :data:`FORWARD_PRESET`, in place of :data:`COMPILE_PRESET`, where JAX's
+    default backend is the CPU, the installed jaxlib has presets, and
+    ``XLA_FLAGS`` names no preset or :data:`COMPILE_PRESET`; else none (a
+    preset of the user's applies to every program)."""
+    import jax
+
+    if jax.default_backend() != "cpu" or not preset_supported():
+        return {}
+    named = re.findall(r"(?:^|\s)--xla_cpu_opt_preset=(\S+)", os.environ.get("XLA_FLAGS", ""))
+    if named and named[-1].upper().removeprefix("CPU_OPT_PRESET_") != COMPILE_PRESET:
+        return {}
+    return {"xla_cpu_opt_preset": FORWARD_PRESET}
 
 
 #: Per-program XLA options of the tuner's programs (module docstring).
