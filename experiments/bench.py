@@ -862,8 +862,9 @@ def log_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dict
     """The signed powers' logarithm side by side, in one process, float64: the
     study's block program (``ftdo montecarlo``'s, on one device) on the default
     families and without model error (sinusoid and initial state), with XLA's
-    ``log`` in :func:`ftdo_jax.powers.sig_powers` (``xla``) and with ``ftdo``'s,
-    the polynomial of :mod:`ftdo_jax.logarithm` (``polynomial``), each compiled
+    ``log`` (``xla``) and with ``ftdo``'s, the polynomial of
+    :mod:`ftdo_jax.logarithm` that the struct-of-arrays interpreter
+    evaluates for every float64 log of a batched entry (``polynomial``), each compiled
     with the CPU presets ``FAST_COMPILE`` and XLA's default (``ftdo``'s choice
     for this program, :func:`ftdo_jax.runtime.forward_compiler_options`). CPU ns
     per sample-step, the median of ``repeats`` runs that alternate between the
@@ -872,11 +873,10 @@ def log_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dict
     import jax
     import jax.numpy as jnp
 
-    import ftdo_jax.powers as powers_mod
+    import ftdo_jax.soa as soa_mod
     import ftdo_jax.study as study_mod
     from ftdo_jax import Gains, TwoLinkArm
     from ftdo_jax._pytree import as_arrays
-    from ftdo_jax.logarithm import log as poly_log
     from ftdo_jax.reference import as_reference
     from ftdo_jax.scenarios import ScenarioConfig
     from ftdo_jax.study import DrawSource, LoopSpec, loop_values, make_block_fn
@@ -893,10 +893,11 @@ def log_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dict
     for fam, cfg in (("default", ScenarioConfig()),
                      ("nominal", ScenarioConfig(families=("sinusoid", "initial_state")))):
         spec = LoopSpec(t_final=t_final, dt=DT, eps=EPS, model_is_plant=fam == "nominal")
-        for name, log in (("xla", jnp.log), ("polynomial", poly_log)):
+        # an empty _LOG keeps XLA's log in the struct-of-arrays interpreter
+        for name, logs in (("xla", frozenset()), ("polynomial", soa_mod._LOG)):
             for pname, preset in presets.items():
                 opts = {"xla_cpu_opt_preset": preset}
-                with mock.patch.object(powers_mod, "log", log), \
+                with mock.patch.object(soa_mod, "_LOG", logs), \
                         mock.patch.object(study_mod, "forward_compiler_options", lambda o=opts: o):
                     fn = make_block_fn(DrawSource(cfg), spec, cached=False).lower(*args).compile()
                 jax.block_until_ready(fn(*args))

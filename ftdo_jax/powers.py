@@ -31,8 +31,6 @@ from typing import Sequence
 import jax.numpy as jnp
 import numpy as np
 
-from ftdo_jax.logarithm import log
-
 #: Default regularisation radius. docs/paper-notes.md measured gradients matching finite
 #: differences to better than 1e-6 relative for eps in [1e-5, 1e-3].
 DEFAULT_EPS = 1e-4
@@ -68,7 +66,7 @@ def sig_powers(x, ps: Sequence, eps: float = DEFAULT_EPS) -> tuple:
     else:
         outside = ax >= eps
         safe = jnp.where(outside, ax, jnp.full_like(ax, eps))
-    log_ax = log(safe)  # the vectorised logarithm (ftdo_jax.logarithm)
+    log_ax = jnp.log(safe)
     out = []
     for p in ps:
         exact = s * jnp.exp(p * log_ax)

@@ -6,18 +6,18 @@ calls it first thing; a script calls it before its first JAX operation). It
 does not import JAX.
 
 The CPU compile preset ``--xla_cpu_opt_preset=FAST_COMPILE`` (jaxlib ≥ 0.10)
-spends less of XLA's optimisation pipeline on each program. On the closed
-loop it costs nothing at run time and makes the reverse-mode gradient
-cheaper to compile and to run (``ftdo bench --xla-flags``; the figures are in
-``docs/performance.md``). ``ftdo`` therefore sets it unless ``XLA_FLAGS``
-already names a preset; ``--xla_cpu_opt_preset=DEFAULT`` in ``XLA_FLAGS``
-keeps XLA's own. The batched forward programs, the study's block and
-``batch_rollout``, are compiled with XLA's default preset instead, per
-program (:func:`forward_compiler_options`): under ``FAST_COMPILE`` LLVM leaves
-the vectorised logarithm of the signed powers (:mod:`ftdo_jax.logarithm`)
-slower than the C library's ``log``, and under the default preset it is
-faster (``ftdo bench --log`` compares the four; docs/performance.md). Any
-other preset named in ``XLA_FLAGS`` applies to every program.
+spends less of XLA's optimisation pipeline on each program, which makes the
+reverse-mode gradient of a rollout cheaper to compile and to run (``ftdo
+bench --xla-flags``; the figures are in ``docs/performance.md``). ``ftdo``
+therefore sets it unless ``XLA_FLAGS`` already names a preset. The programs
+``ftdo`` runs its loops in, the study's block, ``batch_rollout`` and the
+tuner's programs, are compiled with XLA's default preset instead, per
+program (:func:`forward_compiler_options`): they take their logarithms from
+:mod:`ftdo_jax.logarithm`, a polynomial that LLVM vectorises under the
+default preset and leaves slower than the C library's ``log`` under
+``FAST_COMPILE`` (``ftdo bench --log`` compares the four). A preset other
+than ``FAST_COMPILE`` named in ``XLA_FLAGS`` applies to every program, and
+``--xla_cpu_opt_preset=DEFAULT`` keeps XLA's own everywhere.
 
 XLA's CPU client sizes its thread pools when the backend starts: one thread
 per CPU core, or the value of the ``NPROC`` environment variable. With one
@@ -32,15 +32,15 @@ device per core instead, which keeps every core busy.
 
 The programs the tuner compiles for its loops (``ftdo_jax.tune``: the
 gradient steps, the baselines' population evaluation, the worst-case ascent)
-get :data:`TUNER_COMPILER_OPTIONS`, per program, when they are compiled
+get :data:`TUNER_COMPILER_OPTIONS` and the preset above, per program, when they are compiled
 (:func:`tuner_compiler_options`; the jitted functions themselves carry no
 options, so they can still be called inside another ``jit``): LLVM
 vectorises their loops for 512-bit registers where the CPU has them. Their
 arrays are short (a batch of 8 scenarios, times a dozen tangent lanes in
-forward mode), and one 512-bit register holds 8 doubles; the results are the
-same bits (``ftdo bench``'s ``tune_*`` rows against the ``tune_*_plain``
-rows, compiled without them). The batched rollouts and studies keep XLA's
-width (``ftdo bench --xla-flags`` compares them).
+forward mode), and one 512-bit register holds 8 doubles (``ftdo bench``'s
+``tune_*`` rows against the ``tune_*_plain`` rows, compiled with neither
+option). The batched rollouts and studies keep XLA's width (``ftdo bench
+--xla-flags`` compares them).
 
 :func:`unroll_threefry` makes JAX lower its threefry PRNG on CPU with the 20
 rounds written out, as it does on GPU, instead of a five-iteration while loop.
@@ -128,7 +128,8 @@ FORWARD_PRESET = "CPU_OPT_PRESET_DEFAULT"
 def forward_compiler_options() -> dict:
     """The ``compiler_options`` of the batched forward programs
     (``jax.jit(f, compiler_options=forward_compiler_options())``: the study's
-    block and :func:`ftdo_jax.batch.batch_rollout`): XLA's default preset,
+    block, :func:`ftdo_jax.batch.batch_rollout`, and with
+    :func:`tuner_compiler_options` the tuner's programs): XLA's default preset,
     :data:`FORWARD_PRESET`, in place of :data:`COMPILE_PRESET`, where JAX's
     default backend is the CPU, the installed jaxlib has presets, and
     ``XLA_FLAGS`` names no preset or :data:`COMPILE_PRESET`; else none (a
@@ -150,14 +151,14 @@ TUNER_COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
 def tuner_compiler_options() -> dict:
     """The ``compiler_options`` the tuner compiles its programs with
     (``jax.jit(f).lower(...).compile(tuner_compiler_options())``):
-    :data:`TUNER_COMPILER_OPTIONS` where JAX's default backend is the CPU and
-    the installed jaxlib takes per-program options (as :func:`preset_supported`),
-    else none."""
+    :func:`forward_compiler_options` and :data:`TUNER_COMPILER_OPTIONS` where
+    JAX's default backend is the CPU and the installed jaxlib takes per-program
+    options (as :func:`preset_supported`), else none."""
     import jax
 
     if jax.default_backend() != "cpu" or not preset_supported():
         return {}
-    return dict(TUNER_COMPILER_OPTIONS)
+    return {**forward_compiler_options(), **TUNER_COMPILER_OPTIONS}
 
 
 _THREEFRY_CHOSEN = False

@@ -203,6 +203,9 @@ _ELEMENTWISE = frozenset((
 #: sin and cos: the index of each in the pair that :func:`ftdo_jax.trig.sincos` returns.
 _SINCOS = {lax.sin_p: 0, lax.cos_p: 1}
 
+#: The logarithms that a float64 batched entry takes from :mod:`ftdo_jax.logarithm`.
+_LOG = frozenset((lax.log_p,))
+
 _REDUCERS = {
     lax.reduce_sum_p: lambda a, b: a + b,
     lax.reduce_prod_p: lambda a, b: a * b,
@@ -374,7 +377,8 @@ class _Interpreter:
 
     def bind(self, prim, ents, params):
         """One elementwise op on entries; float64 sin and cos of a batched entry come
-        from :func:`ftdo_jax.trig.sincos`, both from one evaluation per entry."""
+        from :func:`ftdo_jax.trig.sincos`, both from one evaluation per entry, and its
+        log from :func:`ftdo_jax.logarithm.log`."""
         if (prim in _SINCOS and params.get("accuracy") is None and jnp.ndim(ents[0])
                 and ents[0].dtype == jnp.float64):
             x = ents[0]
@@ -382,6 +386,9 @@ class _Interpreter:
             if hit is None or hit[0] is not x:
                 hit = self.sincos[id(x)] = (x, sincos(x))
             return hit[1][_SINCOS[prim]]
+        if (prim in _LOG and params.get("accuracy") is None and jnp.ndim(ents[0])
+                and ents[0].dtype == jnp.float64):
+            return _ftdo_log_p.bind(ents[0])
         return prim.bind(*ents, **params)
 
     def fallback(self, eqn, grids):

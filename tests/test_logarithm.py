@@ -10,10 +10,24 @@ from ftdo_jax.logarithm import log
 ULPS = 3  # the bound the module docstring states
 
 
+def _reference(x):
+    """NumPy's log, subnormals from their integer multiple n of 2⁻¹⁰⁷⁴ in long
+    double: a library loaded with fast math (the C reference) may have set the
+    CPU to treat subnormal operands as zero in this process."""
+    x = np.asarray(x, np.float64)
+    ref = np.log(x)
+    sub = x < np.finfo(np.float64).tiny
+    n = x[sub].view(np.uint64).astype(np.longdouble)
+    ref[sub] = (np.log(n) - 1074 * np.log(np.longdouble(2))).astype(np.float64)
+    return ref
+
+
 def _ulps(x):
     y = np.asarray(jax.jit(log)(jnp.asarray(x)))
-    ref = np.log(x)
-    return np.abs(y - ref) / np.spacing(np.abs(ref))
+    ref = _reference(x)
+    exact = ref == 0.0  # log 1: exactly 0 (its spacing is subnormal)
+    assert (y[exact] == 0.0).all()
+    return np.abs(y[~exact] - ref[~exact]) / np.spacing(np.abs(ref[~exact]))
 
 
 def test_within_three_ulps_of_numpy_over_every_binade():
@@ -21,11 +35,15 @@ def test_within_three_ulps_of_numpy_over_every_binade():
     # uniform over the bit patterns of the positive finite floats: every binade
     # alike, the subnormals included
     bits = rng.integers(1, 0x7FF0000000000000, size=400_000, dtype=np.int64)
-    x = np.concatenate([bits.view(np.float64), 2.0 ** np.arange(-1074, 1024),
-                        [5e-324, np.finfo(float).tiny, np.nextafter(np.finfo(float).tiny, 0),
-                         np.finfo(float).max]])
+    # the powers of two, the smallest subnormal and normal and their neighbours, the
+    # largest float: all from their bits (arithmetic may flush subnormals to zero)
+    k = np.arange(-1074, 1024)
+    pow2 = np.where(k < -1022, np.left_shift(1, np.maximum(k + 1074, 0)),
+                    np.left_shift(k + 1023, 52))
+    edges = [1, 2, 0x000FFFFFFFFFFFFF, 0x0010000000000000, 0x0010000000000001, 0x7FEFFFFFFFFFFFFF]
+    x = np.concatenate([bits, pow2, edges]).astype(np.int64).view(np.float64)
     u = _ulps(x)
-    assert u.max() <= ULPS, (u.max(), x[np.argmax(u)])
+    assert u.max() <= ULPS, u.max()
 
 
 def test_near_one_and_near_the_reduction_boundary():
@@ -34,7 +52,7 @@ def test_near_one_and_near_the_reduction_boundary():
                         np.sqrt(2.0) * (1 + np.linspace(-1e-6, 1e-6, 2001))])
     x = x[x != 1.0]
     u = _ulps(x)
-    assert u.max() <= ULPS, (u.max(), x[np.argmax(u)])
+    assert u.max() <= ULPS, u.max()
     assert float(log(1.0)) == 0.0
     tiny = np.array([1 + 2 ** -52, 1 - 2 ** -53, 1 + 1e-10])
     np.testing.assert_allclose(np.asarray(log(tiny)), np.log1p(tiny - 1), rtol=4e-16)
