@@ -865,8 +865,8 @@ def log_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dict
     ``log`` (``xla``) and with ``ftdo``'s, the polynomial of
     :mod:`ftdo_jax.logarithm` that the struct-of-arrays interpreter
     evaluates for every float64 log of a batched entry (``polynomial``), each compiled
-    with the CPU presets ``FAST_COMPILE`` and XLA's default (``ftdo``'s choice
-    for this program, :func:`ftdo_jax.runtime.forward_compiler_options`). CPU ns
+    with the CPU presets ``FAST_COMPILE`` and XLA's default (``ftdo``'s,
+    :data:`ftdo_jax.runtime.COMPILE_PRESET`). CPU ns
     per sample-step, the median of ``repeats`` runs that alternate between the
     programs, and the largest difference of the outputs from XLA's log under
     ``FAST_COMPILE``."""
@@ -874,7 +874,6 @@ def log_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dict
     import jax.numpy as jnp
 
     import ftdo_jax.soa as soa_mod
-    import ftdo_jax.study as study_mod
     from ftdo_jax import Gains, TwoLinkArm
     from ftdo_jax._pytree import as_arrays
     from ftdo_jax.reference import as_reference
@@ -896,10 +895,9 @@ def log_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dict
         # an empty _LOG keeps XLA's log in the struct-of-arrays interpreter
         for name, logs in (("xla", frozenset()), ("polynomial", soa_mod._LOG)):
             for pname, preset in presets.items():
-                opts = {"xla_cpu_opt_preset": preset}
-                with mock.patch.object(soa_mod, "_LOG", logs), \
-                        mock.patch.object(study_mod, "forward_compiler_options", lambda o=opts: o):
-                    fn = make_block_fn(DrawSource(cfg), spec, cached=False).lower(*args).compile()
+                with mock.patch.object(soa_mod, "_LOG", logs):
+                    fn = make_block_fn(DrawSource(cfg), spec, cached=False).lower(*args).compile(
+                        {"xla_cpu_opt_preset": preset})
                 jax.block_until_ready(fn(*args))
                 runs[fam, f"{name}/{pname}"] = fn
     cpus = alternating_cpu_ns(runs, args, batch * round(t_final / DT), repeats)
@@ -1119,8 +1117,8 @@ def format_compile_costs(costs: dict) -> str:
 
 #: XLA CPU flags compared by ``--diagnostics`` (each in a fresh process).
 XLA_FLAG_VARIANTS = {
-    "ftdo_default": "--xla_cpu_opt_preset=FAST_COMPILE",
-    "xla_default": "",
+    "xla_default": "",  # ftdo's: XLA's default preset (ftdo_jax.runtime.COMPILE_PRESET)
+    "preset_fast_compile": "--xla_cpu_opt_preset=FAST_COMPILE",
     "preset_fast_runtime": "--xla_cpu_opt_preset=FAST_RUNTIME",
     "thunk_runtime_off": "--xla_cpu_use_thunk_runtime=false",
     "vector_width_512": "--xla_cpu_prefer_vector_width=512",
@@ -1132,7 +1130,7 @@ XLA_FLAG_VARIANTS = {
 }
 
 _FLAG_PROBE = r"""
-import json, sys
+import json, sys, time
 import jax, numpy as np
 jax.config.update("jax_enable_x64", True)
 from ftdo_jax import TwoLinkArm

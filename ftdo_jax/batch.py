@@ -32,7 +32,6 @@ from ftdo_jax.integrate import FINAL_STATE, SAMPLE, SOA, Recorder, Rollout, roll
 from ftdo_jax.online import sums_recorder
 from ftdo_jax.powers import DEFAULT_EPS
 from ftdo_jax.reference import as_reference
-from ftdo_jax.runtime import forward_compiler_options
 from ftdo_jax.sampled import make_loop
 from ftdo_jax.soa import soa_call, tree_batched, tree_shared, tree_unbatch
 
@@ -174,8 +173,7 @@ def make_batch_rollout(controller: str = "bfttc_ftdo", eps: float = DEFAULT_EPS,
 def _compiled(controller, eps, dt, n_steps, q_bound, model_is_plant, batched, checkpoint):
     return jax.jit(make_batch_rollout(controller, eps, dt=dt, n_steps=n_steps, q_bound=q_bound,
                                       model_is_plant=model_is_plant, batched=batched,
-                                      checkpoint=checkpoint),
-                   compiler_options=forward_compiler_options())
+                                      checkpoint=checkpoint))
 
 
 def batch_rollout(arm=None, gains=None, q0=(0.2, 0.2), dq0=None, *, t_final: float,

@@ -5,19 +5,15 @@ XLA reads ``XLA_FLAGS`` once, when the first computation starts the backend, so
 calls it first thing; a script calls it before its first JAX operation). It
 does not import JAX.
 
-The CPU compile preset ``--xla_cpu_opt_preset=FAST_COMPILE`` (jaxlib ≥ 0.10)
-spends less of XLA's optimisation pipeline on each program, which makes the
-reverse-mode gradient of a rollout cheaper to compile and to run (``ftdo
-bench --xla-flags``; the figures are in ``docs/performance.md``). ``ftdo``
-therefore sets it unless ``XLA_FLAGS`` already names a preset. The programs
-``ftdo`` runs its loops in, the study's block, ``batch_rollout`` and the
-tuner's programs, are compiled with XLA's default preset instead, per
-program (:func:`forward_compiler_options`): they take their logarithms from
-:mod:`ftdo_jax.logarithm`, a polynomial that LLVM vectorises under the
-default preset and leaves slower than the C library's ``log`` under
-``FAST_COMPILE`` (``ftdo bench --log`` compares the four). A preset other
-than ``FAST_COMPILE`` named in ``XLA_FLAGS`` applies to every program, and
-``--xla_cpu_opt_preset=DEFAULT`` keeps XLA's own everywhere.
+``ftdo`` names XLA's default CPU compile preset,
+``--xla_cpu_opt_preset=DEFAULT`` (jaxlib ≥ 0.10), unless ``XLA_FLAGS``
+already names a preset, which then wins. The batched closed loop takes its
+logarithms from :mod:`ftdo_jax.logarithm`, a polynomial that LLVM
+vectorises under the default preset and leaves slower than the C library's
+``log`` under ``FAST_COMPILE`` (``ftdo bench --log`` compares the four
+combinations). ``FAST_COMPILE`` compiles the reverse-mode gradient somewhat
+faster and runs the batched rollouts and their gradients slower
+(``ftdo bench --xla-flags``; the figures are in ``docs/performance.md``).
 
 XLA's CPU client sizes its thread pools when the backend starts: one thread
 per CPU core, or the value of the ``NPROC`` environment variable. With one
@@ -32,15 +28,15 @@ device per core instead, which keeps every core busy.
 
 The programs the tuner compiles for its loops (``ftdo_jax.tune``: the
 gradient steps, the baselines' population evaluation, the worst-case ascent)
-get :data:`TUNER_COMPILER_OPTIONS` and the preset above, per program, when they are compiled
+get :data:`TUNER_COMPILER_OPTIONS`, per program, when they are compiled
 (:func:`tuner_compiler_options`; the jitted functions themselves carry no
 options, so they can still be called inside another ``jit``): LLVM
 vectorises their loops for 512-bit registers where the CPU has them. Their
 arrays are short (a batch of 8 scenarios, times a dozen tangent lanes in
-forward mode), and one 512-bit register holds 8 doubles (``ftdo bench``'s
-``tune_*`` rows against the ``tune_*_plain`` rows, compiled with neither
-option). The batched rollouts and studies keep XLA's width (``ftdo bench
---xla-flags`` compares them).
+forward mode), and one 512-bit register holds 8 doubles; the results are the
+same bits (``ftdo bench``'s ``tune_*`` rows against the ``tune_*_plain``
+rows, compiled without them). The batched rollouts and studies keep XLA's
+width (``ftdo bench --xla-flags`` compares them).
 
 :func:`unroll_threefry` makes JAX lower its threefry PRNG on CPU with the 20
 rounds written out, as it does on GPU, instead of a five-iteration while loop.
@@ -57,7 +53,7 @@ import re
 from importlib import metadata
 
 #: The CPU compile preset ``ftdo`` asks for.
-COMPILE_PRESET = "FAST_COMPILE"
+COMPILE_PRESET = "DEFAULT"
 
 #: The first jaxlib whose XLA knows ``--xla_cpu_opt_preset`` (an unknown flag
 #: aborts the process when the backend starts).
@@ -121,29 +117,6 @@ def configure_xla(*, host_devices: int | None = None, preset: bool = True,
     return flags
 
 
-#: The preset of the batched forward programs (module docstring).
-FORWARD_PRESET = "CPU_OPT_PRESET_DEFAULT"
-
-
-def forward_compiler_options() -> dict:
-    """The ``compiler_options`` of the batched forward programs
-    (``jax.jit(f, compiler_options=forward_compiler_options())``: the study's
-    block, :func:`ftdo_jax.batch.batch_rollout`, and with
-    :func:`tuner_compiler_options` the tuner's programs): XLA's default preset,
-    :data:`FORWARD_PRESET`, in place of :data:`COMPILE_PRESET`, where JAX's
-    default backend is the CPU, the installed jaxlib has presets, and
-    ``XLA_FLAGS`` names no preset or :data:`COMPILE_PRESET`; else none (a
-    preset of the user's applies to every program)."""
-    import jax
-
-    if jax.default_backend() != "cpu" or not preset_supported():
-        return {}
-    named = re.findall(r"(?:^|\s)--xla_cpu_opt_preset=(\S+)", os.environ.get("XLA_FLAGS", ""))
-    if named and named[-1].upper().removeprefix("CPU_OPT_PRESET_") != COMPILE_PRESET:
-        return {}
-    return {"xla_cpu_opt_preset": FORWARD_PRESET}
-
-
 #: Per-program XLA options of the tuner's programs (module docstring).
 TUNER_COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
 
@@ -151,14 +124,14 @@ TUNER_COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
 def tuner_compiler_options() -> dict:
     """The ``compiler_options`` the tuner compiles its programs with
     (``jax.jit(f).lower(...).compile(tuner_compiler_options())``):
-    :func:`forward_compiler_options` and :data:`TUNER_COMPILER_OPTIONS` where
-    JAX's default backend is the CPU and the installed jaxlib takes per-program
-    options (as :func:`preset_supported`), else none."""
+    :data:`TUNER_COMPILER_OPTIONS` where JAX's default backend is the CPU and
+    the installed jaxlib takes per-program options (as :func:`preset_supported`),
+    else none."""
     import jax
 
     if jax.default_backend() != "cpu" or not preset_supported():
         return {}
-    return {**forward_compiler_options(), **TUNER_COMPILER_OPTIONS}
+    return dict(TUNER_COMPILER_OPTIONS)
 
 
 _THREEFRY_CHOSEN = False

@@ -52,7 +52,6 @@ from ftdo_jax.metrics import DEFAULT_T_SS, DEFAULT_TOL, Metrics, warn_empty_wind
 from ftdo_jax.online import metrics_recorder
 from ftdo_jax.powers import DEFAULT_EPS
 from ftdo_jax.reference import as_reference, check_reference
-from ftdo_jax.runtime import forward_compiler_options
 from ftdo_jax.sampled import ControlConfig
 from ftdo_jax.scenarios import (
     Scenario,
@@ -214,7 +213,7 @@ def _block_fn(source: Callable, spec: LoopSpec):
         return {**batch_metrics(scen, gains, model, reference, spec, values),
                 **scenario_parameters(scen)}
 
-    return jax.jit(block, compiler_options=forward_compiler_options())
+    return jax.jit(block)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -167,23 +167,3 @@ def test_a_shipped_compile_test_runs_with_ftdos_flags_only():
     flags = os.environ.get("XLA_FLAGS", "")
     assert not any(f"--{k}=" in flags for k in conftest.TEST_XLA_FLAGS)
     assert flags.split() == configure_xla(environ={"XLA_FLAGS": flags}).split()
-
-
-@pytest.mark.skipif(not runtime.preset_supported(), reason="jaxlib < 0.10 has no CPU preset")
-def test_forward_programs_take_xlas_default_preset_unless_the_user_names_another(monkeypatch):
-    ours = {"xla_cpu_opt_preset": runtime.FORWARD_PRESET}
-    for flags in ("", "--xla_force_host_platform_device_count=2",
-                  f"--xla_cpu_opt_preset={runtime.COMPILE_PRESET}"):
-        monkeypatch.setenv("XLA_FLAGS", flags)
-        assert runtime.forward_compiler_options() == ours, flags
-    for preset in ("DEFAULT", "FAST_RUNTIME"):
-        monkeypatch.setenv("XLA_FLAGS", f"--xla_cpu_opt_preset={preset}")
-        assert runtime.forward_compiler_options() == {}, preset
-    # the backend accepts the option, and the program computes the same numbers
-    import jax
-    import jax.numpy as jnp
-
-    x = jnp.linspace(0.1, 3.0, 64)
-    f = jax.jit(lambda v: jnp.sum(jnp.log(v) * v))
-    a = f.lower(x).compile(ours)(x)
-    assert abs(float(a) - float(f(x))) <= 1e-13 * abs(float(a))

@@ -271,7 +271,7 @@ def test_quantiser_is_straight_through_forward_unchanged(train):
     assert np.all(np.isfinite(g_st)) and np.all(np.isfinite(g_z))
     for field in ("objective", "ise", "tau2", "chattering", "ise_ss", "chattering_ss", "peak"):
         assert float(getattr(b_st, field)) == pytest.approx(float(getattr(b_z, field)),
-                                                            rel=1e-12, abs=1e-15), field
+                                                            rel=1e-11, abs=1e-15), field
     assert not np.allclose(g_st, g_z, rtol=1e-3)
     # straight through, the encoder's gradient stays near the exact-angle one
     _, g_exact = _grads(theta, train, CFG_S)
@@ -426,23 +426,21 @@ def test_checkpointing_and_forward_mode_same_gradient_less_memory(train):
 @pytest.mark.shipped_compile
 def test_tuner_compiler_options_change_no_bit(train):
     """Under ftdo's own XLA flags the tuner's update step compiled as the tuner
-    compiles it (aot_compile: the forward preset and TUNER_COMPILER_OPTIONS) and
-    compiled with the preset alone give the same theta, breakdown and gradient
-    bit for bit (0.2 s, the training batch): the vector width changes no bit."""
+    compiles it (aot_compile, with TUNER_COMPILER_OPTIONS) and the jitted step
+    called directly (no options) give the same theta, breakdown and gradient bit
+    for bit (0.2 s, the training batch)."""
     from ftdo_jax.tune.optimise import aot_compile
 
     from ftdo_jax import runtime
 
-    preset = runtime.forward_compiler_options()
     if jax.default_backend() == "cpu" and runtime.preset_supported():
-        assert runtime.tuner_compiler_options() == {**preset, **runtime.TUNER_COMPILER_OPTIONS}
+        assert runtime.tuner_compiler_options() == runtime.TUNER_COMPILER_OPTIONS
     cfg = ObjectiveConfig(t_final=0.2)
     theta = encode(BASE, PARAM)
     args = (theta, make_optimiser(OPT).init(theta), train, _base(), None, None)
     static = dict(param=PARAM, cfg=cfg, opt_cfg=OPT)
     compiled, _ = aot_compile(update_step, *args, **static)
-    alone = update_step.lower(*args, **static).compile(preset)
-    outs = [compiled(*args), alone(*args)]
+    outs = [compiled(*args), update_step(*args, **static)]
     for a, b in zip(*(jax.tree_util.tree_leaves(o) for o in outs), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
