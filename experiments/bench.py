@@ -797,6 +797,44 @@ def format_layout_costs(costs: dict) -> str:
         for k in ("peeled", "compact"))
 
 
+def _block_costs(batch: int, t_final: float, repeats: int, compile_variants) -> tuple:
+    """The study's block program (``ftdo montecarlo``'s, on one device, float64)
+    in several variants side by side, in one process: ``compile_variants(spec,
+    cfg, args)`` gives ``{name: compiled}`` for a loop spec and scenario config,
+    called for the default families and for the families without model error
+    (sinusoid and initial state). Returns ``(runs, args, costs)``: the compiled
+    programs by (family, name), their arguments, and the CPU ns per sample-step
+    (median of ``repeats`` runs that alternate between the programs)."""
+    import jax
+    import jax.numpy as jnp
+
+    from ftdo_jax import Gains, TwoLinkArm
+    from ftdo_jax._pytree import as_arrays
+    from ftdo_jax.reference import as_reference
+    from ftdo_jax.scenarios import ScenarioConfig
+    from ftdo_jax.study import LoopSpec, loop_values
+
+    set_dtype("float64")
+    jax.config.update("jax_enable_compilation_cache", False)
+    f64 = jnp.float64
+    arm, gains = as_arrays(TwoLinkArm(), f64), as_arrays(Gains(), f64)
+    ref = as_arrays(as_reference(None), f64)
+    args = (jnp.arange(batch, dtype=jnp.uint32), (jax.random.PRNGKey(SEED), arm), gains, arm, ref,
+            loop_values(LoopSpec(t_final=t_final, dt=DT, eps=EPS), f64))
+    runs = {}
+    for fam, cfg in (("default", ScenarioConfig()),
+                     ("nominal", ScenarioConfig(families=("sinusoid", "initial_state")))):
+        spec = LoopSpec(t_final=t_final, dt=DT, eps=EPS, model_is_plant=fam == "nominal")
+        for name, fn in compile_variants(spec, cfg, args).items():
+            jax.block_until_ready(fn(*args))
+            runs[fam, name] = fn
+    cpus = alternating_cpu_ns(runs, args, batch * round(t_final / DT), repeats)
+    out = {fam: {} for fam, _ in runs}
+    for (fam, name), ns in cpus.items():
+        out[fam][name] = {"cpu_ns_per_step": statistics.median(ns), "rounds_cpu_ns": ns}
+    return runs, args, {"batch": batch, "t_final": t_final, "repeats": repeats, **out}
+
+
 def trig_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dict:
     """The two-link arm's sin and cos side by side, in one process, float64: the
     study's block program (``ftdo montecarlo``'s, on one device) with XLA's sin
@@ -807,46 +845,29 @@ def trig_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dic
     :func:`ftdo_jax.trig.sincos` (``sincos``, two range reductions per state),
     on the default families and without model error (sinusoid and initial
     state). CPU ns per sample-step, the median of ``repeats`` runs that
-    alternate between the programs."""
-    import jax
+    alternate between the programs (:func:`_block_costs`)."""
     import jax.numpy as jnp
 
     import ftdo_jax.arm as arm_mod
     import ftdo_jax.soa as soa_mod
-    from ftdo_jax import Gains, TwoLinkArm
-    from ftdo_jax._pytree import as_arrays
-    from ftdo_jax.reference import as_reference
-    from ftdo_jax.scenarios import ScenarioConfig
-    from ftdo_jax.study import DrawSource, LoopSpec, loop_values, make_block_fn
+    from ftdo_jax.study import DrawSource, make_block_fn
 
     def direct_trig(q):
         return jnp.sin(q[0]), jnp.cos(q[0]), jnp.sin(q[0] + q[1]), jnp.cos(q[0] + q[1])
 
-    set_dtype("float64")
-    jax.config.update("jax_enable_compilation_cache", False)
-    f64 = jnp.float64
-    arm, gains = as_arrays(TwoLinkArm(), f64), as_arrays(Gains(), f64)
-    ref = as_arrays(as_reference(None), f64)
-    args = (jnp.arange(batch, dtype=jnp.uint32), (jax.random.PRNGKey(SEED), arm), gains, arm, ref,
-            loop_values(LoopSpec(t_final=t_final, dt=DT, eps=EPS), f64))
     variants = (("direct", direct_trig, {}), ("angle_addition", arm_mod.two_link_trig, {}),
                 ("sincos", arm_mod.two_link_trig, soa_mod._SINCOS))
-    runs = {}
-    for fam, cfg in (("default", ScenarioConfig()),
-                     ("nominal", ScenarioConfig(families=("sinusoid", "initial_state")))):
-        spec = LoopSpec(t_final=t_final, dt=DT, eps=EPS, model_is_plant=fam == "nominal")
+
+    def compile_variants(spec, cfg, args):
+        out = {}
         for name, trig, poly in variants:
             # traced with this trig; an empty _SINCOS keeps XLA's sin and cos
             with mock.patch.object(arm_mod, "two_link_trig", trig), \
                     mock.patch.object(soa_mod, "_SINCOS", poly):
-                fn = make_block_fn(DrawSource(cfg), spec, cached=False).lower(*args).compile()
-            jax.block_until_ready(fn(*args))
-            runs[fam, name] = fn
-    cpus = alternating_cpu_ns(runs, args, batch * round(t_final / DT), repeats)
-    out = {fam: {} for fam, _ in runs}
-    for (fam, name), ns in cpus.items():
-        out[fam][name] = {"cpu_ns_per_step": statistics.median(ns), "rounds_cpu_ns": ns}
-    return {"batch": batch, "t_final": t_final, "repeats": repeats, **out}
+                out[name] = make_block_fn(DrawSource(cfg), spec, cached=False).lower(*args).compile()
+        return out
+
+    return _block_costs(batch, t_final, repeats, compile_variants)[2]
 
 
 def format_trig_costs(costs: dict) -> str:
@@ -866,54 +887,39 @@ def log_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dict
     :mod:`ftdo_jax.logarithm` that the struct-of-arrays interpreter
     evaluates for every float64 log of a batched entry (``polynomial``), each compiled
     with the CPU presets ``FAST_COMPILE`` and XLA's default (``ftdo``'s,
-    :data:`ftdo_jax.runtime.COMPILE_PRESET`). CPU ns
-    per sample-step, the median of ``repeats`` runs that alternate between the
-    programs, and the largest difference of the outputs from XLA's log under
-    ``FAST_COMPILE``."""
+    :data:`ftdo_jax.runtime.COMPILE_PRESET`). CPU ns per sample-step, the median
+    of ``repeats`` runs that alternate between the programs
+    (:func:`_block_costs`), and the largest difference of the outputs from
+    XLA's log under ``FAST_COMPILE``."""
     import jax
-    import jax.numpy as jnp
 
     import ftdo_jax.soa as soa_mod
-    from ftdo_jax import Gains, TwoLinkArm
-    from ftdo_jax._pytree import as_arrays
-    from ftdo_jax.reference import as_reference
-    from ftdo_jax.scenarios import ScenarioConfig
-    from ftdo_jax.study import DrawSource, LoopSpec, loop_values, make_block_fn
+    from ftdo_jax.study import DrawSource, make_block_fn
 
-    set_dtype("float64")
-    jax.config.update("jax_enable_compilation_cache", False)
-    f64 = jnp.float64
-    arm, gains = as_arrays(TwoLinkArm(), f64), as_arrays(Gains(), f64)
-    ref = as_arrays(as_reference(None), f64)
-    args = (jnp.arange(batch, dtype=jnp.uint32), (jax.random.PRNGKey(SEED), arm), gains, arm, ref,
-            loop_values(LoopSpec(t_final=t_final, dt=DT, eps=EPS), f64))
     presets = {"fast_compile": "CPU_OPT_PRESET_FAST_COMPILE", "default": "CPU_OPT_PRESET_DEFAULT"}
-    runs = {}
-    for fam, cfg in (("default", ScenarioConfig()),
-                     ("nominal", ScenarioConfig(families=("sinusoid", "initial_state")))):
-        spec = LoopSpec(t_final=t_final, dt=DT, eps=EPS, model_is_plant=fam == "nominal")
+
+    def compile_variants(spec, cfg, args):
+        out = {}
         # an empty _LOG keeps XLA's log in the struct-of-arrays interpreter
         for name, logs in (("xla", frozenset()), ("polynomial", soa_mod._LOG)):
             for pname, preset in presets.items():
                 with mock.patch.object(soa_mod, "_LOG", logs):
-                    fn = make_block_fn(DrawSource(cfg), spec, cached=False).lower(*args).compile(
+                    out[f"{name}/{pname}"] = make_block_fn(
+                        DrawSource(cfg), spec, cached=False).lower(*args).compile(
                         {"xla_cpu_opt_preset": preset})
-                jax.block_until_ready(fn(*args))
-                runs[fam, f"{name}/{pname}"] = fn
-    cpus = alternating_cpu_ns(runs, args, batch * round(t_final / DT), repeats)
-    out = {fam: {} for fam, _ in runs}
-    for (fam, name), ns in cpus.items():
-        out[fam][name] = {"cpu_ns_per_step": statistics.median(ns), "rounds_cpu_ns": ns}
-    for fam in out:
+        return out
+
+    runs, args, costs = _block_costs(batch, t_final, repeats, compile_variants)
+    for fam in ("default", "nominal"):
         base = jax.tree_util.tree_leaves(runs[fam, "xla/fast_compile"](*args))
-        for name in list(out[fam]):
+        for name in [n for f, n in runs if f == fam]:
             other = jax.tree_util.tree_leaves(runs[fam, name](*args))
             diffs = [np.abs(np.asarray(x, float) - np.asarray(y, float))
                      for x, y in zip(base, other, strict=True)
                      if np.issubdtype(np.asarray(x).dtype, np.floating)]
-            out[fam][name]["max_abs_difference"] = max(
+            costs[fam][name]["max_abs_difference"] = max(
                 (float(np.max(d[np.isfinite(d)], initial=0.0)) for d in diffs), default=0.0)
-    return {"batch": batch, "t_final": t_final, "repeats": repeats, **out}
+    return costs
 
 
 def format_log_costs(costs: dict) -> str:
