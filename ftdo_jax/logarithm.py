@@ -7,14 +7,17 @@ CPU backend, XLA's float64 ``log`` is a call of the C library's scalar ``log``
 per element, which does not vectorise with the surrounding arithmetic of a
 batched closed loop (its time shows as ``__ieee754_log`` in ``perf``).
 :func:`log` is the same function as fdlibm's ``__ieee754_log`` written in
-array operations, so XLA vectorises it:
+array operations, so XLA vectorises it (under XLA's default CPU preset;
+``FAST_COMPILE`` leaves it scalar, :mod:`ftdo_jax.runtime`). The
+struct-of-arrays interpreter (:mod:`ftdo_jax.soa`) evaluates every float64
+``log`` of a batched entry with it; per-sample code (``simulate``) keeps XLA's:
 
     x = 2^k·(1 + f),   √2/2 ≤ 1 + f < √2,   s = f/(2 + f),
     log x = k·ln 2 + s·(2 + R(s²)),
 
 with fdlibm's minimax polynomial R on |s| ≤ 0.1716 (k and 1 + f come from the
-bits of x; a subnormal's bits are its integer multiple of 2⁻¹⁰⁷⁴). Within three units in the last
-place of NumPy's ``log`` for every positive float64 (``tests/test_logarithm.py``);
+bits of x; a subnormal's bits are its integer multiple of 2⁻¹⁰⁷⁴). Within three units in
+the last place of NumPy's ``log`` for every positive float64 (``tests/test_logarithm.py``);
 log 0 = −inf, log(+inf) = +inf, and a negative or NaN argument gives NaN.
 
 It is one primitive, ``ftdo_log``, so that transformations see one operation:
