@@ -705,10 +705,31 @@ def hlo_op_counts(batch: int = 4096) -> dict:
     ops = Counter(re.findall(rf"= f64\[{batch}\]\{{0\}} ([a-z][\w-]*)\(", txt))
     skip = {"parameter", "broadcast", "bitcast", "constant"}
     trans = ("exponential", "log", "sine", "cosine", "tanh", "divide")
+    jaxpr = jax.make_jaxpr(run)(*args, q0, jnp.zeros_like(q0)).jaxpr
     return {"elementwise_ops": sum(v for k, v in ops.items() if k not in skip),
             "fusions": txt.count(" fusion("), **{k: ops.get(k, 0) for k in trans},
+            "ftdo_log_calls": primitive_count(jaxpr, "ftdo_log"),
+            "xla_log_calls": primitive_count(jaxpr, "log"),
             "note": "static counts in the compiled program: the vector field of the first "
-                    "RK4 stage, the scanned body of stages 2-4, and the work outside them"}
+                    "RK4 stage, the scanned body of stages 2-4, and the work outside them; "
+                    "ftdo_log_calls, xla_log_calls: ftdo_jax.logarithm's primitive and XLA's log "
+                    "in the traced program"}
+
+
+def primitive_count(jaxpr, name: str) -> int:
+    """Equations of primitive ``name`` in ``jaxpr`` and every sub-jaxpr it calls."""
+    from jax.extend.core import ClosedJaxpr, Jaxpr
+
+    n = 0
+    for eqn in jaxpr.eqns:
+        n += eqn.primitive.name == name
+        for v in eqn.params.values():
+            for sub in (v if isinstance(v, (tuple, list)) else (v,)):
+                if isinstance(sub, ClosedJaxpr):
+                    n += primitive_count(sub.jaxpr, name)
+                elif isinstance(sub, Jaxpr):
+                    n += primitive_count(sub, name)
+    return n
 
 
 def alternating_cpu_ns(fns: dict, args: tuple, steps: int, repeats: int) -> dict:

@@ -110,22 +110,6 @@ def test_cli_rejects_directory_out(tmp_path, capsys):
     assert "out" in capsys.readouterr().err
 
 
-def _primitive_count(jaxpr, name: str) -> int:
-    """Equations of primitive ``name`` in ``jaxpr`` and every sub-jaxpr it calls."""
-    from jax.extend.core import ClosedJaxpr, Jaxpr
-
-    n = 0
-    for eqn in jaxpr.eqns:
-        n += eqn.primitive.name == name
-        for v in eqn.params.values():
-            for sub in (v if isinstance(v, (tuple, list)) else (v,)):
-                if isinstance(sub, ClosedJaxpr):
-                    n += _primitive_count(sub.jaxpr, name)
-                elif isinstance(sub, Jaxpr):
-                    n += _primitive_count(sub, name)
-    return n
-
-
 def test_signed_powers_share_log_in_compiled_kernel():
     """One log|x| per signed-power variable (e1, e2, E per joint) per RK4 stage,
     two exps per variable, and the jvp that gives α̇_v adds none. The program
@@ -133,27 +117,13 @@ def test_signed_powers_share_log_in_compiled_kernel():
     stages 2-4: ``integrate.rk4_step``), so 2 x 6 logs (ftdo_jax.logarithm's
     primitive, which XLA sees as its polynomial: no XLA log is left) and
     2 x 12 exps."""
-    import jax
-    import jax.numpy as jnp
-
-    from ftdo_jax import Gains, TwoLinkArm
-    from ftdo_jax._pytree import as_arrays
-    from ftdo_jax.batch import make_batch_rollout
-    from ftdo_jax.disturbance import SinusoidForce
-    from ftdo_jax.reference import SinusoidReference
-
     counts = bench.hlo_op_counts(batch=8)
+    assert counts["ftdo_log_calls"] == 2 * 6
+    assert counts["xla_log_calls"] == 0
     assert counts["log"] == 0
     assert counts["exponential"] == 2 * 12
     # the batched sin and cos are ftdo_jax.trig.sincos's polynomials, not XLA's
     assert counts["sine"] == counts["cosine"] == 0
-    run = make_batch_rollout("bfttc_ftdo", bench.EPS, dt=bench.DT, n_steps=10, model_is_plant=True)
-    args = [as_arrays(x, jnp.float64) for x in
-            (TwoLinkArm(), TwoLinkArm(), Gains(), SinusoidReference(), SinusoidForce())]
-    q0 = jnp.full((8, 2), 0.2)
-    jaxpr = jax.make_jaxpr(run)(*args, q0, jnp.zeros_like(q0)).jaxpr
-    assert _primitive_count(jaxpr, "ftdo_log") == 2 * 6
-    assert _primitive_count(jaxpr, "log") == 0
 
 
 def test_flag_comparison_interleaves_rounds_and_reports_medians(monkeypatch):
