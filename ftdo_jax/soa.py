@@ -379,16 +379,15 @@ class _Interpreter:
         """One elementwise op on entries; float64 sin and cos of a batched entry come
         from :func:`ftdo_jax.trig.sincos`, both from one evaluation per entry, and its
         log from :func:`ftdo_jax.logarithm.log`."""
-        if (prim in _SINCOS and params.get("accuracy") is None and jnp.ndim(ents[0])
-                and ents[0].dtype == jnp.float64):
+        if ((prim in _SINCOS or prim in _LOG) and params.get("accuracy") is None
+                and jnp.ndim(ents[0]) and ents[0].dtype == jnp.float64):
             x = ents[0]
+            if prim in _LOG:
+                return _ftdo_log_p.bind(x)
             hit = self.sincos.get(id(x))
             if hit is None or hit[0] is not x:
                 hit = self.sincos[id(x)] = (x, sincos(x))
             return hit[1][_SINCOS[prim]]
-        if (prim in _LOG and params.get("accuracy") is None and jnp.ndim(ents[0])
-                and ents[0].dtype == jnp.float64):
-            return _ftdo_log_p.bind(ents[0])
         return prim.bind(*ents, **params)
 
     def fallback(self, eqn, grids):
