@@ -160,7 +160,8 @@ def test_single_rollout_options_change_neither_value_nor_path():
     CPU fusion emitters), a traced one (under jit, vmap, grad) does not; the
     program with the options and the one without give the same trajectory to
     rounding (paper case, 0.3 s: under XLA's default preset the two emitters
-    round a few entries differently in the last place)."""
+    round a few entries differently in the last place, so each entry is
+    compared to 1e-12 of its array's largest entry)."""
     import importlib
 
     sim = importlib.import_module("ftdo_jax.simulate")
@@ -176,7 +177,9 @@ def test_single_rollout_options_change_neither_value_nor_path():
         jax.jit(lambda q: simulate(ARM, GAINS, q, t_final=0.3)).lower(q0)  # traced: not taken
     assert len(calls) == 2
     for a, b in zip(*(jax.tree_util.tree_leaves(out[k]) for k in out), strict=True):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-14)
+        b = np.asarray(b)
+        scale = float(np.max(np.abs(b))) if b.size else 1.0
+        np.testing.assert_allclose(np.asarray(a), b, rtol=1e-12, atol=1e-12 * scale)
 
 
 def test_trajectory_shapes_and_save_every():
