@@ -45,7 +45,7 @@ from ftdo_jax.integrate import (
 )
 from ftdo_jax.metrics import Metrics, convergence_time, trajectory_metrics
 from ftdo_jax.planar import PlanarArm
-from ftdo_jax.powers import DEFAULT_EPS, sig, sig_pair, sig_powers
+from ftdo_jax.powers import DEFAULT_EPS, sig, sig_powers
 from ftdo_jax.reference import SinusoidReference, reference_derivatives
 from ftdo_jax.simulate import Trajectory, simulate
 from ftdo_jax.spatial import SpatialArm, load_arm
@@ -62,7 +62,7 @@ __all__ = [
     "gains_from_dict", "gains_to_dict", "get_controller", "gravity_vector", "jacobian",
     "kinetic_energy", "load_arm", "lumped_uncertainty", "make_vector_field", "mass_matrix", "max_stable_dt",
     "potential_energy", "reference_derivatives", "register_controller", "rk4_step", "rollout",
-    "sig", "sig_pair", "sig_powers", "simulate", "trajectory_metrics", "validate_gains",
+    "sig", "sig_powers", "simulate", "trajectory_metrics", "validate_gains",
 ]
 
 import os as _os

@@ -45,26 +45,6 @@ def _check_eps(eps: float) -> float:
     return eps
 
 
-def _outside(ax, eps: float) -> tuple:
-    """Where the exact power is used, and ``|x|`` there (a harmless 1 or eps
-    elsewhere, so that log and its derivative stay finite)."""
-    if eps == 0.0:
-        floor = float(np.sqrt(np.finfo(ax.dtype).tiny)) if jnp.issubdtype(ax.dtype, jnp.floating) else 0.0
-        outside = ax > floor
-        return outside, jnp.where(outside, ax, jnp.ones_like(ax))
-    outside = ax >= eps
-    return outside, jnp.where(outside, ax, jnp.full_like(ax, eps))
-
-
-def _inner(x, ax, p, eps: float):
-    """The C¹ polynomial ``a·x + b·x|x|`` on |x| < eps (0 for the exact form)."""
-    if eps == 0.0:
-        return jnp.zeros_like(x)
-    a = (2.0 - p) * eps ** (p - 1.0)
-    b = (p - 1.0) * eps ** (p - 2.0)
-    return a * x + b * x * ax
-
-
 def sig_powers(x, ps: Sequence, eps: float = DEFAULT_EPS) -> tuple:
     """Several signed powers of one array, sharing ``log|x|``.
 
@@ -79,45 +59,24 @@ def sig_powers(x, ps: Sequence, eps: float = DEFAULT_EPS) -> tuple:
     eps = _check_eps(eps)
     ax = jnp.abs(x)
     s = jnp.sign(x)
-    outside, safe = _outside(ax, eps)
+    if eps == 0.0:
+        floor = float(np.sqrt(np.finfo(ax.dtype).tiny)) if jnp.issubdtype(ax.dtype, jnp.floating) else 0.0
+        outside = ax > floor
+        safe = jnp.where(outside, ax, jnp.ones_like(ax))
+    else:
+        outside = ax >= eps
+        safe = jnp.where(outside, ax, jnp.full_like(ax, eps))
     log_ax = jnp.log(safe)
     out = []
     for p in ps:
         exact = s * jnp.exp(p * log_ax)
-        out.append(jnp.where(outside, exact, _inner(x, ax, p, eps)))
-    return tuple(out)
-
-
-def sig_pair(x, p, eps: float = DEFAULT_EPS) -> tuple:
-    """``(sig^(2-p)(x), sig^p(x))``: the complementary pair of eqs. (15), (21)
-    and (38), sharing one ``log|x|`` and one ``exp``.
-
-    The backstepping laws use the exponents 2 − m/n and m/n of one error
-    together. Outside the regularised region ``|x|^(2-p)`` is formed as
-    ``|x| · (|x| / |x|^p)``: the quotient ``|x|^(1-p)`` stays finite for every
-    finite ``x`` when 0 < p < 2, so the pair overflows only where the power
-    itself would. It equals :func:`sig_powers` ``(x, (2 - p, p), eps)`` to a
-    few ulp, with one exponential in place of two.
-
-    Args:
-      x: array of any shape.
-      p: exponent in (0, 2) (Python float or traced scalar).
-      eps: regularisation radius (static); 0 selects the exact form.
-
-    Returns:
-      ``(hi, lo)``, each of the shape of ``x``.
-    """
-    eps = _check_eps(eps)
-    ax = jnp.abs(x)
-    s = jnp.sign(x)
-    outside, safe = _outside(ax, eps)
-    lo_abs = jnp.exp(p * jnp.log(safe))
-    # divided by a select, not by the exp itself: XLA rewrites a / exp(b) as
-    # a · exp(−b), which would bring the second exponential back
-    hi_abs = safe * (safe / jnp.where(outside, lo_abs, jnp.ones_like(lo_abs)))
-    out = []
-    for q, mag in ((2.0 - p, hi_abs), (p, lo_abs)):
-        out.append(jnp.where(outside, s * mag, _inner(x, ax, q, eps)))
+        if eps == 0.0:
+            inner = jnp.zeros_like(x)
+        else:
+            a = (2.0 - p) * eps ** (p - 1.0)
+            b = (p - 1.0) * eps ** (p - 2.0)
+            inner = a * x + b * x * ax
+        out.append(jnp.where(outside, exact, inner))
     return tuple(out)
 
 

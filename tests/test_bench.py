@@ -112,17 +112,16 @@ def test_cli_rejects_directory_out(tmp_path, capsys):
 
 def test_signed_powers_share_log_in_compiled_kernel():
     """One log|x| per signed-power variable (e1, e2, E per joint) per RK4 stage,
-    one exp for each complementary pair (e1, e2: ``powers.sig_pair``) and two
-    for E's (α1, β1), and the jvp that gives α̇_v adds none. The program
+    two exps per variable, and the jvp that gives α̇_v adds none. The program
     holds the vector field twice (the first stage, and the scanned body of
     stages 2-4: ``integrate.rk4_step``), so 2 x 6 logs (ftdo_jax.logarithm's
     primitive, which XLA sees as its polynomial: no XLA log is left) and
-    2 x 8 exps."""
+    2 x 12 exps."""
     counts = bench.hlo_op_counts(batch=8)
     assert counts["ftdo_log_calls"] == 2 * 6
     assert counts["xla_log_calls"] == 0
     assert counts["log"] == 0
-    assert counts["exponential"] == 2 * 8
+    assert counts["exponential"] == 2 * 12
     # the batched sin and cos are ftdo_jax.trig.sincos's polynomials, not XLA's
     assert counts["sine"] == counts["cosine"] == 0
 

@@ -59,7 +59,7 @@ from ftdo_jax.planar import (
     n_perturbation_factors,
     perturb_planar_arm,
 )
-from ftdo_jax.powers import sig, sig_pair, sig_powers, slope_at_zero
+from ftdo_jax.powers import sig, sig_powers, slope_at_zero
 from ftdo_jax.simulate import Trajectory
 
 SEEDS = [0, 1, 2, 3]
@@ -239,30 +239,6 @@ def test_sig_regularised_polynomial_inside_exact_outside(seed):
     dwant = np.where(np.abs(x[:-1]) >= eps, np_dsig(x[:-1], p), a + 2 * b * np.abs(x[:-1]))
     close(d, dwant, rtol=1e-10)
     assert float(slope_at_zero(p, eps)) == pytest.approx(a, rel=1e-14)
-
-
-@pytest.mark.parametrize("seed", SEEDS)
-@pytest.mark.parametrize("eps", [0.0, 1e-3])
-def test_sig_pair_is_the_complementary_pair(seed, eps):
-    """sig_pair(x, p) = (sig^(2−p)(x), sig^p(x)), values and slopes in x and p."""
-    rng = np.random.default_rng(seed)
-    x = np.concatenate([signed(rng, 7, 1e-4, 5.0), [0.0, eps, -eps]])
-    p = rng.uniform(0.05, 1.95)
-    hi, lo = sig_pair(jnp.asarray(x), p, eps)
-    close(hi, np_sig_eps(x, 2 - p, eps))
-    close(lo, np_sig_eps(x, p, eps))
-    # where |x|^(2-p) is finite, the pair is too: x² (1e400 here) is never formed
-    big = np.array([1e200, -3e180])
-    for got, q in zip(sig_pair(jnp.asarray(big), 1.2, eps), (0.8, 1.2), strict=True):
-        np.testing.assert_allclose(np.asarray(got), np_sig(big, q), rtol=1e-12)
-    xs = jnp.asarray(x)
-    for k, q in ((0, 2 - p), (1, p)):
-        got = jax.vmap(jax.grad(lambda s, k=k: sig_pair(s, p, eps)[k]))(xs)
-        want = jax.vmap(jax.grad(lambda s, q=q: sig(s, q, eps)))(xs)
-        close(got, want, rtol=1e-10)
-    dp = jax.vmap(jax.grad(lambda pp, s: sig_pair(s, pp, eps)[0]), (None, 0))(p, xs)
-    dp_want = jax.vmap(jax.grad(lambda pp, s: sig(s, 2.0 - pp, eps)), (None, 0))(p, xs)
-    close(dp, dp_want, rtol=1e-10)
 
 
 def test_sig_exact_floor_and_slope_at_zero():

@@ -21,7 +21,7 @@ from ftdo_jax.arm import inverse_dynamics, mass_matrix, solve_small
 from ftdo_jax.controllers.base import Controller
 from ftdo_jax.gains import Gains
 from ftdo_jax.observer import observer_error, observer_estimate, observer_init, observer_rate
-from ftdo_jax.powers import sig_pair
+from ftdo_jax.powers import sig_powers
 
 
 def tracking_error(t, q, reference):
@@ -33,7 +33,7 @@ def kinematic_law(t, q, gains, reference, eps):
     """α_v of eq. (15), shape (n,)."""
     qd, vd = jax.jvp(reference, (t,), (jnp.ones_like(t),))
     e1 = q - qd
-    hi, lo = sig_pair(e1, gains.mn, eps)
+    hi, lo = sig_powers(e1, (2.0 - gains.mn, gains.mn), eps)
     return vd - gains.alpha * hi - gains.beta * lo - gains.k0 * e1
 
 
@@ -48,7 +48,7 @@ def kinematic_law_and_rate(t, q, dq, gains, reference, eps):
 
 def backstepping_acceleration(e2, dalpha_v, omega_hat, gains, eps):
     """The bracket of eq. (38): −k1 e2 − α sig^{2−m/n}(e2) − β sig^{m/n}(e2) + α̇_v − ω̂."""
-    hi, lo = sig_pair(e2, gains.mn, eps)
+    hi, lo = sig_powers(e2, (2.0 - gains.mn, gains.mn), eps)
     return -gains.k1 * e2 - gains.alpha * hi - gains.beta * lo + dalpha_v - omega_hat
 
 
