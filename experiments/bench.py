@@ -748,33 +748,45 @@ def alternating_cpu_ns(fns: dict, args: tuple, steps: int, repeats: int) -> dict
     return out
 
 
+def rk4_with_layout(compact: bool):
+    """:func:`ftdo_jax.integrate.rk4_step` in the layout ``compact``, whatever
+    layout its caller asks for (``integrate.rollout`` passes its own)."""
+    from ftdo_jax.integrate import rk4_step
+
+    def step(*args, **kw):
+        return rk4_step(*args, **{**kw, "compact": compact})
+
+    return step
+
+
 def rk4_layout_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 5) -> dict:
     """The two layouts of :func:`ftdo_jax.integrate.rk4_step` side by side, in one
     process, float64: ``peeled`` (the first stage outside the stage scan, the
     batched engines' default) and ``compact`` (all four stages in the scan, as
     ``simulate`` runs).
 
-    * ``compile_cpu_s``: compile CPU seconds of a 1 s rollout of the paper's
-      closed loop (``integrate.rollout`` with ``include_final``, as ``simulate``
-      compiles it);
-    * ``study_cpu_ns``: CPU ns per sample-step of the study engine's step
-      (:func:`ftdo_jax.study.batch_metrics`, default families, ``batch``
-      samples, ``t_final``) built with each layout; the runs alternate between
-      the layouts, and the figure is the median of ``repeats``.
+    * ``rollout_compile_cpu_s``: compile CPU seconds of a 1 s rollout of the
+      paper's closed loop (``integrate.rollout`` with ``include_final``, as
+      ``simulate`` compiles it), per layout;
+    * per scenario set (``default``: the default families; ``nominal``:
+      sinusoid and initial state, no model error), per layout: the compile
+      CPU seconds of the study's block program (``ftdo montecarlo``'s, on one
+      device) and its CPU ns per sample-step on ``batch`` samples over
+      ``t_final``, the median of ``repeats`` runs that alternate between the
+      programs (:func:`_block_costs`).
     """
 
     import jax
     import jax.numpy as jnp
 
-    import ftdo_jax.study as study
     from ftdo_jax import Gains, TwoLinkArm, integrate
     from ftdo_jax._pytree import as_arrays
     from ftdo_jax.closed_loop import LoopArgs, LoopState, make_vector_field
     from ftdo_jax.controllers import get_controller
     from ftdo_jax.disturbance import as_disturbance
-    from ftdo_jax.integrate import rk4_step, rollout, trajectory_recorder
+    from ftdo_jax.integrate import rollout, trajectory_recorder
     from ftdo_jax.reference import as_reference
-    from ftdo_jax.scenarios import ScenarioConfig, draw_scenarios
+    from ftdo_jax.study import DrawSource, make_block_fn
 
     set_dtype("float64")
     jax.config.update("jax_enable_compilation_cache", False)  # compile, never load
@@ -784,38 +796,47 @@ def rk4_layout_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 5) 
     ref, dist = as_arrays(as_reference(None), f64), as_arrays(as_disturbance(None), f64)
     q0 = jnp.array([0.2, 0.2])
     y0 = LoopState(q0, jnp.zeros(2), ctrl.init(gains, q0, jnp.zeros(2)))
-    scen = draw_scenarios(jax.random.PRNGKey(SEED), batch, ScenarioConfig())
-    spec = study.LoopSpec(t_final=t_final, dt=DT, eps=EPS)
-    out, runs = {}, {}
-    for name, compact in (("peeled", False), ("compact", True)):
+    layouts = (("peeled", False), ("compact", True))
+    rollout_compile = {}
+    for name, compact in layouts:
         one = jax.jit(lambda a, g, r, d, y, compact=compact: rollout(
             make_vector_field(ctrl, EPS), y, LoopArgs(a, a, g, r, d), dt=DT, n_steps=1000,
             recorder=trajectory_recorder(), include_final=True, compact=compact))
         lowered = one.lower(arm, gains, ref, dist, y0)
         c0 = time.process_time()
         lowered.compile()
-        out[name] = {"compile_cpu_s": time.process_time() - c0}
-        # the study's step is traced (and compiled) with this layout
-        def step(*a, compact=compact, **kw):
-            return rk4_step(*a, **{**kw, "compact": compact})
+        rollout_compile[name] = time.process_time() - c0
+    block_compile = {}
 
-        with mock.patch.object(integrate, "rk4_step", step):
-            fn = jax.jit(lambda s, g, m, r: study.batch_metrics(s, g, m, r, spec))
-            jax.block_until_ready(fn(scen, gains, arm, ref))
-        runs[name] = fn
-    cpus = alternating_cpu_ns(runs, (scen, gains, arm, ref), batch * round(t_final / DT), repeats)
-    for name, ns in cpus.items():
-        out[name]["study_cpu_ns"] = statistics.median(ns)
-        out[name]["study_rounds_cpu_ns"] = ns
-    return {"batch": batch, "t_final": t_final, "repeats": repeats, **out}
+    def compile_variants(spec, cfg, args):
+        out = {}
+        for name, compact in layouts:
+            # the block program is traced with this layout
+            with mock.patch.object(integrate, "rk4_step", rk4_with_layout(compact)):
+                lowered = make_block_fn(DrawSource(cfg), spec, cached=False).lower(*args)
+            c0 = time.process_time()
+            out[name] = lowered.compile()
+            block_compile[spec.model_is_plant, name] = time.process_time() - c0
+        return out
+
+    costs = _block_costs(batch, t_final, repeats, compile_variants)[2]
+    for fam in ("default", "nominal"):
+        for name, _ in layouts:
+            costs[fam][name]["compile_cpu_s"] = block_compile[fam == "nominal", name]
+    return {"rollout_compile_cpu_s": rollout_compile, **costs}
 
 
 def format_layout_costs(costs: dict) -> str:
     """One line per layout of :func:`rk4_layout_costs`."""
+    def study(fam, k):
+        r = costs[fam][k]
+        return (f"{fam} block compile {r['compile_cpu_s']:.2f} CPU s, "
+                f"{r['cpu_ns_per_step']:.0f} CPU ns/step")
+
     return "\n".join(
-        f"rk4_step {k:<8} compile {costs[k]['compile_cpu_s']:.2f} CPU s (1 s rollout), study "
-        f"{costs[k]['study_cpu_ns']:.0f} CPU ns/step (B={costs['batch']}, {costs['t_final']} s)"
-        for k in ("peeled", "compact"))
+        f"rk4_step {k:<8} 1 s rollout compile {costs['rollout_compile_cpu_s'][k]:.2f} CPU s; "
+        f"study B={costs['batch']}, {costs['t_final']} s: {study('default', k)}; "
+        f"{study('nominal', k)}" for k in ("peeled", "compact"))
 
 
 def _block_costs(batch: int, t_final: float, repeats: int, compile_variants) -> tuple:
@@ -955,6 +976,72 @@ def format_log_costs(costs: dict) -> str:
                 f"{r['default']['cpu_ns_per_step']:.0f} with the default preset (outputs "
                 f"within {max(v['max_abs_difference'] for v in r.values()):.2g})")
     return "\n".join(lines)
+
+
+def one_exp_pair(x, ps, eps: float = EPS) -> tuple:
+    """The alternative that :func:`pair_costs` measures against
+    :func:`ftdo_jax.powers.sig_powers` for the backstepping laws' complementary
+    pair ``ps = (2 - p, p)``: sig^p from one log and one exp, and
+    |x|^(2-p) = |x|·(|x|/|x|^p) from it by a division (the divisor a select,
+    since XLA rewrites a division by an exp as a product with a second exp).
+    The regularised form (``eps`` > 0) only."""
+    import jax.numpy as jnp
+
+    if not eps > 0.0:
+        raise ValueError(f"eps: {eps}; allowed: > 0")
+    hi_p, p = ps
+    ax, s = jnp.abs(x), jnp.sign(x)
+    outside = ax >= eps
+    safe = jnp.where(outside, ax, jnp.full_like(ax, eps))
+    lo = jnp.exp(p * jnp.log(safe))
+    hi = safe * (safe / jnp.where(outside, lo, jnp.ones_like(lo)))
+
+    def inner(q):
+        return (2.0 - q) * eps ** (q - 1.0) * x + (q - 1.0) * eps ** (q - 2.0) * x * ax
+
+    return jnp.where(outside, s * hi, inner(hi_p)), jnp.where(outside, s * lo, inner(p))
+
+
+def pair_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dict:
+    """The B-FTTC's complementary signed powers sig^(2-m/n), sig^(m/n) of e1 and
+    e2 side by side, in one process, float64: the study's block program
+    (``ftdo montecarlo``'s, on one device) on the default families and without
+    model error, with ``ftdo``'s :func:`ftdo_jax.powers.sig_powers` (one log,
+    two exps: ``two_exps``) and with :func:`one_exp_pair` (one log, one exp
+    and a division: ``one_exp``). CPU ns per sample-step, the median of
+    ``repeats`` runs that alternate between the programs
+    (:func:`_block_costs`), and the largest difference of the outputs."""
+    import jax
+
+    import ftdo_jax.controllers.bfttc as bfttc_mod
+    from ftdo_jax.study import DrawSource, make_block_fn
+
+    def compile_variants(spec, cfg, args):
+        out = {}
+        for name, fn in (("two_exps", bfttc_mod.sig_powers), ("one_exp", one_exp_pair)):
+            with mock.patch.object(bfttc_mod, "sig_powers", fn):
+                out[name] = make_block_fn(DrawSource(cfg), spec, cached=False).lower(*args).compile()
+        return out
+
+    runs, args, costs = _block_costs(batch, t_final, repeats, compile_variants)
+    for fam in ("default", "nominal"):
+        a, b = (jax.tree_util.tree_leaves(runs[fam, n](*args)) for n in ("two_exps", "one_exp"))
+        with np.errstate(invalid="ignore"):  # inf - inf: a convergence time of +inf in both
+            diffs = [np.abs(np.asarray(x, float) - np.asarray(y, float))
+                     for x, y in zip(a, b, strict=True)
+                     if np.issubdtype(np.asarray(x).dtype, np.floating)]
+        costs[fam]["max_abs_difference"] = max(
+            (float(np.max(d[np.isfinite(d)], initial=0.0)) for d in diffs), default=0.0)
+    return costs
+
+
+def format_pair_costs(costs: dict) -> str:
+    """One line per scenario set of :func:`pair_costs`."""
+    return "\n".join(
+        f"study {fam:<8} B={costs['batch']}, {costs['t_final']} s, CPU ns/step: two exps "
+        f"(ftdo's) {costs[fam]['two_exps']['cpu_ns_per_step']:.0f}, one exp and a division "
+        f"{costs[fam]['one_exp']['cpu_ns_per_step']:.0f} (outputs within "
+        f"{costs[fam]['max_abs_difference']:.2g})" for fam in ("default", "nominal"))
 
 
 def _child_json(code: str, tag: str, env: dict, *argv: str):
@@ -1466,7 +1553,8 @@ def register(sub, common) -> None:
     p.add_argument("--rk4-layouts", action="store_true",
                    help="only compare the two layouts of rk4_step (first stage peeled, the "
                         "batched engines'; all stages in one scan, simulate's): compile time "
-                        "of a rollout and the study's CPU per sample-step, --rounds repeats "
+                        "of a rollout, and the compile and CPU per sample-step of the study's "
+                        "block program with and without model error, --rounds repeats "
                         "alternated in one process")
     p.add_argument("--compile", action="store_true",
                    help="only compare three compile-time choices with their alternatives: "
@@ -1493,9 +1581,14 @@ def register(sub, common) -> None:
                         "program: XLA's log against ftdo's polynomial (ftdo_jax.logarithm), "
                         "each under the CPU presets FAST_COMPILE and XLA's default: CPU per "
                         "sample-step, --rounds repeats alternated in one process")
+    p.add_argument("--pair", action="store_true",
+                   help="only compare the controller's complementary signed powers "
+                        "sig^(2-m/n), sig^(m/n) in the study's block program: two exps "
+                        "(ftdo's) against one exp and a division: CPU per sample-step, "
+                        "--rounds repeats alternated in one process")
     p.add_argument("--rounds", type=int, default=3,
-                   help="rounds of --xla-flags and repeats of --rk4-layouts, --compile, --trig "
-                        "and --log "
+                   help="rounds of --xla-flags and repeats of --rk4-layouts, --compile, --trig, "
+                        "--log and --pair "
                         "(default 3; medians are reported)")
     p.set_defaults(func=run)
 
@@ -1508,11 +1601,12 @@ def _write(report: dict, out: str | None) -> None:
 
 
 #: The side-by-side comparisons ``ftdo bench --rk4-layouts``, ``--trig``, ``--log``,
-#: ``--threads`` and ``--compile`` run alone: report key -> (measure(repeats=...), format).
+#: ``--pair``, ``--threads`` and ``--compile`` run alone: report key -> (measure(repeats=...), format).
 SIDE_BY_SIDE = {
     "rk4_layouts": (rk4_layout_costs, format_layout_costs),
     "trig": (trig_costs, format_trig_costs),
     "log": (log_costs, format_log_costs),
+    "pair": (pair_costs, format_pair_costs),
     "threads": (thread_costs, format_thread_costs),
     "compile": (compile_costs, format_compile_costs),
 }

@@ -126,6 +126,47 @@ def test_signed_powers_share_log_in_compiled_kernel():
     assert counts["sine"] == counts["cosine"] == 0
 
 
+@pytest.mark.parametrize("compact", [False, True])
+def test_rk4_layout_wrapper_overrides_the_callers_layout(compact):
+    """``ftdo bench --rk4-layouts`` compares two programs, not one twice: its step
+    takes its own layout even when the caller (``integrate.rollout``) passes one.
+    The peeled layout traces the vector field twice (stage 1, then the scan of
+    stages 2-4), the compact one once."""
+    import jax
+    import jax.numpy as jnp
+
+    calls = []
+
+    def f(t, y, args):
+        calls.append(1)
+        return -y, ()
+
+    step = bench.rk4_with_layout(compact)
+    y_next, _ = jax.jit(lambda y: step(f, 0.0, y, 0.1, (), compact=not compact))(jnp.ones(2))
+    assert len(calls) == (1 if compact else 2)
+    np.testing.assert_allclose(y_next, np.exp(-0.1) * np.ones(2), rtol=1e-6)
+
+
+def test_one_exp_pair_equals_sig_powers():
+    """``ftdo bench --pair``'s alternative is the same pair of signed powers, values
+    and slopes (the C¹ polynomial inside eps, the powers outside)."""
+    import jax
+    import jax.numpy as jnp
+
+    from ftdo_jax.powers import sig_powers
+
+    x = jnp.concatenate([jnp.linspace(-3.0, 3.0, 61), jnp.array([0.0, 5e-5, -1e-4, 1e-4])])
+    p = 9.0 / 13.0
+    for k in (0, 1):
+        got, want = (f(x, (2.0 - p, p), bench.EPS)[k] for f in (bench.one_exp_pair, sig_powers))
+        np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-16)
+        dg, dw = (jax.vmap(jax.grad(lambda s, f=f: f(s, (2.0 - p, p), bench.EPS)[k]))(x)
+                  for f in (bench.one_exp_pair, sig_powers))
+        np.testing.assert_allclose(dg, dw, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="eps"):
+        bench.one_exp_pair(x, (2.0 - p, p), 0.0)
+
+
 def test_flag_comparison_interleaves_rounds_and_reports_medians(monkeypatch):
     """``ftdo bench --xla-flags``: round r starts at the r-th variant; medians per case."""
     import json
