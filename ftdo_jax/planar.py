@@ -22,8 +22,8 @@ written in closed form (:func:`chain_inertia`): in the absolute angles θ = S q
 H_ab = W_ab cos(θ_a − θ_b) + δ_ab I_a and constant weights W = cᵀ diag(m) c,
 c_ka = l_a (a < k), r_k (a = k), 0 (a > k); the Christoffel symbols of H give
 C^θ_ab = W_ab sin(θ_a − θ_b) θ̇_b, and since θ = S q is linear,
-M = Sᵀ H S and C = Sᵀ C^θ S. The tests check both against the energies by
-automatic differentiation.
+M = Sᵀ H S and C = Sᵀ C^θ S, formed as suffix sums (:func:`ones_congruence`).
+The tests check both against the energies by automatic differentiation.
 
 The generic functions of :mod:`ftdo_jax.arm` (``mass_matrix``,
 ``coriolis_matrix``, ``gravity_vector``, ``jacobian``, ``potential_energy``)
@@ -234,12 +234,23 @@ def chain_inertia(arm: PlanarArm, q):
     return s, w, cos_d, sin_d
 
 
+def ones_congruence(h):
+    """Sᵀ h S for S the lower-triangular matrix of ones, shape (n, n):
+    (Sᵀ h S)_ij = Σ_{a≥i} Σ_{b≥j} h_ab, as suffix sums along both axes.
+
+    The same as the two matrix products, without their n³ products with the
+    zeros and ones of S, which the struct-of-arrays layout
+    (:mod:`ftdo_jax.soa`) would otherwise evaluate per sample.
+    """
+    h = jnp.flip(jnp.cumsum(jnp.flip(h, 0), axis=0), 0)
+    return jnp.flip(jnp.cumsum(jnp.flip(h, 1), axis=1), 1)
+
+
 @mass_matrix.register
 def _(arm: PlanarArm, q):
     """M(q) = ∂²T/∂q̇² = Sᵀ H(θ) S, H_ab = W_ab cos(θ_a − θ_b) + δ_ab I_a, shape (n, n)."""
-    s, w, cos_d, _ = chain_inertia(arm, q)
-    h = w * cos_d + jnp.diag(jnp.asarray(arm.inertia))
-    return s.T @ h @ s
+    _, w, cos_d, _ = chain_inertia(arm, q)
+    return ones_congruence(w * cos_d + jnp.diag(jnp.asarray(arm.inertia)))
 
 
 @coriolis_matrix.register
@@ -250,9 +261,8 @@ def _(arm: PlanarArm, q, dq):
     Ṁ − 2C skew-symmetric; for the chain it is Sᵀ C^θ S with
     C^θ_ab = W_ab sin(θ_a − θ_b) θ̇_b and θ̇ = S q̇.
     """
-    s, w, _, sin_d = chain_inertia(arm, q)
-    c_theta = w * sin_d * link_angles(dq)[None, :]
-    return s.T @ c_theta @ s
+    _, w, _, sin_d = chain_inertia(arm, q)
+    return ones_congruence(w * sin_d * link_angles(dq)[None, :])
 
 
 @gravity_vector.register
