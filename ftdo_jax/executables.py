@@ -116,23 +116,25 @@ def _remember(cache, key, value):
     return value
 
 
-def compile_on_devices(fn, args_by_device: dict) -> dict:
+def compile_on_devices(fn, args_by_device: dict, compiler_options: dict | None = None) -> dict:
     """Compiled ``fn`` for each device, compiling at most once.
 
     Args:
       fn: a ``jax.jit``-wrapped function.
       args_by_device: ``{device: args}``, each ``args`` a tuple of arguments
         committed to that device (same shapes and dtypes on every device).
+      compiler_options: per-program XLA options (``Lowered.compile``'s), or None.
 
     Returns:
       ``{device.id: compiled}``; ``compiled(*args)`` runs on that device.
       Executables are cached per (fn, device, argument shapes).
     """
     out = {}
+    options = dict(compiler_options or {})
     with _LOCK:
         _listen()
         for d, args in args_by_device.items():
-            sig = _signature(args)
+            sig = (_signature(args), tuple(sorted(options.items())))
             key = (fn, d.id, sig)
             serialized = _SERIALIZED.get((fn, sig))
             if key in _CACHE:
@@ -144,13 +146,13 @@ def compile_on_devices(fn, args_by_device: dict) -> dict:
             if serialized is not None:
                 try:
                     with _load_instead_of_compiling(serialized):
-                        compiled = lowered.compile()
+                        compiled = lowered.compile(options or None)
                 except Exception:  # noqa: BLE001 - any failure: compile as jit would
                     compiled = None
             if compiled is None:
                 hits = _HITS[0]
                 with _cache_reads() as reads:
-                    compiled = lowered.compile()
+                    compiled = lowered.compile(options or None)
                 if _HITS[0] == hits:  # compiled here, not loaded from JAX's cache
                     serialized = _serialize(compiled, d)
                 elif len(reads) == 1:  # loaded: pass on the bytes JAX read

@@ -110,11 +110,39 @@ def configure_xla(*, host_devices: int | None = None, preset: bool = True,
     if host_devices is not None:
         n = host_devices or os.cpu_count() or 1
         flags = with_flag(flags, "xla_force_host_platform_device_count", n)
-    if preset and preset_supported():
+    if preset and preset_supported() and not _named_preset(flags):
         flags = with_flag(flags, "xla_cpu_opt_preset", COMPILE_PRESET)
+        environ[PRESET_MARK] = COMPILE_PRESET
     if flags:
         environ["XLA_FLAGS"] = flags
     return flags
+
+
+#: Set by :func:`configure_xla` to the preset it put in ``XLA_FLAGS``, so that a
+#: preset there is known to be ``ftdo``'s and not the user's.
+PRESET_MARK = "FTDO_XLA_PRESET"
+
+
+def _named_preset(flags: str) -> str | None:
+    named = re.findall(r"--xla_cpu_opt_preset=(\S+)", flags)
+    return named[-1] if named else None
+
+
+def preset_options(preset: str, environ=os.environ) -> dict:
+    """Per-program XLA options that compile one program under the CPU preset
+    ``preset`` (``"DEFAULT"``, ``"FAST_COMPILE"``, …) instead of the process's:
+    ``{"xla_cpu_opt_preset": "CPU_OPT_PRESET_<preset>"}`` where JAX's default
+    backend is the CPU and the installed jaxlib knows presets, else none. A
+    preset the user named in ``XLA_FLAGS`` (one :func:`configure_xla` did not
+    put there) wins: no options then either."""
+    import jax
+
+    if jax.default_backend() != "cpu" or not preset_supported():
+        return {}
+    named = _named_preset(environ.get("XLA_FLAGS", ""))
+    if named is not None and environ.get(PRESET_MARK) != named:
+        return {}
+    return {"xla_cpu_opt_preset": f"CPU_OPT_PRESET_{preset}"}
 
 
 #: Per-program XLA options of the tuner's programs (module docstring).

@@ -56,6 +56,26 @@ from ftdo_jax.errors import ConfigError
 from ftdo_jax.reference import SinusoidReference, default_reference
 from ftdo_jax.tracing import concrete_array
 
+#: XLA's CPU preset for the batched programs on a spatial arm (:func:`program_options`).
+CPU_PRESET = "FAST_COMPILE"
+
+
+def program_options(model) -> dict:
+    """Per-program XLA options for a batched program on the arm ``model``.
+
+    On a :class:`SpatialArm` the CPU programs compile under XLA's
+    ``FAST_COMPILE`` preset (:data:`CPU_PRESET`): under the default preset,
+    which ``ftdo`` asks for otherwise (:data:`ftdo_jax.runtime.COMPILE_PRESET`),
+    XLA's CPU fusion emitters copy the Newton–Euler and trigonometric work of
+    the 6-joint UR5 into so many consumers that its study runs about five
+    times slower (docs/performance.md, ``ftdo bench --ur5``). Other arms, other
+    backends, and a preset named in ``XLA_FLAGS``: no options.
+    """
+    from ftdo_jax.runtime import preset_options
+
+    return preset_options(CPU_PRESET) if isinstance(model, SpatialArm) else {}
+
+
 #: What :func:`load_arm` accepts, said in every refusal.
 SUPPORTED = ("supported: a fixed-base serial chain of revolute (hinge) joints, one joint per "
              "body, welded (fixed) bodies allowed, from a URDF (.urdf) or MJCF (.xml) file")

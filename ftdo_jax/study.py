@@ -62,6 +62,7 @@ from ftdo_jax.scenarios import (
     scenario_setup,
     wrap_for_scenario,
 )
+from ftdo_jax.spatial import program_options
 from ftdo_jax.stability import check_stable_dt
 
 METRIC_NAMES = Metrics._fields
@@ -554,7 +555,7 @@ def run_chunks(block_fn, args: tuple, n: int, chunk: int, devices: list, block: 
         with compiling("the study's block program"):
             programs = compile_on_devices(block_fn, {
                 d: (jax.device_put(np.arange(block, dtype=np.uint32), d), *placed[d.id])
-                for d in mine})
+                for d in mine}, program_options(args[2]))
 
     def run_on(d, starts):
         return {u: jax.tree_util.tree_map(np.asarray, programs[d.id](

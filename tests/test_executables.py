@@ -71,3 +71,31 @@ def test_a_program_from_the_persistent_cache_still_runs_on_every_device(tmp_path
     cache = tmp_path / "cache"
     assert _run(tmp_path, cache) == [2, 1]  # fills the cache for device 0
     assert _run(tmp_path, cache) == [2, 0]  # device 0 from the cache, device 1 its bytes
+
+
+def test_per_program_options_reach_the_compile_and_key_the_cache(monkeypatch):
+    """``compiler_options`` are handed to ``Lowered.compile``; the same program with
+    other options is compiled again, not taken from the cache."""
+    import jax
+    import jax.numpy as jnp
+    from jax import stages
+
+    from ftdo_jax.executables import compile_on_devices
+
+    seen = []
+    original = stages.Lowered.compile
+
+    def recording(self, compiler_options=None, **kw):
+        seen.append(dict(compiler_options or {}))
+        return original(self, compiler_options, **kw)
+
+    monkeypatch.setattr(stages.Lowered, "compile", recording)
+    f = jax.jit(lambda x: jnp.sin(x) * 2.0)
+    d = jax.devices()[0]
+    args = {d: (jax.device_put(jnp.linspace(0.0, 1.0, 8), d),)}
+    plain = compile_on_devices(f, args)
+    fast = compile_on_devices(f, args, {"xla_cpu_opt_preset": "CPU_OPT_PRESET_FAST_COMPILE"})
+    assert fast[d.id] is not plain[d.id]
+    assert seen == [{}, {"xla_cpu_opt_preset": "CPU_OPT_PRESET_FAST_COMPILE"}]
+    assert compile_on_devices(f, args)[d.id] is plain[d.id]
+    assert len(seen) == 2

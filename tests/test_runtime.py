@@ -71,6 +71,25 @@ def test_preset_only_where_jaxlib_has_it(monkeypatch):
     assert configure_xla(environ={}) == f"--xla_cpu_opt_preset={runtime.COMPILE_PRESET}"
 
 
+def test_per_program_preset_options(monkeypatch):
+    """``preset_options``: the option where jaxlib has presets and the backend is the
+    CPU; none where the user named a preset in XLA_FLAGS (configure_xla marks its own)."""
+    monkeypatch.setattr(runtime.metadata, "version", lambda name: "0.10.2")
+    want = {"xla_cpu_opt_preset": "CPU_OPT_PRESET_FAST_COMPILE"}
+    assert runtime.preset_options("FAST_COMPILE", environ={}) == want
+    ours = {}
+    configure_xla(environ=ours)
+    assert ours[runtime.PRESET_MARK] == runtime.COMPILE_PRESET
+    assert runtime.preset_options("FAST_COMPILE", environ=ours) == want
+    for named in ("FAST_RUNTIME", runtime.COMPILE_PRESET):
+        users = {"XLA_FLAGS": f"--xla_cpu_opt_preset={named}"}
+        configure_xla(environ=users)
+        assert runtime.PRESET_MARK not in users
+        assert runtime.preset_options("FAST_COMPILE", environ=users) == {}
+    monkeypatch.setattr(runtime.metadata, "version", lambda name: "0.9.0")
+    assert runtime.preset_options("FAST_COMPILE", environ={}) == {}
+
+
 @pytest.mark.skipif(not runtime.preset_supported(), reason="jaxlib < 0.10 has no CPU preset")
 def test_the_cli_runs_with_the_preset_and_the_backend_accepts_it():
     """And a one-device command (``bounds``) runs on one host device, one thread."""

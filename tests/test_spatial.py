@@ -94,6 +94,19 @@ def _states(n, count, seed=0):
 # --------------------------------------------------------------------------- the paper's arm
 
 
+def test_batched_programs_on_a_spatial_arm_take_the_fast_compile_preset(two_link):
+    """``spatial.program_options``: XLA's FAST_COMPILE preset for a SpatialArm (the
+    study engine compiles its block program with it), nothing for the closed-form arms."""
+    from ftdo_jax import PlanarArm, TwoLinkArm
+    from ftdo_jax.runtime import preset_options
+    from ftdo_jax.spatial import CPU_PRESET, program_options
+
+    assert CPU_PRESET == "FAST_COMPILE"
+    assert program_options(two_link["urdf"]) == preset_options("FAST_COMPILE")
+    assert program_options(TwoLinkArm()) == {}
+    assert program_options(PlanarArm.from_two_link(TwoLinkArm())) == {}
+
+
 @pytest.mark.parametrize("kind", ["urdf", "mjcf"])
 def test_two_link_file_equals_two_link_arm(two_link, kind):
     """M, C, C q̇ and G of the paper's arm written as a URDF / MJCF equal eqs. (42)–(44),
@@ -351,6 +364,29 @@ def test_study_engine_has_no_fallback(two_link, monkeypatch):
         with soa.count_fallbacks() as c:
             study.run_study(spec)
         assert dict(c) == {}, f"{families}: {dict(c)}"
+
+
+def test_study_compiles_its_block_program_with_the_spatial_options(two_link, monkeypatch):
+    """run_study hands compile_on_devices the model's program_options (stopped there,
+    before anything is traced or compiled)."""
+    from ftdo_jax import executables, study
+    from ftdo_jax.spatial import program_options
+
+    class Stop(Exception):
+        pass
+
+    seen = []
+
+    def record(fn, args_by_device, compiler_options=None):
+        seen.append(compiler_options)
+        raise Stop
+
+    monkeypatch.setattr(executables, "compile_on_devices", record)
+    for model in (two_link["urdf"], None):
+        spec = study.StudySpec(loop=study.LoopSpec(t_final=0.003), n=4, block=4, model=model)
+        with pytest.raises(Stop):
+            study.run_study(spec)
+    assert seen == [program_options(two_link["urdf"]), {}]
 
 
 @pytest.mark.slow  # compiling the gradient of the loop: over a minute on 2 cores
