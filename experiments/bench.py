@@ -877,6 +877,19 @@ def _block_costs(batch: int, t_final: float, repeats: int, compile_variants) -> 
     return runs, args, {"batch": batch, "t_final": t_final, "repeats": repeats, **out}
 
 
+def _max_abs_difference(a, b) -> float:
+    """The largest finite |x − y| over the floating-point leaves of two outputs of
+    one program's variants (a metric that is +inf in both gives no difference)."""
+    import jax
+
+    with np.errstate(invalid="ignore"):  # inf - inf
+        diffs = [np.abs(np.asarray(x, float) - np.asarray(y, float))
+                 for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b),
+                                 strict=True)
+                 if np.issubdtype(np.asarray(x).dtype, np.floating)]
+    return max((float(np.max(d[np.isfinite(d)], initial=0.0)) for d in diffs), default=0.0)
+
+
 def trig_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dict:
     """The two-link arm's sin and cos side by side, in one process, float64: the
     study's block program (``ftdo montecarlo``'s, on one device) with XLA's sin
@@ -933,7 +946,6 @@ def log_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dict
     of ``repeats`` runs that alternate between the programs
     (:func:`_block_costs`), and the largest difference of the outputs from
     XLA's log under ``FAST_COMPILE``."""
-    import jax
 
     import ftdo_jax.soa as soa_mod
     from ftdo_jax.study import DrawSource, make_block_fn
@@ -953,14 +965,10 @@ def log_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dict
 
     runs, args, costs = _block_costs(batch, t_final, repeats, compile_variants)
     for fam in ("default", "nominal"):
-        base = jax.tree_util.tree_leaves(runs[fam, "xla/fast_compile"](*args))
+        base = runs[fam, "xla/fast_compile"](*args)
         for name in [n for f, n in runs if f == fam]:
-            other = jax.tree_util.tree_leaves(runs[fam, name](*args))
-            diffs = [np.abs(np.asarray(x, float) - np.asarray(y, float))
-                     for x, y in zip(base, other, strict=True)
-                     if np.issubdtype(np.asarray(x).dtype, np.floating)]
-            costs[fam][name]["max_abs_difference"] = max(
-                (float(np.max(d[np.isfinite(d)], initial=0.0)) for d in diffs), default=0.0)
+            costs[fam][name]["max_abs_difference"] = _max_abs_difference(
+                base, runs[fam, name](*args))
     return costs
 
 
@@ -1011,7 +1019,6 @@ def pair_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dic
     and a division: ``one_exp``). CPU ns per sample-step, the median of
     ``repeats`` runs that alternate between the programs
     (:func:`_block_costs`), and the largest difference of the outputs."""
-    import jax
 
     import ftdo_jax.controllers.bfttc as bfttc_mod
     from ftdo_jax.study import DrawSource, make_block_fn
@@ -1025,13 +1032,8 @@ def pair_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dic
 
     runs, args, costs = _block_costs(batch, t_final, repeats, compile_variants)
     for fam in ("default", "nominal"):
-        a, b = (jax.tree_util.tree_leaves(runs[fam, n](*args)) for n in ("two_exps", "one_exp"))
-        with np.errstate(invalid="ignore"):  # inf - inf: a convergence time of +inf in both
-            diffs = [np.abs(np.asarray(x, float) - np.asarray(y, float))
-                     for x, y in zip(a, b, strict=True)
-                     if np.issubdtype(np.asarray(x).dtype, np.floating)]
-        costs[fam]["max_abs_difference"] = max(
-            (float(np.max(d[np.isfinite(d)], initial=0.0)) for d in diffs), default=0.0)
+        costs[fam]["max_abs_difference"] = _max_abs_difference(
+            runs[fam, "two_exps"](*args), runs[fam, "one_exp"](*args))
     return costs
 
 
