@@ -216,11 +216,12 @@ def _(arm: PlanarArm, q):
 
 
 def chain_inertia(arm: PlanarArm, q):
-    """``(S, W, cos, sin)`` of the closed-form M and C (module docstring).
+    """``(W, cos, sin)`` of the closed-form M and C (module docstring).
 
-    S: (n, n) lower-triangular ones (θ = S q); W: (n, n) the links' constant
-    inertia weights W_ab = Σ_k m_k c_ka c_kb; cos, sin: (n, n) cos(θ_a − θ_b)
-    and sin(θ_a − θ_b), from the n cosines and sines of the link angles.
+    W: (n, n) the links' constant inertia weights W_ab = Σ_k m_k c_ka c_kb;
+    cos, sin: (n, n) cos(θ_a − θ_b) and sin(θ_a − θ_b), from the n cosines
+    and sines of the link angles. M and C are then Sᵀ(·)S of matrices built
+    from them, S the lower-triangular ones (θ = S q; :func:`ones_congruence`).
     """
     n = jnp.shape(q)[-1]
     m, length, r = (jnp.asarray(x) for x in (arm.mass, arm.length, arm.com))
@@ -230,8 +231,7 @@ def chain_inertia(arm: PlanarArm, q):
     ct, st = jnp.cos(th), jnp.sin(th)
     cos_d = ct[:, None] * ct[None, :] + st[:, None] * st[None, :]
     sin_d = st[:, None] * ct[None, :] - ct[:, None] * st[None, :]
-    s = jnp.tril(jnp.ones((n, n), dtype=ct.dtype))
-    return s, w, cos_d, sin_d
+    return w, cos_d, sin_d
 
 
 def ones_congruence(h):
@@ -249,7 +249,7 @@ def ones_congruence(h):
 @mass_matrix.register
 def _(arm: PlanarArm, q):
     """M(q) = ∂²T/∂q̇² = Sᵀ H(θ) S, H_ab = W_ab cos(θ_a − θ_b) + δ_ab I_a, shape (n, n)."""
-    _, w, cos_d, _ = chain_inertia(arm, q)
+    w, cos_d, _ = chain_inertia(arm, q)
     return ones_congruence(w * cos_d + jnp.diag(jnp.asarray(arm.inertia)))
 
 
@@ -261,7 +261,7 @@ def _(arm: PlanarArm, q, dq):
     Ṁ − 2C skew-symmetric; for the chain it is Sᵀ C^θ S with
     C^θ_ab = W_ab sin(θ_a − θ_b) θ̇_b and θ̇ = S q̇.
     """
-    _, w, _, sin_d = chain_inertia(arm, q)
+    w, _, sin_d = chain_inertia(arm, q)
     return ones_congruence(w * sin_d * link_angles(dq)[None, :])
 
 

@@ -80,7 +80,6 @@ def _two_link_quantities(arm, q, dq):
 # --------------------------------------------------------------------------- n = 2
 
 
-
 @pytest.mark.parametrize("n", [1, 2, 3, 6])
 def test_ones_congruence_is_st_h_s(n):
     """Sᵀ h S for the lower-triangular ones S, eagerly and in the struct-of-arrays layout."""
@@ -94,6 +93,7 @@ def test_ones_congruence_is_st_h_s(n):
     out = soa.tree_unbatch(soa.soa_call(ones_congruence, soa.tree_batched(hb)), 5)
     np.testing.assert_allclose(out, np.einsum("ai,kab,bj->kij", s_mat, np.asarray(hb), s_mat),
                                rtol=1e-13, atol=1e-13)
+
 
 @pytest.mark.parametrize("q,dq", _states(2, 10))
 def test_two_link_equals_closed_form(q, dq):
