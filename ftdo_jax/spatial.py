@@ -67,9 +67,9 @@ def program_options(model) -> dict:
     ``FAST_COMPILE`` preset (:data:`CPU_PRESET`): under the default preset,
     which ``ftdo`` asks for otherwise (:data:`ftdo_jax.runtime.COMPILE_PRESET`),
     XLA's CPU fusion emitters copy the Newton–Euler and trigonometric work of
-    the 6-joint UR5 into so many consumers that its study runs about five
-    times slower (docs/performance.md, ``ftdo bench --ur5``). Other arms, other
-    backends, and a preset named in ``XLA_FLAGS``: no options.
+    a spatial chain into so many consumers that its study runs several times
+    slower (``ftdo bench --ur5`` measures it; docs/spatial.md). Other arms,
+    other backends, and a preset named in ``XLA_FLAGS``: no options.
     """
     from ftdo_jax.runtime import preset_options
 
