@@ -127,7 +127,7 @@ def compile_on_devices(fn, args_by_device: dict, compiler_options: dict | None =
 
     Returns:
       ``{device.id: compiled}``; ``compiled(*args)`` runs on that device.
-      Executables are cached per (fn, device, argument shapes).
+      Executables are cached per (fn, device, argument shapes, options).
     """
     out = {}
     options = dict(compiler_options or {})
