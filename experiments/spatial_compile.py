@@ -1,7 +1,7 @@
 """What it costs to build the tuner's gradient program on a spatial arm (docs/spatial.md).
 
     python experiments/spatial_compile.py [--arm ur5] [--mode fwd|jvp|jacfwd]
-        [--compact] [--plain-carry] [--batch 8] [--steps 20]
+        [--compact] [--plain-carry] [--batch 8] [--steps 20] [--calls 0]
 
 Traces, lowers and compiles (without running) the objective's terms
 (:func:`ftdo_jax.tune.objective.batch_terms`, struct-of-arrays layout) on
@@ -12,8 +12,11 @@ the compact RK4 step (one copy of the vector field); ``--plain-carry`` leaves
 the rollout's initial carry independent of the arguments (replaces
 ``ftdo_jax.integrate._depending_on`` by the identity), to compare. Prints the
 seconds to trace, the StableHLO lines, the seconds to compile and the peak
-resident memory. XLA's preset is ``ftdo``'s (``ftdo_jax.runtime``) unless
-``XLA_FLAGS`` names one.
+resident memory; with ``--calls N``, also the median wall and CPU seconds of N
+calls of the compiled program after one warm-up call. The program is compiled
+with the tuner's per-program options (``ftdo_jax.tune.optimise.compiler_options``:
+on a spatial arm, XLA's ``FAST_COMPILE`` CPU preset) unless ``XLA_FLAGS``
+names a preset, which then holds for it.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import resource
+import statistics
 import time
 
 
@@ -33,7 +37,12 @@ def main(argv=None) -> int:
                    help="initial carry independent of the arguments (for comparison)")
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--calls", type=int, default=0,
+                   help="time this many calls of the compiled program (default 0: compile only)")
     a = p.parse_args(argv)
+    if a.batch < 1 or a.steps < 1 or a.calls < 0:
+        p.error(f"--batch {a.batch}, --steps {a.steps}, --calls {a.calls}: "
+                "batch and steps must be at least 1, calls at least 0")
 
     from ftdo_jax.runtime import configure_xla
 
@@ -43,6 +52,7 @@ def main(argv=None) -> int:
 
     jax.config.update("jax_enable_x64", True)
     from ftdo_jax.tune import objective
+    from ftdo_jax.tune.optimise import compiler_options
 
     import ftdo_jax.integrate as integrate
     from ftdo_jax._pytree import as_arrays
@@ -75,12 +85,24 @@ def main(argv=None) -> int:
     lowered = jax.jit(fn).trace(x0).lower()
     t1 = time.perf_counter()
     lines = lowered.as_text().count("\n")
-    lowered.compile()
+    options = compiler_options(x0, arm)
+    compiled = lowered.compile(options)
     t2 = time.perf_counter()
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-    print(f"{a.arm} {a.mode} compact={a.compact} plain_carry={a.plain_carry}: trace+lower "
+    print(f"{a.arm} {a.mode} compact={a.compact} plain_carry={a.plain_carry} "
+          f"options={options}: trace+lower "
           f"{t1 - t0:.1f} s, {lines} StableHLO lines, compile {t2 - t1:.1f} s, "
           f"peak memory {rss:.1f} GB")
+    if a.calls:
+        jax.block_until_ready(compiled(x0))
+        wall, cpu = [], []
+        for _ in range(a.calls):
+            w, c = time.perf_counter(), time.process_time()
+            jax.block_until_ready(compiled(x0))
+            wall.append(time.perf_counter() - w)
+            cpu.append(time.process_time() - c)
+        print(f"{a.calls} calls: median {statistics.median(wall):.3f} s wall, "
+              f"{statistics.median(cpu):.3f} s CPU per call")
     return 0
 
 

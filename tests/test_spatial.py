@@ -389,6 +389,24 @@ def test_study_compiles_its_block_program_with_the_spatial_options(two_link, mon
     assert seen == [program_options(two_link["urdf"]), {}]
 
 
+def test_tuner_programs_on_a_spatial_arm_take_its_program_options(two_link):
+    """The tuner's per-program options (tune.optimise.compiler_options, which
+    aot_compile passes to XLA) add the arm's program_options where an argument,
+    positional or static, holds a SpatialArm, and are the tuner's alone otherwise."""
+    from ftdo_jax.tune.optimise import compiler_options
+
+    from ftdo_jax import TwoLinkArm
+    from ftdo_jax.runtime import tuner_compiler_options
+    from ftdo_jax.spatial import program_options
+
+    arm = two_link["urdf"]
+    both = {**tuner_compiler_options(), **program_options(arm)}
+    assert compiler_options(jnp.ones(3), Gains(), arm, None) == both
+    assert compiler_options(jnp.ones(3), model=arm) == both
+    assert compiler_options(jnp.ones(3), (TwoLinkArm(), {"m": arm})) == both
+    assert compiler_options(jnp.ones(3), TwoLinkArm(), None) == tuner_compiler_options()
+
+
 @pytest.mark.slow  # compiling the gradient of the loop: over a minute on 2 cores
 def test_gradient_wrt_gains_matches_finite_differences(two_link):
     """d/d(scale of k1, scale of k0) of ∫|e|² over 0.3 s on the file's arm: jax.grad

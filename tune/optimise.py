@@ -35,6 +35,7 @@ from ftdo_jax._pytree import as_arrays
 from ftdo_jax.errors import ConfigError
 from ftdo_jax.gains import gains_to_dict
 from ftdo_jax.runtime import tuner_compiler_options
+from ftdo_jax.spatial import SpatialArm, program_options
 
 _global_norm = getattr(getattr(optax, "tree", None), "norm", None) or optax.global_norm
 
@@ -366,13 +367,30 @@ class Clock:
 _typeof = getattr(jax, "typeof", None) or jax.core.get_aval
 
 
+def compiler_options(*args, **static) -> dict:
+    """The per-program XLA options of a tuner program called with ``args``:
+    the tuner's (:func:`ftdo_jax.runtime.tuner_compiler_options`), and, where
+    an argument holds a spatial arm, its arm's
+    (:func:`ftdo_jax.spatial.program_options`: XLA's ``FAST_COMPILE`` CPU
+    preset)."""
+    arms = [x for x in jax.tree_util.tree_leaves((args, static), is_leaf=_is_spatial)
+            if _is_spatial(x)]
+    options = tuner_compiler_options()
+    if arms:
+        options.update(program_options(arms[0]))
+    return options
+
+
+def _is_spatial(x) -> bool:
+    return isinstance(x, SpatialArm)
+
+
 def aot_compile(fn, *args, **static):
     """``(compiled, seconds)``: ``fn`` (jitted) lowered and compiled for ``args``
-    with the tuner's per-program XLA options
-    (:func:`ftdo_jax.runtime.tuner_compiler_options`); call ``compiled`` with
-    the non-static arguments only."""
+    with the tuner's per-program XLA options (:func:`compiler_options`); call
+    ``compiled`` with the non-static arguments only."""
     t0 = time.perf_counter()
-    compiled = fn.lower(*args, **static).compile(tuner_compiler_options())
+    compiled = fn.lower(*args, **static).compile(compiler_options(*args, **static))
     return compiled, time.perf_counter() - t0
 
 
