@@ -445,6 +445,28 @@ def test_tuner_compiler_options_change_no_bit(train):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_aot_call_runs_the_compiled_program_once_per_shape(train):
+    """aot_call (held-out scoring, the starting gains, worst-case's Monte Carlo):
+    the jitted function's values, one compiled program per shapes and static
+    arguments, and the function itself under a transformation (traced arguments)."""
+    from ftdo_jax.tune import optimise
+
+    cfg = ObjectiveConfig(t_final=0.05)
+    theta = encode(BASE, PARAM)
+    args = (theta, train, _base(), None, None)
+    n0 = len(optimise._AOT_PROGRAMS)
+    got = [optimise.aot_call(evaluate_theta, *args, param=PARAM, cfg=cfg) for _ in range(2)]
+    assert len(optimise._AOT_PROGRAMS) == n0 + 1
+    want = evaluate_theta(*args, param=PARAM, cfg=cfg)
+    for b in got:
+        for u, v in zip(jax.tree_util.tree_leaves(b), jax.tree_util.tree_leaves(want), strict=True):
+            np.testing.assert_allclose(np.asarray(u), np.asarray(v), rtol=1e-12, atol=0)
+    traced = jax.jit(lambda th: optimise.aot_call(evaluate_theta, th, *args[1:], param=PARAM,
+                                                  cfg=cfg).objective)(theta)
+    assert len(optimise._AOT_PROGRAMS) == n0 + 1
+    np.testing.assert_allclose(float(traced), float(want.objective), rtol=1e-12)
+
+
 def test_diverged_held_out_rollouts_are_reported_not_printed_as_nan(capsys):
     """A tuner whose gains diverge on held-out scenarios (non-finite cost) gets
     'diverged' and the count in both tables and a line on stderr, never a nan."""

@@ -561,13 +561,13 @@ def start_point(s: Settings, p: Problem) -> tuple:
     """``(s, p, results)``: the starting gains scored (``results["paper"]``), and
     with ``[tune] ise_max_ratio`` > 0 the constraint on the training ISE set from
     their value (``s.obj_cfg`` and ``p.heldout`` updated)."""
-    from ftdo_jax.tune.optimise import HeldOut, TunerResult, evaluate_theta
+    from ftdo_jax.tune.optimise import HeldOut, TunerResult, aot_call, evaluate_theta
 
     from ftdo_jax._pytree import as_arrays
 
     with compiling("the objective, on the starting gains"):
-        paper_train = evaluate_theta(p.theta0, p.train, as_arrays(p.base), p.nominal, None,
-                                     param=p.param, cfg=s.obj_cfg)
+        paper_train = aot_call(evaluate_theta, p.theta0, p.train, as_arrays(p.base), p.nominal,
+                               None, param=p.param, cfg=s.obj_cfg)
     ratio = s.t["ise_max_ratio"]
     if ratio:
         # tracking no worse than the start's: mean training ISE <= ratio x the start's

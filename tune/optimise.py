@@ -36,6 +36,7 @@ from ftdo_jax.errors import ConfigError
 from ftdo_jax.gains import gains_to_dict
 from ftdo_jax.runtime import tuner_compiler_options
 from ftdo_jax.spatial import SpatialArm, program_options
+from ftdo_jax.tracing import is_concrete
 
 _global_norm = getattr(getattr(optax, "tree", None), "norm", None) or optax.global_norm
 
@@ -394,6 +395,25 @@ def aot_compile(fn, *args, **static):
     return compiled, time.perf_counter() - t0
 
 
+#: aot_call's programs, by function, argument shapes and static arguments.
+_AOT_PROGRAMS: dict = {}
+
+
+def aot_call(fn, *args, **static):
+    """``fn(*args, **static)`` for a jitted tuner function, run by its program
+    compiled with :func:`aot_compile` (the tuner's per-program options: on a
+    spatial arm XLA's ``FAST_COMPILE`` preset), once per function, argument
+    shapes and static arguments. Traced arguments (``fn`` inside another
+    transformation) call ``fn`` itself."""
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    if not is_concrete(leaves):
+        return fn(*args, **static)
+    key = (fn, tree, tuple(map(_typeof, leaves)), tuple(sorted(static.items())))
+    if key not in _AOT_PROGRAMS:
+        _AOT_PROGRAMS[key] = aot_compile(fn, *args, **static)[0]
+    return _AOT_PROGRAMS[key](*args)
+
+
 def not_run(name: str, budget: Budget, compile_s: float, wall_s: float, why: str) -> TunerResult:
     """The result of a tuner that could not run one round within ``budget``."""
     return TunerResult(name, None, None, 0, wall_s, [], [], compile_s, False, 0.0, why)
@@ -415,7 +435,7 @@ class HeldOut:
     def __call__(self, theta, key=None) -> Breakdown:
         if key is not None and key in self._cache:
             return self._cache[key]
-        b = evaluate_theta(theta, self.scenarios, *self._args, **self._static)
+        b = aot_call(evaluate_theta, theta, self.scenarios, *self._args, **self._static)
         if key is not None:
             self._cache[key] = b
         return b

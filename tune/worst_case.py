@@ -223,7 +223,7 @@ def search(gains, scen_cfg, *, metric: str = "convergence_time", starts: int = 1
     """
     from ftdo_jax.tune import checkpoint
     from ftdo_jax.tune.objective import ObjectiveConfig
-    from ftdo_jax.tune.optimise import GRADIENT_MODES, aot_compile
+    from ftdo_jax.tune.optimise import GRADIENT_MODES, aot_call, aot_compile
 
     from ftdo_jax import interrupt
     from ftdo_jax._pytree import as_arrays
@@ -306,7 +306,8 @@ def search(gains, scen_cfg, *, metric: str = "convergence_time", starts: int = 1
     n_mc = starts * steps
     mc = draw_scenarios(jax.random.fold_in(key, 1), n_mc, scen_cfg, nominal, dtype=dtype)
     t1 = time.perf_counter()
-    mc_vals = np.asarray(evaluate_metric(mc, gains, nominal, metric=metric, cfg=cfg), float)
+    mc_vals = np.asarray(aot_call(evaluate_metric, mc, gains, nominal, metric=metric, cfg=cfg),
+                         float)
     mc_s = time.perf_counter() - t1
     mc_params = scenario_params(mc, nominal)
     i_mc = int(np.nanargmax(mc_vals))
