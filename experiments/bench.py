@@ -1046,6 +1046,57 @@ def format_pair_costs(costs: dict) -> str:
         f"{costs[fam]['max_abs_difference']:.2g})" for fam in ("default", "nominal"))
 
 
+def per_stage_inputs(inputs):
+    """The alternative that :func:`stage_input_costs` measures against
+    :func:`ftdo_jax.integrate.time_inputs`: the same vector field
+    ``f(t, y, args, u=None)``, unmarked, so that RK4 lets each stage compute
+    its own input (four evaluations per step instead of three)."""
+
+    def mark(field):
+        def f(t, y, args, u=None):
+            return field(t, y, args, inputs(t, args) if u is None else u)
+
+        return f
+
+    return mark
+
+
+def stage_input_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dict:
+    """The closed loop's external force f(t) side by side, in one process,
+    float64: the study's block program (``ftdo montecarlo``'s, on one device)
+    on the default families and without model error, with the force evaluated
+    once per distinct RK4 stage time (``ftdo``'s,
+    :func:`ftdo_jax.integrate.time_inputs`: ``shared``, three per step) and
+    in every stage (:func:`per_stage_inputs`: ``per_stage``, four). CPU ns per
+    sample-step, the median of ``repeats`` runs that alternate between the
+    programs (:func:`_block_costs`), and the largest difference of the outputs."""
+    import ftdo_jax.closed_loop as closed_loop_mod
+    from ftdo_jax.study import DrawSource, make_block_fn
+
+    def compile_variants(spec, cfg, args):
+        out = {}
+        for name, mark in (("shared", closed_loop_mod.time_inputs),
+                           ("per_stage", per_stage_inputs)):
+            with mock.patch.object(closed_loop_mod, "time_inputs", mark):
+                out[name] = make_block_fn(DrawSource(cfg), spec, cached=False).lower(*args).compile()
+        return out
+
+    runs, args, costs = _block_costs(batch, t_final, repeats, compile_variants)
+    for fam in ("default", "nominal"):
+        costs[fam]["max_abs_difference"] = _max_abs_difference(
+            runs[fam, "shared"](*args), runs[fam, "per_stage"](*args))
+    return costs
+
+
+def format_stage_input_costs(costs: dict) -> str:
+    """One line per scenario set of :func:`stage_input_costs`."""
+    return "\n".join(
+        f"study {fam:<8} B={costs['batch']}, {costs['t_final']} s, CPU ns/step: force once per "
+        f"stage time (ftdo's) {costs[fam]['shared']['cpu_ns_per_step']:.0f}, in every stage "
+        f"{costs[fam]['per_stage']['cpu_ns_per_step']:.0f} (outputs within "
+        f"{costs[fam]['max_abs_difference']:.2g})" for fam in ("default", "nominal"))
+
+
 def _child_json(code: str, tag: str, env: dict, *argv: str):
     """Run ``code`` in a fresh Python process with ``env``; return the JSON it
     prints on its last line that starts with ``tag`` (its stderr passes through)."""
@@ -1588,9 +1639,14 @@ def register(sub, common) -> None:
                         "sig^(2-m/n), sig^(m/n) in the study's block program: two exps "
                         "(ftdo's) against one exp and a division: CPU per sample-step, "
                         "--rounds repeats alternated in one process")
+    p.add_argument("--stage-inputs", action="store_true",
+                   help="only compare the external force f(t) in the study's block program: "
+                        "evaluated once per distinct RK4 stage time (ftdo's, three per step) "
+                        "against once per stage (four): CPU per sample-step, --rounds repeats "
+                        "alternated in one process")
     p.add_argument("--rounds", type=int, default=3,
                    help="rounds of --xla-flags and repeats of --rk4-layouts, --compile, --trig, "
-                        "--log and --pair "
+                        "--log, --pair and --stage-inputs "
                         "(default 3; medians are reported)")
     p.set_defaults(func=run)
 
@@ -1603,12 +1659,13 @@ def _write(report: dict, out: str | None) -> None:
 
 
 #: The side-by-side comparisons ``ftdo bench --rk4-layouts``, ``--trig``, ``--log``,
-#: ``--pair``, ``--threads`` and ``--compile`` run alone: report key -> (measure(repeats=...), format).
+#: ``--pair``, ``--stage-inputs``, ``--threads`` and ``--compile`` run alone: report key -> (measure(repeats=...), format).
 SIDE_BY_SIDE = {
     "rk4_layouts": (rk4_layout_costs, format_layout_costs),
     "trig": (trig_costs, format_trig_costs),
     "log": (log_costs, format_log_costs),
     "pair": (pair_costs, format_pair_costs),
+    "stage_inputs": (stage_input_costs, format_stage_input_costs),
     "threads": (thread_costs, format_thread_costs),
     "compile": (compile_costs, format_compile_costs),
 }

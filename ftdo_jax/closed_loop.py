@@ -24,6 +24,7 @@ from ftdo_jax.arm import (
     matvec,
     solve_small,
 )
+from ftdo_jax.integrate import time_inputs
 
 
 class LoopState(NamedTuple):
@@ -59,6 +60,13 @@ class LoopOutputs(NamedTuple):
     omega_hat: Any
 
 
+def external_force(t, args):
+    """f(t) of eq. (8), ``args.disturbance(t)``: the input of the loop that
+    depends on time alone (:func:`ftdo_jax.integrate.time_inputs`, so that RK4
+    evaluates it once per distinct stage time)."""
+    return args.disturbance(t)
+
+
 def make_vector_field(controller, eps: float, *, model_is_plant: bool = False):
     """The closed loop ``f(t, y: LoopState, args: LoopArgs) -> (dy, LoopOutputs)``.
 
@@ -77,9 +85,9 @@ def make_vector_field(controller, eps: float, *, model_is_plant: bool = False):
         second solve, since M_c⁻¹(τ − C_c q̇ − G_c) = a and ω = q̈ − a.
     """
 
-    def f(t, y, args):
+    @time_inputs(external_force)
+    def f(t, y, args, force):
         model = args.plant if model_is_plant else args.model
-        force = args.disturbance(t)
         if controller.accel is not None:
             acc, dctrl, omega_hat = controller.accel(
                 t, y.q, y.dq, y.ctrl, args.gains, model, args.reference, eps)

@@ -36,6 +36,30 @@ _STAGE_A = (0.5, 0.5, 1.0)
 _STAGE_W = (2.0, 2.0, 1.0)
 
 
+def time_inputs(inputs: Callable):
+    """Mark a vector field's inputs that depend on t and ``args`` alone.
+
+    ``@time_inputs(inputs)`` on ``field(t, y, args, u)`` gives the vector
+    field ``f(t, y, args, u=None)`` with ``u = inputs(t, args)`` when ``u`` is
+    None (any caller, e.g. diffrax, sees ``f(t, y, args)``), and with
+    ``f.time_inputs = inputs``. :func:`rk4_step` then evaluates ``inputs``
+    once per distinct stage time (t, t + dt/2, t + dt) and hands each stage its
+    value: stages 2 and 3 share t + dt/2, so an external force that is a
+    function of time (the closed loop's f(t): a study's per-sample sinusoids)
+    is evaluated three times per step instead of four, with the same values.
+    """
+
+    def mark(field):
+        def f(t, y, args, u=None):
+            return field(t, y, args, inputs(t, args) if u is None else u)
+
+        f.time_inputs = inputs
+        f.__doc__ = field.__doc__
+        return f
+
+    return mark
+
+
 def rk4_step(f, t, y, dt, args, *, compact: bool = False):
     """One classical Runge–Kutta step. Returns ``(y_next, aux_at_t)``.
 
@@ -52,26 +76,42 @@ def rk4_step(f, t, y, dt, args, *, compact: bool = False):
     it; the batched engines (run-time-bound) keep the default.
     ``ftdo bench --rk4-layouts`` measures both (docs/performance.md).
     ``f`` must return a derivative with the shapes of ``y``, as any ODE's does.
+    A field marked with :func:`time_inputs` gets its inputs evaluated once per
+    distinct stage time, the same values as ``f`` would compute itself.
     """
     dtype = jax.tree_util.tree_leaves(y)[0].dtype
+    inputs = getattr(f, "time_inputs", None)
 
-    def stage(carry, aw):
+    def stage(carry, awu):
         k_prev, acc = carry
-        a, w = aw
-        k, aux = f(t + a, _axpy(a, k_prev, y), args)
+        a, w, u = awu
+        extra = () if inputs is None else (u,)
+        k, aux = f(t + a, _axpy(a, k_prev, y), args, *extra)
         return (k, jax.tree_util.tree_map(lambda s, ki: s + w * ki, acc, k)), aux
+
+    def stage_inputs(offsets, a):
+        """``inputs`` at the stage times t + a (``offsets``: a / dt), stacked,
+        once per distinct time; None without inputs."""
+        if inputs is None:
+            return None
+        at = {}
+        for i, c in enumerate(offsets):
+            if c not in at:
+                at[c] = inputs(t + a[i], args)
+        return jax.tree_util.tree_map(lambda *u: jnp.stack(u), *(at[c] for c in offsets))
 
     if compact:
         zeros = jax.tree_util.tree_map(jnp.zeros_like, y)
-        a = jnp.asarray((0.0,) + _STAGE_A, dtype) * dt
+        offsets = (0.0,) + _STAGE_A
+        a = jnp.asarray(offsets, dtype) * dt
         w = jnp.asarray((1.0,) + _STAGE_W, dtype)
-        (_, acc), auxs = lax.scan(stage, (zeros, zeros), (a, w))
+        (_, acc), auxs = lax.scan(stage, (zeros, zeros), (a, w, stage_inputs(offsets, a)))
         aux = jax.tree_util.tree_map(lambda x: x[0], auxs)
     else:
         k1, aux = f(t, y, args)
         a = jnp.asarray(_STAGE_A, dtype) * dt
         w = jnp.asarray(_STAGE_W, dtype)
-        (_, acc), _ = lax.scan(stage, (k1, k1), (a, w))
+        (_, acc), _ = lax.scan(stage, (k1, k1), (a, w, stage_inputs(_STAGE_A, a)))
     y_next = jax.tree_util.tree_map(lambda y0, s: y0 + dt / 6 * s, y, acc)
     return y_next, aux
 
@@ -279,8 +319,11 @@ def rollout(f, y0, args, *, dt: float, n_steps, recorder: Recorder = FINAL_STATE
         n_iter = n_record
     padded = static_n and n_iter > n_record  # iterations that must change nothing
 
-    def vector_field(t, y, a):
-        return call(f, t, y, a, spread=True)
+    def vector_field(t, y, a, *u):
+        return call(f, t, y, a, *u, spread=True)
+
+    if getattr(f, "time_inputs", None) is not None:
+        vector_field.time_inputs = lambda t, a: call(f.time_inputs, t, a)
 
     def update(state, sample, pad):
         new = recorder.update(state, sample)

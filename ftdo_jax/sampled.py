@@ -50,8 +50,9 @@ from jax import lax
 
 from ftdo_jax import validate
 from ftdo_jax.arm import forward_dynamics, jacobian, mass_matrix, matvec, solve_small
-from ftdo_jax.closed_loop import LoopOutputs, LoopState, make_vector_field
+from ftdo_jax.closed_loop import LoopOutputs, LoopState, external_force, make_vector_field
 from ftdo_jax.errors import ConfigError
+from ftdo_jax.integrate import time_inputs
 
 VELOCITY = ("true", "difference", "filtered")
 OBSERVER_TORQUE = ("applied", "commanded")
@@ -282,10 +283,10 @@ def make_sampled_loop(controller, eps: float, control: ControlConfig, dt: float,
             return tau
         return jnp.clip(tau, -p.limit, p.limit)
 
-    def vector_field(t, y, args):
+    @time_inputs(external_force)
+    def vector_field(t, y, args, force):
         model = args.plant if model_is_plant else args.model
         tau = applied(y.ctrl.queue, params(args))
-        force = args.disturbance(t)
         ddq = forward_dynamics(args.plant, y.q, y.dq, tau, force)
         if model_is_plant:
             jf = matvec(jnp.swapaxes(jacobian(args.plant, y.q), 0, 1), force)

@@ -167,6 +167,48 @@ def test_one_exp_pair_equals_sig_powers():
         bench.one_exp_pair(x, (2.0 - p, p), 0.0)
 
 
+def test_per_stage_inputs_is_the_unmarked_closed_loop():
+    """``ftdo bench --stage-inputs``'s alternative: the closed loop without the
+    time_inputs mark, the same step to rounding. Traces of the force: with the mark
+    three (t, t + dt/2, t + dt, all outside RK4's stage scan); without it two (stage
+    1, and the scan body that runs stages 2-4, so four evaluations per step)."""
+    from unittest import mock
+
+    import jax
+    import jax.numpy as jnp
+
+    import ftdo_jax.closed_loop as closed_loop
+    from ftdo_jax import Gains, LoopArgs, SinusoidForce, TwoLinkArm
+    from ftdo_jax.controllers import BFTTC_FTDO
+    from ftdo_jax.integrate import rk4_step
+    from ftdo_jax.reference import as_reference
+
+    calls = []
+
+    class Counted(SinusoidForce):
+        def __call__(self, t):
+            calls.append(1)
+            return super().__call__(t)
+
+    from ftdo_jax._pytree import as_arrays
+
+    arm = as_arrays(TwoLinkArm())
+    args = LoopArgs(arm, arm, as_arrays(Gains()), as_arrays(as_reference(None)), Counted())
+    y = closed_loop.LoopState(jnp.asarray([0.3, -0.2]), jnp.zeros(2),
+                              BFTTC_FTDO.init(Gains(), jnp.asarray([0.3, -0.2]), jnp.zeros(2)))
+    steps, counts = [], []
+    for mark in (closed_loop.time_inputs, bench.per_stage_inputs):
+        with mock.patch.object(closed_loop, "time_inputs", mark):
+            f = closed_loop.make_vector_field(BFTTC_FTDO, bench.EPS)
+        assert hasattr(f, "time_inputs") == (mark is closed_loop.time_inputs)
+        calls.clear()
+        steps.append(jax.jit(lambda y, f=f: rk4_step(f, 0.1, y, 1e-3, args)[0])(y))
+        counts.append(len(calls))
+    assert counts == [3, 2]
+    for a, b in zip(*(jax.tree_util.tree_leaves(s) for s in steps), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-14, atol=1e-16)
+
+
 def test_flag_comparison_interleaves_rounds_and_reports_medians(monkeypatch):
     """``ftdo bench --xla-flags``: round r starts at the r-th variant; medians per case."""
     import json

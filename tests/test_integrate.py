@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ftdo_jax.integrate import rk4_step, rollout, trajectory_recorder
+from ftdo_jax.integrate import rk4_step, rollout, time_inputs, trajectory_recorder
 
 
 def pendulum(t, y, args):
@@ -41,6 +41,51 @@ def test_rk4_step_is_classical_rk4_in_either_layout(compact):
     np.testing.assert_allclose(np.array(got), np.array(want), rtol=1e-15, atol=1e-15)
     np.testing.assert_allclose(aux["e"], pendulum(0.3, y, 9.81)[1]["e"], rtol=1e-15)
     assert float(aux["t"]) == 0.3  # the first stage's output, at (t, y)
+
+
+def forcing_counted(calls):
+    """The pendulum's forcing cos(2t) as a time input, counting its evaluations."""
+
+    def forcing(t, args):
+        calls.append(t)
+        return jnp.cos(2.0 * t)
+
+    @time_inputs(forcing)
+    def field(t, y, args, u):
+        q, v = y
+        return (v, -args * jnp.sin(q) + u), {"e": 0.5 * v**2 - args * jnp.cos(q), "t": t}
+
+    return field
+
+
+@pytest.mark.parametrize("compact", [False, True])
+def test_time_inputs_evaluated_once_per_distinct_stage_time_same_step(compact):
+    """A field marked with time_inputs: called as f(t, y, args) it is the unmarked
+    field; RK4 evaluates its input at t, t + dt/2 and t + dt only (three calls per
+    step, not four), and the step equals classical RK4 of the unmarked field, in
+    either layout, in a rollout and under jax.vmap over the state."""
+    calls = []
+    marked = forcing_counted(calls)
+    y = (jnp.asarray(0.7), jnp.asarray(-0.2))
+    np.testing.assert_array_equal(np.array(marked(0.3, y, 9.81)[0]),
+                                  np.array(pendulum(0.3, y, 9.81)[0]))
+    calls.clear()
+    got, aux = jax.jit(lambda y: rk4_step(marked, 0.3, y, 0.05, 9.81, compact=compact))(y)
+    assert len(calls) == 3
+    want = rk4_by_hand(pendulum, 0.3, y, 0.05, 9.81)
+    np.testing.assert_allclose(np.array(got), np.array(want), rtol=1e-15, atol=1e-15)
+    assert float(aux["t"]) == 0.3
+    kw = dict(dt=0.01, n_steps=40, compact=compact)
+    for a, b in zip(run(marked, y, 9.81, **kw)[:3], run(pendulum, y, 9.81, **kw)[:3],
+                    strict=True):
+        for u, v in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+            np.testing.assert_allclose(u, v, rtol=1e-14, atol=1e-14)
+    ys = (jnp.linspace(-1.0, 1.0, 5), jnp.zeros(5))
+    batched = jax.vmap(lambda y: rk4_step(marked, 0.3, y, 0.05, 9.81, compact=compact)[0])(ys)
+    for i in range(5):
+        one = rk4_by_hand(pendulum, 0.3, (ys[0][i], ys[1][i]), 0.05, 9.81)
+        np.testing.assert_allclose([batched[0][i], batched[1][i]], np.array(one), rtol=1e-15,
+                                   atol=1e-15)
 
 
 @pytest.mark.parametrize("save_every", [1, 4])
