@@ -218,20 +218,41 @@ def _(arm: PlanarArm, q):
 def chain_inertia(arm: PlanarArm, q):
     """``(W, cos, sin)`` of the closed-form M and C (module docstring).
 
-    W: (n, n) the links' constant inertia weights W_ab = Σ_k m_k c_ka c_kb;
+    W: (n, n) the links' constant inertia weights W_ab = Σ_k m_k c_ka c_kb,
+    for a ≤ b  l_a (m_b r_b + l_b Σ_{k>b} m_k) (a < b) and
+    m_a r_a² + l_a² Σ_{k>a} m_k (a = b);
     cos, sin: (n, n) cos(θ_a − θ_b) and sin(θ_a − θ_b), from the n cosines
-    and sines of the link angles. M and C are then Sᵀ(·)S of matrices built
-    from them, S the lower-triangular ones (θ = S q; :func:`ones_congruence`).
+    and sines of the link angles. All three are formed once per pair a < b
+    (W and cos symmetric, sin antisymmetric, cos 1 and sin 0 on the diagonal),
+    so a batch (:mod:`ftdo_jax.soa`) computes each entry once. M and C are then
+    Sᵀ(·)S of matrices built from them, S the lower-triangular ones (θ = S q;
+    :func:`ones_congruence`).
     """
     n = jnp.shape(q)[-1]
     m, length, r = (jnp.asarray(x) for x in (arm.mass, arm.length, arm.com))
-    c = jnp.tril(jnp.broadcast_to(length, (n, n)), k=-1) + jnp.diag(r)
-    w = c.T @ (m[:, None] * c)
     th = link_angles(q)
     ct, st = jnp.cos(th), jnp.sin(th)
-    cos_d = ct[:, None] * ct[None, :] + st[:, None] * st[None, :]
-    sin_d = st[:, None] * ct[None, :] - ct[:, None] * st[None, :]
-    return w, cos_d, sin_d
+    tail = [None] * n  # Σ_{k>a} m_k
+    tail[n - 1] = jnp.zeros_like(m[n - 1])
+    for a in range(n - 2, -1, -1):
+        tail[a] = tail[a + 1] + m[a + 1]
+    w = [[None] * n for _ in range(n)]
+    cos_d = [[None] * n for _ in range(n)]
+    sin_d = [[None] * n for _ in range(n)]
+    for a in range(n):
+        w[a][a] = m[a] * r[a] ** 2 + length[a] ** 2 * tail[a]
+        cos_d[a][a] = jnp.ones_like(ct[a])
+        sin_d[a][a] = jnp.zeros_like(st[a])
+        for b in range(a + 1, n):
+            w[a][b] = w[b][a] = length[a] * (m[b] * r[b] + length[b] * tail[b])
+            cos_d[a][b] = cos_d[b][a] = ct[a] * ct[b] + st[a] * st[b]
+            sin_d[a][b] = st[a] * ct[b] - ct[a] * st[b]
+            sin_d[b][a] = -sin_d[a][b]
+
+    def stack(rows):
+        return jnp.stack([jnp.stack(row) for row in rows])
+
+    return stack(w), stack(cos_d), stack(sin_d)
 
 
 def ones_congruence(h):
