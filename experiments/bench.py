@@ -1050,7 +1050,7 @@ def per_stage_inputs(inputs):
     """The alternative that :func:`stage_input_costs` measures against
     :func:`ftdo_jax.integrate.time_inputs`: the same vector field
     ``f(t, y, args, u=None)``, unmarked, so that RK4 lets each stage compute
-    its own input (four evaluations per step instead of three)."""
+    its own input (four evaluations per step instead of two)."""
 
     def mark(field):
         def f(t, y, args, u=None):
@@ -1065,9 +1065,10 @@ def stage_input_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7)
     """The closed loop's external force f(t) side by side, in one process,
     float64: the study's block program (``ftdo montecarlo``'s, on one device)
     on the default families and without model error, with the force evaluated
-    once per distinct RK4 stage time (``ftdo``'s,
-    :func:`ftdo_jax.integrate.time_inputs`: ``shared``, three per step) and
-    in every stage (:func:`per_stage_inputs`: ``per_stage``, four). CPU ns per
+    once per distinct RK4 stage time and the one at t + dt carried to the next
+    step (``ftdo``'s, :func:`ftdo_jax.integrate.time_inputs`: ``shared``, two
+    per step) and in every stage (:func:`per_stage_inputs`: ``per_stage``,
+    four). CPU ns per
     sample-step, the median of ``repeats`` runs that alternate between the
     programs (:func:`_block_costs`), and the largest difference of the outputs."""
     import ftdo_jax.closed_loop as closed_loop_mod
@@ -1091,8 +1092,8 @@ def stage_input_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7)
 def format_stage_input_costs(costs: dict) -> str:
     """One line per scenario set of :func:`stage_input_costs`."""
     return "\n".join(
-        f"study {fam:<8} B={costs['batch']}, {costs['t_final']} s, CPU ns/step: force once per "
-        f"stage time (ftdo's) {costs[fam]['shared']['cpu_ns_per_step']:.0f}, in every stage "
+        f"study {fam:<8} B={costs['batch']}, {costs['t_final']} s, CPU ns/step: force twice per "
+        f"step (ftdo's) {costs[fam]['shared']['cpu_ns_per_step']:.0f}, in every stage "
         f"{costs[fam]['per_stage']['cpu_ns_per_step']:.0f} (outputs within "
         f"{costs[fam]['max_abs_difference']:.2g})" for fam in ("default", "nominal"))
 
@@ -1641,9 +1642,10 @@ def register(sub, common) -> None:
                         "--rounds repeats alternated in one process")
     p.add_argument("--stage-inputs", action="store_true",
                    help="only compare the external force f(t) in the study's block program: "
-                        "evaluated once per distinct RK4 stage time (ftdo's, three per step) "
-                        "against once per stage (four): CPU per sample-step, --rounds repeats "
-                        "alternated in one process")
+                        "evaluated once per distinct RK4 stage time, the one at t + dt carried "
+                        "to the next step (ftdo's, two per step), against once per stage "
+                        "(four): CPU per sample-step, --rounds repeats alternated in one "
+                        "process")
     p.add_argument("--rounds", type=int, default=3,
                    help="rounds of --xla-flags and repeats of --rk4-layouts, --compile, --trig, "
                         "--log, --pair and --stage-inputs "

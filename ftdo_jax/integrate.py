@@ -44,9 +44,12 @@ def time_inputs(inputs: Callable):
     None (any caller, e.g. diffrax, sees ``f(t, y, args)``), and with
     ``f.time_inputs = inputs``. :func:`rk4_step` then evaluates ``inputs``
     once per distinct stage time (t, t + dt/2, t + dt) and hands each stage its
-    value: stages 2 and 3 share t + dt/2, so an external force that is a
-    function of time (the closed loop's f(t): a study's per-sample sinusoids)
-    is evaluated three times per step instead of four, with the same values.
+    value (stages 2 and 3 share t + dt/2), and :func:`rollout` carries the
+    value at t + dt on as the next step's value at t: an external force that
+    is a function of time (the closed loop's f(t), a study's per-sample
+    sinusoids) is evaluated twice per step instead of four times. The value
+    carried is the one at t_k + dt, which may differ in the last place from
+    t_{k+1} = t0 + (k + 1)·dt, the time the next step's other terms see.
     """
 
     def mark(field):
@@ -60,7 +63,7 @@ def time_inputs(inputs: Callable):
     return mark
 
 
-def rk4_step(f, t, y, dt, args, *, compact: bool = False):
+def rk4_step(f, t, y, dt, args, *, compact: bool = False, inputs_at_t=None):
     """One classical Runge–Kutta step. Returns ``(y_next, aux_at_t)``.
 
     Stages 2–4 run as a ``lax.scan`` over one copy of ``f``: the same
@@ -76,11 +79,18 @@ def rk4_step(f, t, y, dt, args, *, compact: bool = False):
     it; the batched engines (run-time-bound) keep the default.
     ``ftdo bench --rk4-layouts`` measures both (docs/performance.md).
     ``f`` must return a derivative with the shapes of ``y``, as any ODE's does.
+
     A field marked with :func:`time_inputs` gets its inputs evaluated once per
-    distinct stage time, the same values as ``f`` would compute itself.
+    distinct stage time (t, t + dt/2, t + dt), the values ``f`` would compute
+    itself. ``inputs_at_t``: its inputs at t, carried from the step before (the
+    value that step computed at its t + dt, as :func:`rollout` carries it);
+    the step then evaluates them at t + dt/2 and t + dt only and returns
+    ``(y_next, aux_at_t, inputs at t + dt)``.
     """
     dtype = jax.tree_util.tree_leaves(y)[0].dtype
     inputs = getattr(f, "time_inputs", None)
+    if inputs_at_t is not None and inputs is None:
+        raise ValueError("rk4_step: inputs_at_t needs a field marked with time_inputs")
 
     def stage(carry, awu):
         k_prev, acc = carry
@@ -89,12 +99,13 @@ def rk4_step(f, t, y, dt, args, *, compact: bool = False):
         k, aux = f(t + a, _axpy(a, k_prev, y), args, *extra)
         return (k, jax.tree_util.tree_map(lambda s, ki: s + w * ki, acc, k)), aux
 
+    at = {} if inputs_at_t is None else {0.0: inputs_at_t}
+
     def stage_inputs(offsets, a):
         """``inputs`` at the stage times t + a (``offsets``: a / dt), stacked,
         once per distinct time; None without inputs."""
         if inputs is None:
             return None
-        at = {}
         for i, c in enumerate(offsets):
             if c not in at:
                 at[c] = inputs(t + a[i], args)
@@ -108,11 +119,13 @@ def rk4_step(f, t, y, dt, args, *, compact: bool = False):
         (_, acc), auxs = lax.scan(stage, (zeros, zeros), (a, w, stage_inputs(offsets, a)))
         aux = jax.tree_util.tree_map(lambda x: x[0], auxs)
     else:
-        k1, aux = f(t, y, args)
+        k1, aux = f(t, y, args, *([] if inputs_at_t is None else [inputs_at_t]))
         a = jnp.asarray(_STAGE_A, dtype) * dt
         w = jnp.asarray(_STAGE_W, dtype)
         (_, acc), _ = lax.scan(stage, (k1, k1), (a, w, stage_inputs(_STAGE_A, a)))
     y_next = jax.tree_util.tree_map(lambda y0, s: y0 + dt / 6 * s, y, acc)
+    if inputs_at_t is not None:
+        return y_next, aux, at[_STAGE_A[-1]]
     return y_next, aux
 
 
@@ -267,7 +280,9 @@ def rollout(f, y0, args, *, dt: float, n_steps, recorder: Recorder = FINAL_STATE
     marked diverged at t_k + dt and the state stays frozen at its last good
     value, so no NaN spreads. With ``include_final`` one more iteration
     records the final sample (k = N, ``last`` True) and discards its step, so
-    the program holds one copy of ``f``, inside the loop.
+    the program holds one copy of ``f``, inside the loop. A field marked with
+    :func:`time_inputs` gets its inputs at t_k + dt carried on to step k + 1
+    (:func:`rk4_step`'s ``inputs_at_t``), so each step evaluates them twice.
 
     Args:
       f: vector field ``f(t, y, args) -> (dy, aux)``, for one sample.
@@ -322,7 +337,8 @@ def rollout(f, y0, args, *, dt: float, n_steps, recorder: Recorder = FINAL_STATE
     def vector_field(t, y, a, *u):
         return call(f, t, y, a, *u, spread=True)
 
-    if getattr(f, "time_inputs", None) is not None:
+    carried = getattr(f, "time_inputs", None) is not None  # its t + dt inputs carried on
+    if carried:
         vector_field.time_inputs = lambda t, a: call(f.time_inputs, t, a)
 
     def update(state, sample, pad):
@@ -341,20 +357,28 @@ def rollout(f, y0, args, *, dt: float, n_steps, recorder: Recorder = FINAL_STATE
         y = jax.tree_util.tree_map(lambda u, v: jnp.where(div | last, u, v), y, y_new)
         return y, div, t_div
 
-    def body(carry, k):
-        y, div, t_div, rec = carry
+    def time_of(k):
         t = k.astype(dtype) * dt
         if not (isinstance(t0, (int, float)) and t0 == 0):
             t = t0 + t
+        return t
+
+    def body(carry, k):
+        y, div, t_div, rec, u = carry
+        t = time_of(k)
         last = k >= n_steps
         if tick is not None:
             y = call(tick, k, t, y, args, spread=True)
-        y_new, out = rk4_step(vector_field, t, y, dt, args, compact=compact)
+        if carried:
+            y_new, out, u = rk4_step(vector_field, t, y, dt, args, compact=compact,
+                                     inputs_at_t=u)
+        else:
+            y_new, out = rk4_step(vector_field, t, y, dt, args, compact=compact)
         sample = Sample(k, t, last, y, out)
         rec = call(update, rec, sample, k >= n_record, spread=True)
         saved = recorder.save(sample) if recorder.save is not None else None
         y, div, t_div = call(freeze, y, y_new, div, t_div, t, last, spread=True)
-        return (y, div, t_div, rec), saved
+        return (y, div, t_div, rec, u), saved
 
     if checkpoint is not False:
         body = jax.checkpoint(body, prevent_cse=False)
@@ -363,7 +387,8 @@ def rollout(f, y0, args, *, dt: float, n_steps, recorder: Recorder = FINAL_STATE
         return jnp.asarray(False), jnp.asarray(jnp.inf, dtype)
 
     div0, t_div0 = call(start, y0, spread=True)
-    carry = _depending_on(args, (y0, div0, t_div0, call(recorder.init, y0, spread=True)))
+    u0 = vector_field.time_inputs(time_of(jnp.asarray(0)), args) if carried else None
+    carry = _depending_on(args, (y0, div0, t_div0, call(recorder.init, y0, spread=True), u0))
     saved = None
     if not static_n:
         carry = lax.fori_loop(0, n_iter, lambda k, c: body(c, k)[0], carry)
@@ -382,7 +407,7 @@ def rollout(f, y0, args, *, dt: float, n_steps, recorder: Recorder = FINAL_STATE
         saved = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), saved)
     else:
         carry, saved = lax.scan(body, carry, jnp.arange(n_iter))
-    y, div, t_div, rec = carry
+    y, div, t_div, rec, _ = carry
     if recorder.save is None:
         saved = None
     elif padded:

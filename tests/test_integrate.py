@@ -88,6 +88,24 @@ def test_time_inputs_evaluated_once_per_distinct_stage_time_same_step(compact):
                                    atol=1e-15)
 
 
+@pytest.mark.parametrize("compact", [False, True])
+def test_time_inputs_carried_from_the_step_before(compact):
+    """rk4_step with the input at t given (inputs_at_t, as the rollout carries it
+    from the step before) evaluates it at t + dt/2 and t + dt only, returns the one
+    at t + dt, and takes the same step; a field without the mark refuses it."""
+    calls = []
+    marked = forcing_counted(calls)
+    y = (jnp.asarray(0.7), jnp.asarray(-0.2))
+    got, aux, u_end = jax.jit(lambda y, u: rk4_step(marked, 0.3, y, 0.05, 9.81, compact=compact,
+                                                    inputs_at_t=u))(y, jnp.cos(0.6))
+    assert len(calls) == 2
+    np.testing.assert_allclose(float(u_end), np.cos(2 * 0.35), rtol=1e-15)
+    want = rk4_by_hand(pendulum, 0.3, y, 0.05, 9.81)
+    np.testing.assert_allclose(np.array(got), np.array(want), rtol=1e-15, atol=1e-15)
+    with pytest.raises(ValueError, match="time_inputs"):
+        rk4_step(pendulum, 0.3, y, 0.05, 9.81, inputs_at_t=jnp.cos(0.6))
+
+
 @pytest.mark.parametrize("save_every", [1, 4])
 def test_include_final_records_the_final_sample_in_the_loop(save_every):
     y0 = (jnp.asarray(1.0), jnp.asarray(0.0))
