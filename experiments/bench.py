@@ -877,6 +877,29 @@ def _block_costs(batch: int, t_final: float, repeats: int, compile_variants) -> 
     return runs, args, {"batch": batch, "t_final": t_final, "repeats": repeats, **out}
 
 
+def _patched_block_costs(batch: int, t_final: float, repeats: int, module, name: str,
+                         variants: dict) -> dict:
+    """:func:`_block_costs` of the study's block program compiled with
+    ``module.name`` patched to each value of ``variants`` (``{label: value}``,
+    ftdo's own first), and per scenario set the largest difference between the
+    outputs of the first two variants."""
+    from ftdo_jax.study import DrawSource, make_block_fn
+
+    def compile_variants(spec, cfg, args):
+        out = {}
+        for label, value in variants.items():
+            with mock.patch.object(module, name, value):
+                out[label] = make_block_fn(DrawSource(cfg), spec, cached=False).lower(*args).compile()
+        return out
+
+    runs, args, costs = _block_costs(batch, t_final, repeats, compile_variants)
+    first, second = list(variants)[:2]
+    for fam in ("default", "nominal"):
+        costs[fam]["max_abs_difference"] = _max_abs_difference(
+            runs[fam, first](*args), runs[fam, second](*args))
+    return costs
+
+
 def _max_abs_difference(a, b) -> float:
     """The largest finite |x − y| over the floating-point leaves of two outputs of
     one program's variants (a metric that is +inf in both gives no difference)."""
@@ -1021,20 +1044,9 @@ def pair_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dic
     (:func:`_block_costs`), and the largest difference of the outputs."""
 
     import ftdo_jax.controllers.bfttc as bfttc_mod
-    from ftdo_jax.study import DrawSource, make_block_fn
 
-    def compile_variants(spec, cfg, args):
-        out = {}
-        for name, fn in (("two_exps", bfttc_mod.sig_powers), ("one_exp", one_exp_pair)):
-            with mock.patch.object(bfttc_mod, "sig_powers", fn):
-                out[name] = make_block_fn(DrawSource(cfg), spec, cached=False).lower(*args).compile()
-        return out
-
-    runs, args, costs = _block_costs(batch, t_final, repeats, compile_variants)
-    for fam in ("default", "nominal"):
-        costs[fam]["max_abs_difference"] = _max_abs_difference(
-            runs[fam, "two_exps"](*args), runs[fam, "one_exp"](*args))
-    return costs
+    return _patched_block_costs(batch, t_final, repeats, bfttc_mod, "sig_powers",
+                                {"two_exps": bfttc_mod.sig_powers, "one_exp": one_exp_pair})
 
 
 def format_pair_costs(costs: dict) -> str:
@@ -1072,21 +1084,10 @@ def stage_input_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7)
     sample-step, the median of ``repeats`` runs that alternate between the
     programs (:func:`_block_costs`), and the largest difference of the outputs."""
     import ftdo_jax.closed_loop as closed_loop_mod
-    from ftdo_jax.study import DrawSource, make_block_fn
 
-    def compile_variants(spec, cfg, args):
-        out = {}
-        for name, mark in (("shared", closed_loop_mod.time_inputs),
-                           ("per_stage", per_stage_inputs)):
-            with mock.patch.object(closed_loop_mod, "time_inputs", mark):
-                out[name] = make_block_fn(DrawSource(cfg), spec, cached=False).lower(*args).compile()
-        return out
-
-    runs, args, costs = _block_costs(batch, t_final, repeats, compile_variants)
-    for fam in ("default", "nominal"):
-        costs[fam]["max_abs_difference"] = _max_abs_difference(
-            runs[fam, "shared"](*args), runs[fam, "per_stage"](*args))
-    return costs
+    return _patched_block_costs(batch, t_final, repeats, closed_loop_mod, "time_inputs",
+                                {"shared": closed_loop_mod.time_inputs,
+                                 "per_stage": per_stage_inputs})
 
 
 def format_stage_input_costs(costs: dict) -> str:
