@@ -34,6 +34,7 @@ from ftdo_jax.powers import DEFAULT_EPS
 from ftdo_jax.reference import as_reference
 from ftdo_jax.sampled import make_loop
 from ftdo_jax.soa import soa_call, tree_batched, tree_shared, tree_unbatch
+from ftdo_jax.spatial import program_options
 
 #: The inputs that may carry a leading batch axis.
 BATCHABLE = ("arm", "model", "gains", "reference", "disturbance")
@@ -170,10 +171,13 @@ def make_batch_rollout(controller: str = "bfttc_ftdo", eps: float = DEFAULT_EPS,
 
 
 @functools.lru_cache(maxsize=64)
-def _compiled(controller, eps, dt, n_steps, q_bound, model_is_plant, batched, checkpoint):
-    return jax.jit(make_batch_rollout(controller, eps, dt=dt, n_steps=n_steps, q_bound=q_bound,
-                                      model_is_plant=model_is_plant, batched=batched,
-                                      checkpoint=checkpoint))
+def _compiled(controller, eps, dt, n_steps, q_bound, model_is_plant, batched, checkpoint,
+              options=()):
+    """The jitted batched rollout; ``options``: per-program XLA options as sorted
+    (name, value) pairs (:func:`ftdo_jax.spatial.program_options` of the arms)."""
+    fn = make_batch_rollout(controller, eps, dt=dt, n_steps=n_steps, q_bound=q_bound,
+                            model_is_plant=model_is_plant, batched=batched, checkpoint=checkpoint)
+    return jax.jit(fn, compiler_options=dict(options)) if options else jax.jit(fn)
 
 
 def batch_rollout(arm=None, gains=None, q0=(0.2, 0.2), dq0=None, *, t_final: float,
@@ -224,6 +228,8 @@ def batch_rollout(arm=None, gains=None, q0=(0.2, 0.2), dq0=None, *, t_final: flo
     leaves = {"arm": arm, "model": model, "gains": gains,
               "reference": as_reference(reference, n), "disturbance": as_disturbance(disturbance)}
     leaves = {k: as_arrays(v, dtype) for k, v in leaves.items()}
+    options = {**program_options(model), **program_options(arm)}
     fn = _compiled(ctrl.name, float(eps), float(dt), n_steps, float(q_bound),
-                   bool(model_is_plant), tuple(sorted(set(batched))), False)
+                   bool(model_is_plant), tuple(sorted(set(batched))), False,
+                   tuple(sorted(options.items())))
     return fn(*(leaves[k] for k in BATCHABLE), q0, dq0)

@@ -389,6 +389,28 @@ def test_study_compiles_its_block_program_with_the_spatial_options(two_link, mon
     assert seen == [program_options(two_link["urdf"]), {}]
 
 
+def test_batch_rollout_on_a_spatial_arm_takes_its_program_options(two_link, monkeypatch):
+    """batch_rollout compiles its program with the arm's program_options (stopped
+    before anything is traced), and with none on the closed-form arms."""
+    from ftdo_jax import TwoLinkArm, batch
+    from ftdo_jax.spatial import program_options
+
+    class Stop(Exception):
+        pass
+
+    seen = []
+
+    def record(*key):
+        seen.append(dict(key[-1]))
+        raise Stop
+
+    monkeypatch.setattr(batch, "_compiled", record)
+    for arm in (two_link["urdf"], TwoLinkArm()):
+        with pytest.raises(Stop):
+            batch.batch_rollout(arm, q0=jnp.zeros((3, 2)), t_final=0.01)
+    assert seen == [program_options(two_link["urdf"]), {}]
+
+
 def test_tuner_programs_on_a_spatial_arm_take_its_program_options(two_link):
     """The tuner's per-program options (tune.optimise.compiler_options, which
     aot_compile passes to XLA) add the arm's program_options where an argument,
