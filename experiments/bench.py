@@ -900,6 +900,17 @@ def _patched_block_costs(batch: int, t_final: float, repeats: int, module, name:
     return costs
 
 
+def _format_block_costs(costs: dict, labels, *, difference: bool = True) -> str:
+    """One line per scenario set of a :func:`_block_costs` comparison: the CPU
+    ns per sample-step of each ``(variant, label)`` of ``labels``, and with
+    ``difference`` the largest difference of the outputs."""
+    return "\n".join(
+        f"study {fam:<8} B={costs['batch']}, {costs['t_final']} s, CPU ns/step: "
+        + ", ".join(f"{text} {costs[fam][key]['cpu_ns_per_step']:.0f}" for key, text in labels)
+        + (f" (outputs within {costs[fam]['max_abs_difference']:.2g})" if difference else "")
+        for fam in ("default", "nominal"))
+
+
 def _max_abs_difference(a, b) -> float:
     """The largest finite |x − y| over the floating-point leaves of two outputs of
     one program's variants (a metric that is +inf in both gives no difference)."""
@@ -950,11 +961,9 @@ def trig_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dic
 
 def format_trig_costs(costs: dict) -> str:
     """One line per scenario set of :func:`trig_costs`."""
-    return "\n".join(
-        f"study {fam:<8} B={costs['batch']}, {costs['t_final']} s, CPU ns/step: XLA sin/cos "
-        f"direct {costs[fam]['direct']['cpu_ns_per_step']:.0f}, XLA sin/cos angle addition "
-        f"{costs[fam]['angle_addition']['cpu_ns_per_step']:.0f}, polynomial sincos "
-        f"{costs[fam]['sincos']['cpu_ns_per_step']:.0f}" for fam in ("default", "nominal"))
+    return _format_block_costs(costs, (("direct", "XLA sin/cos direct"),
+                                       ("angle_addition", "XLA sin/cos angle addition"),
+                                       ("sincos", "polynomial sincos")), difference=False)
 
 
 def log_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dict:
@@ -1051,11 +1060,8 @@ def pair_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dic
 
 def format_pair_costs(costs: dict) -> str:
     """One line per scenario set of :func:`pair_costs`."""
-    return "\n".join(
-        f"study {fam:<8} B={costs['batch']}, {costs['t_final']} s, CPU ns/step: two exps "
-        f"(ftdo's) {costs[fam]['two_exps']['cpu_ns_per_step']:.0f}, one exp and a division "
-        f"{costs[fam]['one_exp']['cpu_ns_per_step']:.0f} (outputs within "
-        f"{costs[fam]['max_abs_difference']:.2g})" for fam in ("default", "nominal"))
+    return _format_block_costs(costs, (("two_exps", "two exps (ftdo's)"),
+                                       ("one_exp", "one exp and a division")))
 
 
 def per_stage_inputs(inputs):
@@ -1092,11 +1098,8 @@ def stage_input_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7)
 
 def format_stage_input_costs(costs: dict) -> str:
     """One line per scenario set of :func:`stage_input_costs`."""
-    return "\n".join(
-        f"study {fam:<8} B={costs['batch']}, {costs['t_final']} s, CPU ns/step: force twice per "
-        f"step (ftdo's) {costs[fam]['shared']['cpu_ns_per_step']:.0f}, in every stage "
-        f"{costs[fam]['per_stage']['cpu_ns_per_step']:.0f} (outputs within "
-        f"{costs[fam]['max_abs_difference']:.2g})" for fam in ("default", "nominal"))
+    return _format_block_costs(costs, (("shared", "force twice per step (ftdo's)"),
+                                       ("per_stage", "in every stage")))
 
 
 def _child_json(code: str, tag: str, env: dict, *argv: str):
