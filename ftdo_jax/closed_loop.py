@@ -62,8 +62,8 @@ class LoopOutputs(NamedTuple):
 
 def external_force(t, args):
     """f(t) of eq. (8), ``args.disturbance(t)``: the input of the loop that
-    depends on time alone (:func:`ftdo_jax.integrate.time_inputs`, so that RK4
-    evaluates it once per distinct stage time)."""
+    depends on time alone (:func:`ftdo_jax.integrate.time_inputs`, so that the
+    rollout evaluates it twice per RK4 step: at t + dt/2 and t + dt)."""
     return args.disturbance(t)
 
 
