@@ -1102,6 +1102,83 @@ def format_stage_input_costs(costs: dict) -> str:
                                        ("per_stage", "in every stage")))
 
 
+#: :func:`study_rollout_costs`' study programs: name -> (families, the model is the plant).
+STUDY_VS_ROLLOUT = {
+    "study_no_force": (("initial_state",), True),
+    "study_nominal": (("sinusoid", "initial_state"), True),
+    "study": (None, False),
+}
+
+
+_STUDY_ROLLOUT_CHILD = r"""
+import json, sys
+from ftdo_jax.experiments import bench
+costs = bench.study_rollout_costs_here(int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3]))
+print("COSTS " + json.dumps(costs))
+"""
+
+
+def study_rollout_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dict:
+    """:func:`study_rollout_costs_here` in a fresh process with the settings of
+    ``ftdo``'s one-device commands (one host device, whose programs run on one
+    thread: :func:`one_device_environ`), as the ``jax`` row runs."""
+    return _child_json(_STUDY_ROLLOUT_CHILD, "COSTS", one_device_environ(), str(batch),
+                       str(t_final), str(repeats))
+
+
+def study_rollout_costs_here(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dict:
+    """Where the study engine's cost over the batched rollout goes, side by side
+    in this process, float64, on one device: CPU ns per sample-step of
+    ``rollout`` (:func:`ftdo_jax.batch.batch_rollout`, the ``jax`` row's
+    program: the paper's force, shared by the batch, and the final state and
+    ∫‖e1‖² only) and of the study's block program (``ftdo montecarlo``'s, with
+    its scenario draw and online metrics) on the initial-state family alone
+    (``study_no_force``: no force, no model error), with the sinusoid
+    (``study_nominal``) and on the default families (``study``: model error
+    too), on ``batch`` samples over ``t_final``; the medians of ``repeats``
+    runs that alternate between the programs, compile excluded."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    from ftdo_jax import Gains, TwoLinkArm
+    from ftdo_jax._pytree import as_arrays
+    from ftdo_jax.batch import batch_rollout
+    from ftdo_jax.reference import as_reference
+    from ftdo_jax.scenarios import ScenarioConfig
+    from ftdo_jax.study import DrawSource, LoopSpec, loop_values, make_block_fn
+
+    set_dtype("float64")
+    jax.config.update("jax_enable_compilation_cache", False)
+    f64 = jnp.float64
+    arm, gains = as_arrays(TwoLinkArm(), f64), as_arrays(Gains(), f64)
+    ref = as_arrays(as_reference(None), f64)
+    args = (jnp.arange(batch, dtype=jnp.uint32), (jax.random.PRNGKey(SEED), arm), gains, arm, ref,
+            loop_values(LoopSpec(t_final=t_final, dt=DT, eps=EPS), f64))
+    q0 = jnp.asarray(initial_states(batch), dtype=f64)
+    runs = {"rollout": lambda: batch_rollout(q0=q0, t_final=t_final, dt=DT, eps=EPS).q}
+    for name, (families, nominal) in STUDY_VS_ROLLOUT.items():
+        cfg = ScenarioConfig() if families is None else dataclasses.replace(
+            ScenarioConfig(), families=families)
+        spec = LoopSpec(t_final=t_final, dt=DT, eps=EPS, model_is_plant=nominal)
+        fn = make_block_fn(DrawSource(cfg), spec, cached=False).lower(*args).compile()
+        runs[name] = functools.partial(fn, *args)
+    for fn in runs.values():
+        jax.block_until_ready(fn())
+    cpus = alternating_cpu_ns(runs, (), batch * round(t_final / DT), repeats)
+    return {"batch": batch, "t_final": t_final, "repeats": repeats,
+            **{name: {"cpu_ns_per_step": statistics.median(ns), "rounds_cpu_ns": ns}
+               for name, ns in cpus.items()}}
+
+
+def format_study_rollout_costs(costs: dict) -> str:
+    """One line of :func:`study_rollout_costs`."""
+    return (f"B={costs['batch']}, {costs['t_final']} s, one device, CPU ns/step: "
+            + ", ".join(f"{name} {costs[name]['cpu_ns_per_step']:.0f}"
+                        for name in ("rollout", *STUDY_VS_ROLLOUT)))
+
+
 def _child_json(code: str, tag: str, env: dict, *argv: str):
     """Run ``code`` in a fresh Python process with ``env``; return the JSON it
     prints on its last line that starts with ``tag`` (its stderr passes through)."""
@@ -1650,9 +1727,14 @@ def register(sub, common) -> None:
                         "to the next step (ftdo's, two per step), against once per stage "
                         "(four): CPU per sample-step, --rounds repeats alternated in one "
                         "process")
+    p.add_argument("--study-vs-rollout", action="store_true",
+                   help="only compare the batched rollout (the jax row's program) with the "
+                        "study's block program on one device: no force, the sinusoid, and the "
+                        "default families: CPU per sample-step, --rounds repeats alternated in "
+                        "one process")
     p.add_argument("--rounds", type=int, default=3,
                    help="rounds of --xla-flags and repeats of --rk4-layouts, --compile, --trig, "
-                        "--log, --pair and --stage-inputs "
+                        "--log, --pair, --stage-inputs and --study-vs-rollout "
                         "(default 3; medians are reported)")
     p.set_defaults(func=run)
 
@@ -1665,13 +1747,14 @@ def _write(report: dict, out: str | None) -> None:
 
 
 #: The side-by-side comparisons ``ftdo bench --rk4-layouts``, ``--trig``, ``--log``,
-#: ``--pair``, ``--stage-inputs``, ``--threads`` and ``--compile`` run alone: report key -> (measure(repeats=...), format).
+#: ``--pair``, ``--stage-inputs``, ``--study-vs-rollout``, ``--threads`` and ``--compile`` run alone: report key -> (measure(repeats=...), format).
 SIDE_BY_SIDE = {
     "rk4_layouts": (rk4_layout_costs, format_layout_costs),
     "trig": (trig_costs, format_trig_costs),
     "log": (log_costs, format_log_costs),
     "pair": (pair_costs, format_pair_costs),
     "stage_inputs": (stage_input_costs, format_stage_input_costs),
+    "study_vs_rollout": (study_rollout_costs, format_study_rollout_costs),
     "threads": (thread_costs, format_thread_costs),
     "compile": (compile_costs, format_compile_costs),
 }

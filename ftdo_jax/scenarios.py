@@ -740,18 +740,25 @@ def wrap_for_scenario(controller, gains, scenario: Scenario, dt: float):
     return ctrl, gains
 
 
-def scenario_setup(controller, dt: float, control=None):
+def scenario_setup(controller, dt: float, control=None, *, shared_plant: bool = False):
     """``setup(scenario, (gains, model, reference)) -> (LoopArgs, q0, dq0)`` of one
     scenario, for :func:`ftdo_jax.batch.closed_loop_batch`: the true plant, the
     scenario's force, the gains wrapped as the scenario asks
     (:func:`wrap_for_scenario`) and, for the ``sampling`` family, its sampled
-    controller's numbers (the velocity filter's cut-off from ``control``)."""
+    controller's numbers (the velocity filter's cut-off from ``control``).
+
+    ``shared_plant``: the shared inputs are ``(gains, model, reference, plant)``
+    and ``plant`` is the true plant of every sample (the nominal arm of draws
+    that no family perturbs), in place of each scenario's own copy of it: the
+    same values, but a batch then computes the plant's parameter products
+    once instead of per sample."""
 
     def setup(s, shared):
-        gains, model, reference = shared
+        gains, model, reference = shared[:3]
+        plant = shared[3] if shared_plant else s.plant
         _, wgains = wrap_for_scenario(controller, gains, s, dt)
         ticks = None if s.sampling is None else sampling_params(s.sampling, dt, control)
-        return (LoopArgs(s.plant, model, wgains, reference, s.disturbance, ticks), s.q0,
+        return (LoopArgs(plant, model, wgains, reference, s.disturbance, ticks), s.q0,
                 s.dq0)
 
     return setup

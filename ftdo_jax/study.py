@@ -140,7 +140,8 @@ def program_spec(spec: LoopSpec) -> LoopSpec:
 
 
 def batch_metrics(scenarios: Scenario, gains, model, reference, spec: LoopSpec,
-                  values: LoopValues | None = None, *, layout: str = "soa") -> dict:
+                  values: LoopValues | None = None, *, layout: str = "soa",
+                  plant=None) -> dict:
     """Metrics of a batch of scenarios (leading axis B), with no per-step outputs.
 
     Every sample runs the one rollout (:func:`ftdo_jax.batch.closed_loop_batch`
@@ -153,6 +154,9 @@ def batch_metrics(scenarios: Scenario, gains, model, reference, spec: LoopSpec,
     ``values`` (default: those of ``spec``) gives N, the tolerance, the window
     starts and the divergence bound; traced values make the loop a
     ``lax.fori_loop`` of N + 1 iterations, so the program does not depend on them.
+    ``plant``: the true plant of every scenario, shared by the batch (draws
+    that no family perturbs: :attr:`DrawSource.plant_unperturbed`), in place of
+    the scenarios' per-sample copies (:func:`~ftdo_jax.scenarios.scenario_setup`).
 
     Returns:
       A dict of (B,) arrays: the :class:`~ftdo_jax.metrics.Metrics` fields,
@@ -166,8 +170,9 @@ def batch_metrics(scenarios: Scenario, gains, model, reference, spec: LoopSpec,
     recorder = metrics_recorder(n, dtype, h=spec.dt, tol=values.tol, t_obs=values.t_obs,
                                 t_ss=values.t_ss)
     control = sampled_control(spec.control, proto, spec.dt)
-    r = closed_loop_batch(ctrl, spec.eps, scenario_setup(spec.controller, spec.dt, control),
-                          scenarios, (gains, model, reference), recorder=recorder, dt=spec.dt,
+    shared = (gains, model, reference) + (() if plant is None else (plant,))
+    setup = scenario_setup(spec.controller, spec.dt, control, shared_plant=plant is not None)
+    r = closed_loop_batch(ctrl, spec.eps, setup, scenarios, shared, recorder=recorder, dt=spec.dt,
                           n_steps=values.n_steps, layout=layout,
                           model_is_plant=spec.model_is_plant, q_bound=values.q_bound,
                           include_final=True, control=control, max_delay=proto.max_delay)
@@ -211,7 +216,8 @@ def make_block_fn(source: Callable, spec: LoopSpec, *, cached: bool = True):
 def _block_fn(source: Callable, spec: LoopSpec):
     def block(idx, data, gains, model, reference, values):
         scen = source(idx, data)
-        return {**batch_metrics(scen, gains, model, reference, spec, values),
+        plant = source.nominal_plant(data) if isinstance(source, DrawSource) else None
+        return {**batch_metrics(scen, gains, model, reference, spec, values, plant=plant),
                 **scenario_parameters(scen)}
 
     return jax.jit(block)
@@ -227,6 +233,20 @@ class DrawSource:
         key, nominal = data
         dtype = jax.tree_util.tree_leaves(nominal)[0].dtype
         return draw_from_indices(key, idx, self.config, nominal, dtype)
+
+    @property
+    def plant_unperturbed(self) -> bool:
+        """No family of the draw changes the plant (no model error, no payload):
+        every sample's plant is the nominal arm of ``data``."""
+        return not (self.config.has("model_error") or self.config.has("payload"))
+
+    def nominal_plant(self, data):
+        """The plant every sample shares (the nominal arm, as the draw casts it),
+        or None when the draw perturbs it per sample."""
+        if not self.plant_unperturbed:
+            return None
+        nominal = data[1]
+        return as_arrays(nominal, jax.tree_util.tree_leaves(nominal)[0].dtype)
 
 
 def take_source(idx, batch):

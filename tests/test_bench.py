@@ -209,6 +209,27 @@ def test_per_stage_inputs_is_the_unmarked_closed_loop():
         np.testing.assert_allclose(a, b, rtol=1e-14, atol=1e-16)
 
 
+def test_study_vs_rollout_runs_in_a_one_device_child(monkeypatch):
+    """``ftdo bench --study-vs-rollout`` measures in a child process with the
+    one-device settings (the ``jax`` row's), and prints one line with every program."""
+    seen = {}
+
+    def child(code, tag, env, *argv):
+        seen.update(tag=tag, env=env, argv=argv)
+        return {"batch": int(argv[0]), "t_final": float(argv[1]), "repeats": int(argv[2]),
+                **{name: {"cpu_ns_per_step": 100.0 + i} for i, name in
+                   enumerate(("rollout", *bench.STUDY_VS_ROLLOUT))}}
+
+    monkeypatch.setattr(bench, "_child_json", child)
+    costs = bench.study_rollout_costs(64, 0.01, 2)
+    assert seen["tag"] == "COSTS" and seen["argv"] == ("64", "0.01", "2")
+    assert seen["env"]["NPROC"] == "1"
+    assert "xla_force_host_platform_device_count=1" in seen["env"]["XLA_FLAGS"]
+    line = bench.format_study_rollout_costs(costs)
+    assert line == ("B=64, 0.01 s, one device, CPU ns/step: rollout 100, study_no_force 101, "
+                    "study_nominal 102, study 103")
+
+
 def test_flag_comparison_interleaves_rounds_and_reports_medians(monkeypatch):
     """``ftdo bench --xla-flags``: round r starts at the r-th variant; medians per case."""
     import json

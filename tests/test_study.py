@@ -74,6 +74,32 @@ def test_study_samples_equal_single_simulate_runs():
         assert bool(res.samples["diverged"][i]) == bool(traj.diverged)
 
 
+def test_unperturbed_draws_share_the_nominal_plant_with_the_same_metrics():
+    """Draws without model error or payload: the block program runs every sample
+    on the shared nominal plant (DrawSource.nominal_plant), with the metrics of
+    the scenarios' own per-sample copies of it, to rounding (XLA folds the shared
+    plant's constants into other fusions); draws that perturb it keep them."""
+    from ftdo_jax import TwoLinkArm
+    from ftdo_jax._pytree import as_arrays
+    from ftdo_jax.reference import as_reference
+    from ftdo_jax.study import DrawSource, batch_metrics
+
+    cfg = ScenarioConfig(families=("sinusoid", "initial_state"))
+    arm = as_arrays(TwoLinkArm(), jnp.float64)
+    src = DrawSource(cfg)
+    assert src.plant_unperturbed and not DrawSource(ScenarioConfig()).plant_unperturbed
+    assert DrawSource(ScenarioConfig()).nominal_plant((None, arm)) is None
+    data = (jax.random.PRNGKey(3), arm)
+    scen = src(jnp.arange(6, dtype=jnp.uint32), data)
+    spec = LoopSpec(t_final=0.2, model_is_plant=True)
+    ref = as_arrays(as_reference(None), jnp.float64)
+    gains = as_arrays(Gains(), jnp.float64)
+    run = jax.jit(lambda plant: batch_metrics(scen, gains, arm, ref, spec, plant=plant))
+    shared, own = run(src.nominal_plant(data)), run(None)
+    for k in own:
+        np.testing.assert_allclose(shared[k], own[k], rtol=1e-11, atol=1e-300, err_msg=k)
+
+
 def test_horizon_tolerance_windows_and_bound_are_arguments_of_one_program():
     """A study that differs from SPEC only in LoopValues runs SPEC's compiled block
     (nothing is traced again) and still equals simulate with its own values."""
