@@ -839,6 +839,27 @@ def format_layout_costs(costs: dict) -> str:
         f"{study('nominal', k)}" for k in ("peeled", "compact"))
 
 
+def _block_args(batch: int, t_final: float) -> tuple:
+    """The study's block program's arguments for ``batch`` samples over
+    ``t_final`` on the paper's arm, gains and reference, float64 (the compilation
+    cache off: programs compile, never load)."""
+    import jax
+    import jax.numpy as jnp
+
+    from ftdo_jax import Gains, TwoLinkArm
+    from ftdo_jax._pytree import as_arrays
+    from ftdo_jax.reference import as_reference
+    from ftdo_jax.study import LoopSpec, loop_values
+
+    set_dtype("float64")
+    jax.config.update("jax_enable_compilation_cache", False)
+    f64 = jnp.float64
+    arm, gains = as_arrays(TwoLinkArm(), f64), as_arrays(Gains(), f64)
+    ref = as_arrays(as_reference(None), f64)
+    return (jnp.arange(batch, dtype=jnp.uint32), (jax.random.PRNGKey(SEED), arm), gains, arm, ref,
+            loop_values(LoopSpec(t_final=t_final, dt=DT, eps=EPS), f64))
+
+
 def _block_costs(batch: int, t_final: float, repeats: int, compile_variants) -> tuple:
     """The study's block program (``ftdo montecarlo``'s, on one device, float64)
     in several variants side by side, in one process: ``compile_variants(spec,
@@ -848,21 +869,11 @@ def _block_costs(batch: int, t_final: float, repeats: int, compile_variants) -> 
     programs by (family, name), their arguments, and the CPU ns per sample-step
     (median of ``repeats`` runs that alternate between the programs)."""
     import jax
-    import jax.numpy as jnp
 
-    from ftdo_jax import Gains, TwoLinkArm
-    from ftdo_jax._pytree import as_arrays
-    from ftdo_jax.reference import as_reference
     from ftdo_jax.scenarios import ScenarioConfig
-    from ftdo_jax.study import LoopSpec, loop_values
+    from ftdo_jax.study import LoopSpec
 
-    set_dtype("float64")
-    jax.config.update("jax_enable_compilation_cache", False)
-    f64 = jnp.float64
-    arm, gains = as_arrays(TwoLinkArm(), f64), as_arrays(Gains(), f64)
-    ref = as_arrays(as_reference(None), f64)
-    args = (jnp.arange(batch, dtype=jnp.uint32), (jax.random.PRNGKey(SEED), arm), gains, arm, ref,
-            loop_values(LoopSpec(t_final=t_final, dt=DT, eps=EPS), f64))
+    args = _block_args(batch, t_final)
     runs = {}
     for fam, cfg in (("default", ScenarioConfig()),
                      ("nominal", ScenarioConfig(families=("sinusoid", "initial_state")))):
@@ -1142,21 +1153,12 @@ def study_rollout_costs_here(batch: int = 2048, t_final: float = 0.5, repeats: i
     import jax
     import jax.numpy as jnp
 
-    from ftdo_jax import Gains, TwoLinkArm
-    from ftdo_jax._pytree import as_arrays
     from ftdo_jax.batch import batch_rollout
-    from ftdo_jax.reference import as_reference
     from ftdo_jax.scenarios import ScenarioConfig
-    from ftdo_jax.study import DrawSource, LoopSpec, loop_values, make_block_fn
+    from ftdo_jax.study import DrawSource, LoopSpec, make_block_fn
 
-    set_dtype("float64")
-    jax.config.update("jax_enable_compilation_cache", False)
-    f64 = jnp.float64
-    arm, gains = as_arrays(TwoLinkArm(), f64), as_arrays(Gains(), f64)
-    ref = as_arrays(as_reference(None), f64)
-    args = (jnp.arange(batch, dtype=jnp.uint32), (jax.random.PRNGKey(SEED), arm), gains, arm, ref,
-            loop_values(LoopSpec(t_final=t_final, dt=DT, eps=EPS), f64))
-    q0 = jnp.asarray(initial_states(batch), dtype=f64)
+    args = _block_args(batch, t_final)
+    q0 = jnp.asarray(initial_states(batch), dtype=jnp.float64)
     runs = {"rollout": lambda: batch_rollout(q0=q0, t_final=t_final, dt=DT, eps=EPS).q}
     for name, (families, nominal) in STUDY_VS_ROLLOUT.items():
         cfg = ScenarioConfig() if families is None else dataclasses.replace(
