@@ -1080,11 +1080,11 @@ def per_stage_inputs(inputs):
     :func:`ftdo_jax.integrate.time_inputs`: the same vector field
     ``f(t, y, args, u=None)``, unmarked, so that RK4 lets each stage compute
     its own input (four evaluations per step instead of two)."""
+    from ftdo_jax.integrate import time_inputs
 
     def mark(field):
-        def f(t, y, args, u=None):
-            return field(t, y, args, inputs(t, args) if u is None else u)
-
+        f = time_inputs(inputs)(field)
+        del f.time_inputs
         return f
 
     return mark
