@@ -13,7 +13,7 @@ import os
 import re
 import sys
 
-from ftdo_jax.runtime import configure_xla
+from ftdo_jax.runtime import configure_compile_cache, configure_xla
 
 
 def tables(args) -> dict | None:
@@ -293,12 +293,21 @@ ONE_THREAD_COMMANDS = frozenset({"simulate", "bounds", "reproduce", "planar-exam
                                  "worst-case", "plot"})
 
 
+#: The commands that compile every program afresh: the benchmark times compiles.
+#: The others keep their compiled programs in JAX's persistent compilation
+#: cache (``ftdo_jax.runtime.configure_compile_cache``).
+UNCACHED_COMMANDS = frozenset({"bench"})
+
+
 def configure_runtime(command, environ=None) -> str:
     """XLA's settings for ``command`` (:data:`ONE_THREAD_COMMANDS` or one host
-    device per core, and XLA's fast-compile CPU preset), in ``environ``
-    (default ``os.environ``) before anything starts JAX's backend. Returns
-    the new ``XLA_FLAGS``."""
+    device per core, and ``ftdo``'s CPU preset) and, unless it is one of
+    :data:`UNCACHED_COMMANDS`, the persistent compilation cache, in
+    ``environ`` (default ``os.environ``) before anything starts JAX's backend.
+    Returns the new ``XLA_FLAGS``."""
     environ = os.environ if environ is None else environ
+    if command is not None and command not in UNCACHED_COMMANDS:
+        configure_compile_cache(environ)
     if command in ONE_THREAD_COMMANDS:
         return configure_xla(host_devices=1, threads=1, environ=environ)
     return configure_xla(host_devices=0, environ=environ)

@@ -44,13 +44,26 @@ The random bits are the same, and XLA CPU compiles the unrolled form faster
 (``ftdo bench --compile`` measures it; docs/performance.md).
 :mod:`ftdo_jax.scenarios` calls it before it draws scenarios or measurement
 noise, so every study, sweep and tuning run uses it.
+
+:func:`configure_compile_cache` turns on JAX's persistent compilation cache
+for ``ftdo``'s commands, in :func:`user_cache_dir` ``("xla")`` unless
+``JAX_COMPILATION_CACHE_DIR`` or ``FTDO_COMPILE_CACHE`` says otherwise: a
+program compiled once (the study's block program, a simulation, the tuner's
+steps, each for its shapes and options) is loaded, not compiled, by the next
+run that needs it. JAX keys each entry on the program, its compile options,
+the backend and the jax and jaxlib versions, so a change to any of them
+compiles afresh; programs that compiled in under a second are not kept (JAX's
+``jax_persistent_cache_min_compile_time_secs``).
 """
 
 from __future__ import annotations
 
 import os
 import re
+import sys
+import tempfile
 from importlib import metadata
+from pathlib import Path
 
 #: The CPU compile preset ``ftdo`` asks for.
 COMPILE_PRESET = "DEFAULT"
@@ -160,6 +173,52 @@ def tuner_compiler_options() -> dict:
     if jax.default_backend() != "cpu" or not preset_supported():
         return {}
     return dict(TUNER_COMPILER_OPTIONS)
+
+
+#: ``FTDO_COMPILE_CACHE`` values that turn the compilation cache off.
+CACHE_OFF = frozenset({"0", "off", "false", "no", "none"})
+
+
+def user_cache_dir(name: str, environ=os.environ) -> Path:
+    """``$XDG_CACHE_HOME/ftdo_jax/<name>`` (default ``~/.cache``), created; where
+    that folder cannot be made writable, ``ftdo_jax-<name>-<uid>`` in the
+    temporary folder. ``ftdo`` keeps what it builds once and reuses there: the
+    compiled programs (``"xla"``) and the C reference's library (``"c_ref"``)."""
+    base = environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    folder = Path(base) / "ftdo_jax" / name
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        if os.access(folder, os.W_OK):
+            return folder
+    except OSError:
+        pass
+    uid = os.getuid() if hasattr(os, "getuid") else 0
+    folder = Path(tempfile.gettempdir()) / f"ftdo_jax-{name}-{uid}"
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
+
+
+def configure_compile_cache(environ=os.environ) -> str | None:
+    """Turn on JAX's persistent compilation cache (module docstring) before
+    anything compiles: ``JAX_COMPILATION_CACHE_DIR`` in ``environ``, and JAX's
+    setting too where ``environ`` is this process's and JAX is imported.
+
+    A ``JAX_COMPILATION_CACHE_DIR`` already set wins. Otherwise
+    ``FTDO_COMPILE_CACHE`` names the folder (default
+    :func:`user_cache_dir` ``("xla")``), or turns the cache off with one of
+    :data:`CACHE_OFF`. Returns the folder, or None when the cache is off.
+    """
+    if environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return environ["JAX_COMPILATION_CACHE_DIR"]
+    value = environ.get("FTDO_COMPILE_CACHE", "").strip()
+    if value.lower() in CACHE_OFF:
+        return None
+    folder = value or str(user_cache_dir("xla", environ))
+    environ["JAX_COMPILATION_CACHE_DIR"] = folder
+    jax = sys.modules.get("jax")
+    if environ is os.environ and jax is not None:  # imported already: it read the variable
+        jax.config.update("jax_compilation_cache_dir", folder)
+    return folder
 
 
 _THREEFRY_CHOSEN = False

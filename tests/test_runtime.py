@@ -91,21 +91,62 @@ def test_per_program_preset_options(monkeypatch):
 
 
 @pytest.mark.skipif(not runtime.preset_supported(), reason="jaxlib < 0.10 has no CPU preset")
-def test_the_cli_runs_with_the_preset_and_the_backend_accepts_it():
-    """And a one-device command (``bounds``) runs on one host device, one thread."""
+def test_the_cli_runs_with_the_preset_and_the_backend_accepts_it(tmp_path):
+    """And a one-device command (``bounds``) runs on one host device, one thread,
+    with its compiled programs kept in the user's cache folder."""
     code = ("import os, sys; from ftdo_jax.cli import main; "
             "rc = main(['bounds']); import jax; "
             "print(os.environ['XLA_FLAGS'], 'devices', jax.device_count(), "
-            "'NPROC', os.environ.get('NPROC')); sys.exit(rc)")
+            "'NPROC', os.environ.get('NPROC'), 'cache', jax.config.jax_compilation_cache_dir); "
+            "sys.exit(rc)")
     env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
-    env.pop("NPROC", None)
+    for name in ("XLA_FLAGS", "NPROC", "JAX_COMPILATION_CACHE_DIR", "FTDO_COMPILE_CACHE"):
+        env.pop(name, None)
+    env["XDG_CACHE_HOME"] = str(tmp_path)
     p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                        timeout=300)
     assert p.returncode == 0, p.stderr
     last = p.stdout.splitlines()[-1].split()
     assert f"--xla_cpu_opt_preset={runtime.COMPILE_PRESET}" in last
-    assert last[-4:] == ["devices", "1", "NPROC", "1"]
+    assert last[-6:] == ["devices", "1", "NPROC", "1", "cache", str(tmp_path / "ftdo_jax" / "xla")]
+    assert (tmp_path / "ftdo_jax" / "xla").is_dir()
+
+
+def test_the_compile_cache_folder_and_who_wins(tmp_path):
+    env = {"XDG_CACHE_HOME": str(tmp_path)}
+    assert runtime.configure_compile_cache(env) == str(tmp_path / "ftdo_jax" / "xla")
+    assert env["JAX_COMPILATION_CACHE_DIR"] == str(tmp_path / "ftdo_jax" / "xla")
+    assert (tmp_path / "ftdo_jax" / "xla").is_dir()
+    users = {"JAX_COMPILATION_CACHE_DIR": "/elsewhere", "FTDO_COMPILE_CACHE": "off"}
+    assert runtime.configure_compile_cache(users) == "/elsewhere"  # JAX's own variable wins
+    named = {"FTDO_COMPILE_CACHE": str(tmp_path / "mine")}
+    assert runtime.configure_compile_cache(named) == str(tmp_path / "mine")
+    for off in ("off", "0", "False", " none "):
+        env = {"FTDO_COMPILE_CACHE": off, "XDG_CACHE_HOME": str(tmp_path / "x")}
+        assert runtime.configure_compile_cache(env) is None
+        assert "JAX_COMPILATION_CACHE_DIR" not in env
+    assert not (tmp_path / "x").exists()
+
+
+def test_every_command_but_the_bench_keeps_its_programs(tmp_path):
+    from ftdo_jax.cli import build_parser, configure_runtime
+    from ftdo_jax.commands import UNCACHED_COMMANDS
+
+    commands = set(build_parser()._subparsers._group_actions[0].choices)
+    assert UNCACHED_COMMANDS < commands
+    for command in commands:
+        env = {"XDG_CACHE_HOME": str(tmp_path)}
+        configure_runtime(command, env)
+        assert ("JAX_COMPILATION_CACHE_DIR" in env) == (command not in UNCACHED_COMMANDS), command
+
+
+def test_an_unwritable_cache_home_falls_back_to_the_temporary_folder(tmp_path, monkeypatch):
+    home = tmp_path / "file"
+    home.write_text("")  # a file: no folder can be made under it
+    monkeypatch.setattr(runtime.tempfile, "gettempdir", lambda: str(tmp_path))
+    folder = runtime.user_cache_dir("xla", {"XDG_CACHE_HOME": str(home)})
+    assert folder.parent == tmp_path and folder.name.startswith("ftdo_jax-xla-")
+    assert folder.is_dir()
 
 
 def test_unrolled_threefry_draws_the_same_bits_without_a_loop():
