@@ -1121,20 +1121,96 @@ STUDY_VS_ROLLOUT = {
 }
 
 
-_STUDY_ROLLOUT_CHILD = r"""
+_COSTS_CHILD = r"""
 import json, sys
 from ftdo_jax.experiments import bench
-costs = bench.study_rollout_costs_here(int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3]))
+costs = getattr(bench, sys.argv[1])(int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4]))
 print("COSTS " + json.dumps(costs))
 """
 
 
-def study_rollout_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dict:
-    """:func:`study_rollout_costs_here` in a fresh process with the settings of
-    ``ftdo``'s one-device commands (one host device, whose programs run on one
-    thread: :func:`one_device_environ`), as the ``jax`` row runs."""
-    return _child_json(_STUDY_ROLLOUT_CHILD, "COSTS", one_device_environ(), str(batch),
+def _one_device_child(name: str, batch: int, t_final: float, repeats: int) -> dict:
+    """``bench.<name>(batch, t_final, repeats)`` in a fresh process with the
+    settings of ``ftdo``'s one-device commands (one host device, whose
+    programs run on one thread: :func:`one_device_environ`), as the ``jax``
+    row runs."""
+    return _child_json(_COSTS_CHILD, "COSTS", one_device_environ(), name, str(batch),
                        str(t_final), str(repeats))
+
+
+def study_rollout_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dict:
+    """:func:`study_rollout_costs_here` in a one-device child (:func:`_one_device_child`)."""
+    return _one_device_child("study_rollout_costs_here", batch, t_final, repeats)
+
+
+#: The vector widths (bits) ``ftdo bench --vector-width`` compares: the one
+#: ``ftdo`` asks for on an AVX-512 CPU, then XLA's default.
+VECTOR_WIDTHS = (512, 256)
+
+
+def vector_width_costs(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dict:
+    """:func:`vector_width_costs_here` in a one-device child (:func:`_one_device_child`)."""
+    return _one_device_child("vector_width_costs_here", batch, t_final, repeats)
+
+
+def vector_width_costs_here(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dict:
+    """The width LLVM vectorises with, side by side in this process, float64,
+    on one device: the batched rollout (``rollout``, the ``jax`` row's program)
+    and the study's block program on the default families (``study``) and on
+    the sinusoid and initial states (``study_nominal``), each compiled with
+    every width of :data:`VECTOR_WIDTHS` as a per-program option
+    (``xla_cpu_prefer_vector_width``, which overrides ``XLA_FLAGS``). CPU ns
+    per sample-step on ``batch`` samples over ``t_final`` (medians of
+    ``repeats`` alternating runs, compile excluded), the compile CPU seconds,
+    and per program the largest difference between the widths' outputs."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    from ftdo_jax.batch import batch_rollout
+    from ftdo_jax.runtime import VECTOR_WIDTH_FLAG
+    from ftdo_jax.scenarios import ScenarioConfig
+    from ftdo_jax.study import DrawSource, LoopSpec, make_block_fn
+
+    args = _block_args(batch, t_final)
+    q0 = jnp.asarray(initial_states(batch), dtype=jnp.float64)
+    programs = {"rollout": (jax.jit(lambda q: batch_rollout(q0=q, t_final=t_final, dt=DT,
+                                                            eps=EPS).q), (q0,))}
+    for name, families in (("study", None), ("study_nominal", ("sinusoid", "initial_state"))):
+        cfg = ScenarioConfig() if families is None else dataclasses.replace(
+            ScenarioConfig(), families=families)
+        spec = LoopSpec(t_final=t_final, dt=DT, eps=EPS, model_is_plant=families is not None)
+        programs[name] = (make_block_fn(DrawSource(cfg), spec, cached=False), args)
+    runs, compile_s, outs = {}, {}, {}
+    for name, (fn, fn_args) in programs.items():
+        for bits in VECTOR_WIDTHS:
+            c0 = time.process_time()
+            compiled = fn.lower(*fn_args).compile({VECTOR_WIDTH_FLAG: bits})
+            compile_s[name, bits] = time.process_time() - c0
+            runs[name, bits] = functools.partial(compiled, *fn_args)
+            outs[name, bits] = jax.block_until_ready(runs[name, bits]())
+    cpus = alternating_cpu_ns(runs, (), batch * round(t_final / DT), repeats)
+    out = {"batch": batch, "t_final": t_final, "repeats": repeats, "widths": list(VECTOR_WIDTHS)}
+    for name in programs:
+        out[name] = {str(bits): {"cpu_ns_per_step": statistics.median(cpus[name, bits]),
+                                 "rounds_cpu_ns": cpus[name, bits],
+                                 "compile_cpu_s": compile_s[name, bits]}
+                     for bits in VECTOR_WIDTHS}
+        out[name]["max_abs_difference"] = _max_abs_difference(
+            *(outs[name, bits] for bits in VECTOR_WIDTHS[:2]))
+    return out
+
+
+def format_vector_width_costs(costs: dict) -> str:
+    """One line per program of :func:`vector_width_costs`."""
+    return "\n".join(
+        f"{name:<13} B={costs['batch']}, {costs['t_final']} s, one device, CPU ns/step: "
+        + ", ".join(f"{bits}-bit {costs[name][str(bits)]['cpu_ns_per_step']:.0f} (compile "
+                    f"{costs[name][str(bits)]['compile_cpu_s']:.2f} CPU s)"
+                    for bits in costs["widths"])
+        + f"; outputs within {costs[name]['max_abs_difference']:.2g}"
+        for name in ("rollout", "study", "study_nominal"))
 
 
 def study_rollout_costs_here(batch: int = 2048, t_final: float = 0.5, repeats: int = 7) -> dict:
@@ -1368,7 +1444,9 @@ def format_compile_costs(costs: dict) -> str:
 
 #: XLA CPU flags compared by ``--diagnostics`` (each in a fresh process).
 XLA_FLAG_VARIANTS = {
-    "xla_default": "",  # ftdo's: XLA's default preset (ftdo_jax.runtime.COMPILE_PRESET)
+    # XLA's defaults: its default preset (ftdo's, ftdo_jax.runtime.COMPILE_PRESET) and
+    # 256-bit vectors (ftdo asks for 512 where the CPU has AVX-512: vector_width_512)
+    "xla_default": "",
     "preset_fast_compile": "--xla_cpu_opt_preset=FAST_COMPILE",
     "preset_fast_runtime": "--xla_cpu_opt_preset=FAST_RUNTIME",
     "thunk_runtime_off": "--xla_cpu_use_thunk_runtime=false",
@@ -1578,7 +1656,10 @@ def one_device_environ(environ=os.environ) -> dict:
     env = dict(environ)
     env["XLA_FLAGS"] = without_flags(env.get("XLA_FLAGS", ""), "xla_force_host_platform_device_count")
     env.pop("NPROC", None)
+    user_cache = env.get("JAX_COMPILATION_CACHE_DIR")
     configure_runtime("tune", env)
+    if user_cache is None:  # the bench compiles afresh (commands.UNCACHED_COMMANDS)
+        env.pop("JAX_COMPILATION_CACHE_DIR", None)
     return env
 
 
@@ -1734,9 +1815,14 @@ def register(sub, common) -> None:
                         "study's block program on one device: no force, the sinusoid, and the "
                         "default families: CPU per sample-step, --rounds repeats alternated in "
                         "one process")
+    p.add_argument("--vector-width", action="store_true",
+                   help="only compare the width LLVM vectorises with (512 bits, ftdo's on a CPU "
+                        "with AVX-512, against XLA's 256) on the batched rollout and the "
+                        "study's block program, one device: CPU per sample-step and compile, "
+                        "--rounds repeats alternated in one process")
     p.add_argument("--rounds", type=int, default=3,
                    help="rounds of --xla-flags and repeats of --rk4-layouts, --compile, --trig, "
-                        "--log, --pair, --stage-inputs and --study-vs-rollout "
+                        "--log, --pair, --stage-inputs, --study-vs-rollout and --vector-width "
                         "(default 3; medians are reported)")
     p.set_defaults(func=run)
 
@@ -1749,7 +1835,8 @@ def _write(report: dict, out: str | None) -> None:
 
 
 #: The side-by-side comparisons ``ftdo bench --rk4-layouts``, ``--trig``, ``--log``,
-#: ``--pair``, ``--stage-inputs``, ``--study-vs-rollout``, ``--threads`` and ``--compile`` run alone: report key -> (measure(repeats=...), format).
+#: ``--pair``, ``--stage-inputs``, ``--study-vs-rollout``, ``--vector-width``, ``--threads``
+#: and ``--compile`` run alone: report key -> (measure(repeats=...), format).
 SIDE_BY_SIDE = {
     "rk4_layouts": (rk4_layout_costs, format_layout_costs),
     "trig": (trig_costs, format_trig_costs),
@@ -1757,6 +1844,7 @@ SIDE_BY_SIDE = {
     "pair": (pair_costs, format_pair_costs),
     "stage_inputs": (stage_input_costs, format_stage_input_costs),
     "study_vs_rollout": (study_rollout_costs, format_study_rollout_costs),
+    "vector_width": (vector_width_costs, format_vector_width_costs),
     "threads": (thread_costs, format_thread_costs),
     "compile": (compile_costs, format_compile_costs),
 }

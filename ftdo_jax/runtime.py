@@ -26,6 +26,16 @@ measures both side by side; the figures are in docs/performance.md).
 :mod:`ftdo_jax.cli`) run that way, on one host device; studies run one host
 device per core instead, which keeps every core busy.
 
+On a CPU with 512-bit vector registers (AVX-512: ``avx512f`` among the
+flags of ``/proc/cpuinfo``), ``ftdo`` also asks LLVM for 512-bit vectors
+(``--xla_cpu_prefer_vector_width=512``; XLA's default is 256): the batched
+closed loop's element-wise kernels then work on 8 doubles at a time instead
+of 4. The results are the same bits (no arithmetic is reordered), and the
+batched rollout and the study's block program cost about half as much on
+an AVX-512 AMD EPYC (``ftdo bench --vector-width`` compares the two widths
+side by side; the figures are in docs/performance.md). Without AVX-512 the
+flag is left out.
+
 The programs the tuner compiles for its loops (``ftdo_jax.tune``: the
 gradient steps, the baselines' population evaluation, the worst-case ascent)
 get :data:`TUNER_COMPILER_OPTIONS`, per program, when they are compiled
@@ -98,8 +108,28 @@ def without_flags(flags: str, names) -> str:
     return " ".join(f for f in flags.split() if f.lstrip("-").split("=")[0] not in names)
 
 
+#: XLA's flag for the width LLVM vectorises with, and the width ``ftdo`` asks
+#: for where the CPU has 512-bit registers (module docstring).
+VECTOR_WIDTH_FLAG, WIDE_VECTOR_BITS = "xla_cpu_prefer_vector_width", 512
+
+
+def cpu_has_avx512(cpuinfo: str = "/proc/cpuinfo") -> bool:
+    """Whether this CPU has 512-bit vector registers: ``avx512f`` among the
+    ``flags`` of ``cpuinfo`` (False where the file cannot be read, as on
+    systems without ``/proc``)."""
+    try:
+        with open(cpuinfo, encoding="utf-8", errors="replace") as fh:
+            for line in fh:
+                if line.startswith("flags"):
+                    return "avx512f" in line.split(":", 1)[-1].split()
+    except OSError:
+        pass
+    return False
+
+
 def configure_xla(*, host_devices: int | None = None, preset: bool = True,
-                  threads: int | None = None, environ=os.environ) -> str:
+                  threads: int | None = None, wide_vectors: bool | None = None,
+                  environ=os.environ) -> str:
     """Set ``XLA_FLAGS`` (and ``NPROC``) for the closed loop before JAX's backend starts.
 
     Args:
@@ -110,6 +140,8 @@ def configure_xla(*, host_devices: int | None = None, preset: bool = True,
       threads: the size of XLA's CPU thread pools (``NPROC``; module
         docstring); 1 runs each program on one thread, for one host device.
         None leaves XLA's default (one thread per core).
+      wide_vectors: ask for :data:`WIDE_VECTOR_BITS`-bit vectors
+        (:data:`VECTOR_WIDTH_FLAG`); None: where :func:`cpu_has_avx512`.
       environ: the environment to edit (default ``os.environ``).
 
     Flags already in ``XLA_FLAGS``, and an ``NPROC`` already set, are kept and
@@ -123,6 +155,8 @@ def configure_xla(*, host_devices: int | None = None, preset: bool = True,
     if host_devices is not None:
         n = host_devices or os.cpu_count() or 1
         flags = with_flag(flags, "xla_force_host_platform_device_count", n)
+    if cpu_has_avx512() if wide_vectors is None else wide_vectors:
+        flags = with_flag(flags, VECTOR_WIDTH_FLAG, WIDE_VECTOR_BITS)
     if preset and preset_supported() and not _named_preset(flags):
         flags = with_flag(flags, "xla_cpu_opt_preset", COMPILE_PRESET)
         environ[PRESET_MARK] = COMPILE_PRESET

@@ -216,18 +216,53 @@ def test_study_vs_rollout_runs_in_a_one_device_child(monkeypatch):
 
     def child(code, tag, env, *argv):
         seen.update(tag=tag, env=env, argv=argv)
-        return {"batch": int(argv[0]), "t_final": float(argv[1]), "repeats": int(argv[2]),
+        return {"batch": int(argv[1]), "t_final": float(argv[2]), "repeats": int(argv[3]),
                 **{name: {"cpu_ns_per_step": 100.0 + i} for i, name in
                    enumerate(("rollout", *bench.STUDY_VS_ROLLOUT))}}
 
     monkeypatch.setattr(bench, "_child_json", child)
     costs = bench.study_rollout_costs(64, 0.01, 2)
-    assert seen["tag"] == "COSTS" and seen["argv"] == ("64", "0.01", "2")
+    assert seen["tag"] == "COSTS"
+    assert seen["argv"] == ("study_rollout_costs_here", "64", "0.01", "2")
     assert seen["env"]["NPROC"] == "1"
     assert "xla_force_host_platform_device_count=1" in seen["env"]["XLA_FLAGS"]
     line = bench.format_study_rollout_costs(costs)
     assert line == ("B=64, 0.01 s, one device, CPU ns/step: rollout 100, study_no_force 101, "
                     "study_nominal 102, study 103")
+
+
+def test_vector_width_compares_both_widths_in_a_one_device_child(monkeypatch):
+    """``ftdo bench --vector-width``: the child runs ``vector_width_costs_here`` with
+    the one-device settings and no compilation cache; one line per program."""
+    seen = {}
+
+    def child(code, tag, env, *argv):
+        seen.update(tag=tag, env=env, argv=argv)
+        return {"batch": int(argv[1]), "t_final": float(argv[2]), "repeats": int(argv[3]),
+                "widths": list(bench.VECTOR_WIDTHS),
+                **{name: {"max_abs_difference": 0.0,
+                          **{str(b): {"cpu_ns_per_step": 100.0 + i + b / 256,
+                                      "compile_cpu_s": 1.0} for b in bench.VECTOR_WIDTHS}}
+                   for i, name in enumerate(("rollout", "study", "study_nominal"))}}
+
+    monkeypatch.setattr(bench, "_child_json", child)
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+    costs = bench.vector_width_costs(64, 0.01, 2)
+    assert seen["tag"] == "COSTS"
+    assert seen["argv"] == ("vector_width_costs_here", "64", "0.01", "2")
+    assert seen["env"]["NPROC"] == "1" and "JAX_COMPILATION_CACHE_DIR" not in seen["env"]
+    lines = bench.format_vector_width_costs(costs).splitlines()
+    assert lines[0] == ("rollout       B=64, 0.01 s, one device, CPU ns/step: 512-bit 102 "
+                        "(compile 1.00 CPU s), 256-bit 101 (compile 1.00 CPU s); outputs within 0")
+    assert [ln.split()[0] for ln in lines] == ["rollout", "study", "study_nominal"]
+
+
+def test_vector_width_costs_here_runs_every_program_at_both_widths():
+    costs = bench.vector_width_costs_here(8, 0.004, 1)
+    for name in ("rollout", "study", "study_nominal"):
+        assert costs[name]["max_abs_difference"] == 0.0
+        for bits in bench.VECTOR_WIDTHS:
+            assert costs[name][str(bits)]["cpu_ns_per_step"] > 0
 
 
 def test_flag_comparison_interleaves_rounds_and_reports_medians(monkeypatch):

@@ -10,7 +10,8 @@ from ftdo_jax import runtime
 from ftdo_jax.runtime import configure_xla, with_flag
 
 
-def test_flags_are_added_once_and_the_users_win():
+def test_flags_are_added_once_and_the_users_win(monkeypatch):
+    monkeypatch.setattr(runtime, "cpu_has_avx512", lambda: False)  # the CPU's flag: below
     env = {}
     flags = configure_xla(host_devices=3, environ=env)
     assert "--xla_force_host_platform_device_count=3" in flags.split()
@@ -23,12 +24,47 @@ def test_flags_are_added_once_and_the_users_win():
     env = {}
     configure_xla(host_devices=0, environ=env)
     assert f"--xla_force_host_platform_device_count={os.cpu_count()}" in env["XLA_FLAGS"]
-    assert configure_xla(preset=False, environ={}) == ""
+    assert configure_xla(preset=False, wide_vectors=False, environ={}) == ""
     assert runtime.without_flags("--a=1 --b=2 --a", "a") == "--b=2"
     assert runtime.without_flags("--a=1 --b=2 --c", {"a", "c"}) == "--b=2"
     # a flag whose name only starts like another's does not count as it
     assert with_flag("--xla_cpu_opt_preset_x=1", "xla_cpu_opt_preset", "A").endswith(
         "--xla_cpu_opt_preset=A")
+
+
+def test_wide_vectors_where_the_cpu_has_avx512_and_the_users_win(tmp_path, monkeypatch):
+    flag = f"--{runtime.VECTOR_WIDTH_FLAG}={runtime.WIDE_VECTOR_BITS}"
+    zen4, avx2 = tmp_path / "zen4", tmp_path / "avx2"
+    zen4.write_text("processor\t: 0\nflags\t\t: fpu sse2 avx2 avx512f avx512dq avx512vl\n\n"
+                    "processor\t: 1\nflags\t\t: fpu sse2 avx2 avx512f avx512dq avx512vl\n")
+    avx2.write_text("processor\t: 0\nflags\t\t: fpu sse2 avx2 fma avx512_not_f\n")
+    assert runtime.cpu_has_avx512(str(zen4))
+    assert not runtime.cpu_has_avx512(str(avx2))
+    assert not runtime.cpu_has_avx512(str(tmp_path / "absent"))
+    assert flag in configure_xla(wide_vectors=True, environ={}).split()
+    assert flag not in configure_xla(wide_vectors=False, environ={}).split()
+    users = {"XLA_FLAGS": f"--{runtime.VECTOR_WIDTH_FLAG}=256"}
+    flags = configure_xla(wide_vectors=True, environ=users).split()
+    assert f"--{runtime.VECTOR_WIDTH_FLAG}=256" in flags and flag not in flags
+    for wide in (True, False):  # the default follows the CPU
+        monkeypatch.setattr(runtime, "cpu_has_avx512", lambda wide=wide: wide)
+        assert (flag in configure_xla(environ={}).split()) == wide
+
+
+def test_wide_vectors_compute_the_same_bits():
+    """``xla_cpu_prefer_vector_width`` reorders no arithmetic: the batched rollout
+    (with model error) gives the same bits at 256 and 512 bits."""
+    import jax
+    import numpy as np
+
+    from ftdo_jax import TwoLinkArm
+    from ftdo_jax.batch import batch_rollout
+
+    q0 = 0.2 + 0.3 * np.random.default_rng(1).standard_normal((64, 2))
+    fn = jax.jit(lambda q: batch_rollout(q0=q, t_final=0.05, model=TwoLinkArm(m2=0.9)))
+    outs = [fn.lower(q0).compile({runtime.VECTOR_WIDTH_FLAG: bits})(q0) for bits in (256, 512)]
+    for a, b in zip(*(jax.tree_util.tree_leaves(o) for o in outs), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_one_thread_sets_nproc_once_and_the_users_win():
@@ -65,10 +101,11 @@ def test_one_device_commands_run_one_thread_and_studies_every_core():
 def test_preset_only_where_jaxlib_has_it(monkeypatch):
     monkeypatch.setattr(runtime.metadata, "version", lambda name: "0.9.0")
     assert not runtime.preset_supported()
-    assert "opt_preset" not in configure_xla(environ={})
+    assert "opt_preset" not in configure_xla(wide_vectors=False, environ={})
     monkeypatch.setattr(runtime.metadata, "version", lambda name: "0.10.2")
     assert runtime.preset_supported()
-    assert configure_xla(environ={}) == f"--xla_cpu_opt_preset={runtime.COMPILE_PRESET}"
+    assert configure_xla(wide_vectors=False, environ={}) == (
+        f"--xla_cpu_opt_preset={runtime.COMPILE_PRESET}")
 
 
 def test_per_program_preset_options(monkeypatch):
@@ -194,8 +231,10 @@ def test_unrolled_threefry_draws_the_same_bits_without_a_loop():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-16, atol=0)
 
 
-def test_test_processes_compile_with_the_test_flags_and_shipped_ones_without():
+def test_test_processes_compile_with_the_test_flags_and_shipped_ones_without(monkeypatch):
     import conftest
+
+    monkeypatch.setattr(runtime, "cpu_has_avx512", lambda: False)  # exact flag lists below
 
     flags = os.environ.get("XLA_FLAGS", "")
     names = [f"--{k}=" for k in conftest.TEST_XLA_FLAGS]
