@@ -30,11 +30,9 @@ On a CPU with 512-bit vector registers (AVX-512: ``avx512f`` among the
 flags of ``/proc/cpuinfo``), ``ftdo`` also asks LLVM for 512-bit vectors
 (``--xla_cpu_prefer_vector_width=512``; XLA's default is 256): the batched
 closed loop's element-wise kernels then work on 8 doubles at a time instead
-of 4. The results are the same bits (no arithmetic is reordered), and the
-batched rollout and the study's block program cost about half as much on
-an AVX-512 AMD EPYC (``ftdo bench --vector-width`` compares the two widths
-side by side; the figures are in docs/performance.md). Without AVX-512 the
-flag is left out.
+of 4. The results are the same bits (no arithmetic is reordered);
+``ftdo bench --vector-width`` compares the two widths side by side, and the
+figures are in docs/performance.md. Without AVX-512 the flag is left out.
 
 The programs the tuner compiles for its loops (``ftdo_jax.tune``: the
 gradient steps, the baselines' population evaluation, the worst-case ascent)
