@@ -242,6 +242,14 @@ def build_parser() -> argparse.ArgumentParser:
         prog="ftdo",
         description="Fixed-time control of robot arms with a disturbance observer "
                     "(Zhang et al., Processes 12, 93, 2024), in JAX.",
+        epilog="Environment: the commands keep the programs they compile in "
+               "~/.cache/ftdo_jax/xla ($XDG_CACHE_HOME/ftdo_jax/xla), and later runs load "
+               "them instead of compiling; FTDO_COMPILE_CACHE=DIR moves that folder, "
+               "FTDO_COMPILE_CACHE=off turns it off, JAX_COMPILATION_CACHE_DIR wins over "
+               "both, and ftdo bench always compiles. XLA_FLAGS and NPROC, where set, win "
+               "over ftdo's own XLA settings: one host device per CPU core (one, on one "
+               f"thread, for {', '.join(sorted(ONE_THREAD_COMMANDS))}), XLA's default CPU "
+               "preset, and 512-bit vectors on CPUs with AVX-512.",
     )
     from ftdo_jax import __version__
 

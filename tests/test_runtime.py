@@ -177,6 +177,17 @@ def test_every_command_but_the_bench_keeps_its_programs(tmp_path):
         assert ("JAX_COMPILATION_CACHE_DIR" in env) == (command not in UNCACHED_COMMANDS), command
 
 
+def test_the_help_names_the_settings_and_every_one_thread_command():
+    from ftdo_jax.cli import ONE_THREAD_COMMANDS, build_parser
+
+    text = " ".join(build_parser().format_help().split())
+    for name in ("FTDO_COMPILE_CACHE=off", "JAX_COMPILATION_CACHE_DIR", "XLA_FLAGS", "NPROC",
+                 "AVX-512", "ftdo bench always compiles"):
+        assert name in text, name
+    assert all(f" {command}" in text.split("thread, for")[1].split(")")[0]
+               for command in ONE_THREAD_COMMANDS)
+
+
 def test_an_unwritable_cache_home_falls_back_to_the_temporary_folder(tmp_path, monkeypatch):
     home = tmp_path / "file"
     home.write_text("")  # a file: no folder can be made under it
