@@ -1121,6 +1121,34 @@ STUDY_VS_ROLLOUT = {
 }
 
 
+def _rollout_and_blocks(batch: int, t_final: float, names=tuple(STUDY_VS_ROLLOUT)) -> dict:
+    """``{name: (jitted function, its arguments)}``, float64, on ``batch``
+    samples over ``t_final``: ``rollout`` (:func:`ftdo_jax.batch.batch_rollout`,
+    the ``jax`` row's program: the paper's force, shared by the batch, and the
+    final state) and the study's block program (``ftdo montecarlo``'s) on the
+    family set of each of ``names`` (:data:`STUDY_VS_ROLLOUT`)."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    from ftdo_jax.batch import batch_rollout
+    from ftdo_jax.scenarios import ScenarioConfig
+    from ftdo_jax.study import DrawSource, LoopSpec, make_block_fn
+
+    args = _block_args(batch, t_final)
+    q0 = jnp.asarray(initial_states(batch), dtype=jnp.float64)
+    programs = {"rollout": (jax.jit(lambda q: batch_rollout(q0=q, t_final=t_final, dt=DT,
+                                                            eps=EPS).q), (q0,))}
+    for name in names:
+        families, nominal = STUDY_VS_ROLLOUT[name]
+        cfg = ScenarioConfig() if families is None else dataclasses.replace(
+            ScenarioConfig(), families=families)
+        spec = LoopSpec(t_final=t_final, dt=DT, eps=EPS, model_is_plant=nominal)
+        programs[name] = (make_block_fn(DrawSource(cfg), spec, cached=False), args)
+    return programs
+
+
 _COSTS_CHILD = r"""
 import json, sys
 from ftdo_jax.experiments import bench
@@ -1163,25 +1191,11 @@ def vector_width_costs_here(batch: int = 2048, t_final: float = 0.5, repeats: in
     per sample-step on ``batch`` samples over ``t_final`` (medians of
     ``repeats`` alternating runs, compile excluded), the compile CPU seconds,
     and per program the largest difference between the widths' outputs."""
-    import dataclasses
-
     import jax
-    import jax.numpy as jnp
 
-    from ftdo_jax.batch import batch_rollout
     from ftdo_jax.runtime import VECTOR_WIDTH_FLAG
-    from ftdo_jax.scenarios import ScenarioConfig
-    from ftdo_jax.study import DrawSource, LoopSpec, make_block_fn
 
-    args = _block_args(batch, t_final)
-    q0 = jnp.asarray(initial_states(batch), dtype=jnp.float64)
-    programs = {"rollout": (jax.jit(lambda q: batch_rollout(q0=q, t_final=t_final, dt=DT,
-                                                            eps=EPS).q), (q0,))}
-    for name, families in (("study", None), ("study_nominal", ("sinusoid", "initial_state"))):
-        cfg = ScenarioConfig() if families is None else dataclasses.replace(
-            ScenarioConfig(), families=families)
-        spec = LoopSpec(t_final=t_final, dt=DT, eps=EPS, model_is_plant=families is not None)
-        programs[name] = (make_block_fn(DrawSource(cfg), spec, cached=False), args)
+    programs = _rollout_and_blocks(batch, t_final, ("study", "study_nominal"))
     runs, compile_s, outs = {}, {}, {}
     for name, (fn, fn_args) in programs.items():
         for bits in VECTOR_WIDTHS:
@@ -1224,24 +1238,10 @@ def study_rollout_costs_here(batch: int = 2048, t_final: float = 0.5, repeats: i
     (``study_nominal``) and on the default families (``study``: model error
     too), on ``batch`` samples over ``t_final``; the medians of ``repeats``
     runs that alternate between the programs, compile excluded."""
-    import dataclasses
-
     import jax
-    import jax.numpy as jnp
 
-    from ftdo_jax.batch import batch_rollout
-    from ftdo_jax.scenarios import ScenarioConfig
-    from ftdo_jax.study import DrawSource, LoopSpec, make_block_fn
-
-    args = _block_args(batch, t_final)
-    q0 = jnp.asarray(initial_states(batch), dtype=jnp.float64)
-    runs = {"rollout": lambda: batch_rollout(q0=q0, t_final=t_final, dt=DT, eps=EPS).q}
-    for name, (families, nominal) in STUDY_VS_ROLLOUT.items():
-        cfg = ScenarioConfig() if families is None else dataclasses.replace(
-            ScenarioConfig(), families=families)
-        spec = LoopSpec(t_final=t_final, dt=DT, eps=EPS, model_is_plant=nominal)
-        fn = make_block_fn(DrawSource(cfg), spec, cached=False).lower(*args).compile()
-        runs[name] = functools.partial(fn, *args)
+    runs = {name: functools.partial(fn.lower(*fn_args).compile(), *fn_args)
+            for name, (fn, fn_args) in _rollout_and_blocks(batch, t_final).items()}
     for fn in runs.values():
         jax.block_until_ready(fn())
     cpus = alternating_cpu_ns(runs, (), batch * round(t_final / DT), repeats)
@@ -1656,10 +1656,7 @@ def one_device_environ(environ=os.environ) -> dict:
     env = dict(environ)
     env["XLA_FLAGS"] = without_flags(env.get("XLA_FLAGS", ""), "xla_force_host_platform_device_count")
     env.pop("NPROC", None)
-    user_cache = env.get("JAX_COMPILATION_CACHE_DIR")
-    configure_runtime("tune", env)
-    if user_cache is None:  # the bench compiles afresh (commands.UNCACHED_COMMANDS)
-        env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    configure_runtime("tune", env, cache=False)  # the bench compiles afresh (UNCACHED_COMMANDS)
     return env
 
 

@@ -299,14 +299,14 @@ ONE_THREAD_COMMANDS = frozenset({"simulate", "bounds", "reproduce", "planar-exam
 UNCACHED_COMMANDS = frozenset({"bench"})
 
 
-def configure_runtime(command, environ=None) -> str:
+def configure_runtime(command, environ=None, *, cache: bool = True) -> str:
     """XLA's settings for ``command`` (:data:`ONE_THREAD_COMMANDS` or one host
-    device per core, and ``ftdo``'s CPU preset) and, unless it is one of
-    :data:`UNCACHED_COMMANDS`, the persistent compilation cache, in
-    ``environ`` (default ``os.environ``) before anything starts JAX's backend.
-    Returns the new ``XLA_FLAGS``."""
+    device per core, and ``ftdo``'s CPU preset) and, with ``cache`` and unless
+    it is one of :data:`UNCACHED_COMMANDS`, the persistent compilation cache,
+    in ``environ`` (default ``os.environ``) before anything starts JAX's
+    backend. Returns the new ``XLA_FLAGS``."""
     environ = os.environ if environ is None else environ
-    if command is not None and command not in UNCACHED_COMMANDS:
+    if cache and command is not None and command not in UNCACHED_COMMANDS:
         configure_compile_cache(environ)
     if command in ONE_THREAD_COMMANDS:
         return configure_xla(host_devices=1, threads=1, environ=environ)

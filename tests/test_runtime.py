@@ -175,6 +175,9 @@ def test_every_command_but_the_bench_keeps_its_programs(tmp_path):
         env = {"XDG_CACHE_HOME": str(tmp_path)}
         configure_runtime(command, env)
         assert ("JAX_COMPILATION_CACHE_DIR" in env) == (command not in UNCACHED_COMMANDS), command
+    env = {"XDG_CACHE_HOME": str(tmp_path)}
+    configure_runtime("tune", env, cache=False)  # the bench's one-device children
+    assert "JAX_COMPILATION_CACHE_DIR" not in env and env["NPROC"] == "1"
 
 
 def test_the_help_names_the_settings_and_every_one_thread_command():
